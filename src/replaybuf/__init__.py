@@ -1,0 +1,33 @@
+"""replaybuf: fast, safe experience replay for reinforcement learning.
+
+The public names follow Tianshou's buffer system, so code written for it
+switches by changing an import::
+
+    from replaybuf import Batch, ReplayBuffer, VectorReplayBuffer
+"""
+
+from replaybuf.batch import Batch
+from replaybuf.buffer.base import ReplayBuffer
+from replaybuf.buffer.manager import (
+    PrioritizedVectorReplayBuffer,
+    ReplayBufferManager,
+    VectorReplayBuffer,
+)
+from replaybuf.buffer.prio import PrioritizedReplayBuffer
+from replaybuf.segtree import SegmentTree
+from replaybuf.errors import BufferFileError, ReplayBufError
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Batch",
+    "BufferFileError",
+    "PrioritizedReplayBuffer",
+    "PrioritizedVectorReplayBuffer",
+    "ReplayBufError",
+    "ReplayBuffer",
+    "ReplayBufferManager",
+    "SegmentTree",
+    "VectorReplayBuffer",
+    "__version__",
+]

@@ -1,0 +1,204 @@
+"""Compiled loops over lanes that numpy cannot express without temporaries.
+
+Everything here is imported lazily (through :func:`kernels`), so that
+``import replaybuf`` does not pay numba's import time. The kernels use the
+lane layout of :mod:`replaybuf._lanes`: lane ``j`` owns the global slots
+``[edges[j], edges[j + 1])``, holds ``lengths[j]`` transitions and its newest
+transition sits at ``edges[j] + last[j]`` (lane state is lane-relative).
+
+Navigation rules (the reference's, stated once here):
+
+- ``prev(i)`` is ``i - 1`` inside the lane (wrapping inside the lane's stored
+  range), unless ``i - 1`` ends an episode or is the lane's newest transition,
+  in which case ``i`` is its own predecessor: ``i`` starts an episode or is
+  the oldest stored transition.
+- ``next(i)`` is ``i + 1`` inside the lane, unless ``i`` ends an episode or is
+  the newest transition, in which case ``i`` is its own successor.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def _lane_of(index: int, edges: np.ndarray) -> int:
+    # Binary search: the lane whose [edges[j], edges[j+1]) holds index.
+    lo = 0
+    hi = edges.shape[0] - 2
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if edges[mid] <= index:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+@njit(cache=True, nogil=True)
+def prev_index(
+    index: np.ndarray, edges: np.ndarray, lengths: np.ndarray, last: np.ndarray, done: np.ndarray
+) -> np.ndarray:
+    """Predecessor of each index, never crossing an episode start or a lane edge."""
+    total = edges[-1]
+    out = np.empty(index.shape[0], dtype=np.int64)
+    for k in range(index.shape[0]):
+        i = index[k] % total
+        j = _lane_of(i, edges)
+        start = edges[j]
+        n = max(1, lengths[j])
+        p = (i - start - 1) % n + start
+        stop = done[p] or p == start + last[j]
+        out[k] = (p - start + (1 if stop else 0)) % n + start
+    return out
+
+
+@njit(cache=True, nogil=True)
+def next_index(
+    index: np.ndarray, edges: np.ndarray, lengths: np.ndarray, last: np.ndarray, done: np.ndarray
+) -> np.ndarray:
+    """Successor of each index, never crossing an episode end or a lane's newest transition."""
+    total = edges[-1]
+    out = np.empty(index.shape[0], dtype=np.int64)
+    for k in range(index.shape[0]):
+        i = index[k] % total
+        j = _lane_of(i, edges)
+        start = edges[j]
+        n = max(1, lengths[j])
+        stop = done[i] or i == start + last[j]
+        out[k] = (i - start + (0 if stop else 1)) % n + start
+    return out
+
+
+@njit(cache=True, nogil=True)
+def stack_index(
+    index: np.ndarray,
+    stack_num: int,
+    edges: np.ndarray,
+    lengths: np.ndarray,
+    last: np.ndarray,
+    done: np.ndarray,
+) -> np.ndarray:
+    """``(len(index), stack_num)`` slots: column ``-1`` is ``index``, each column to its left the prev."""
+    total = edges[-1]
+    count = index.shape[0]
+    out = np.empty((count, stack_num), dtype=np.int64)
+    for k in range(count):
+        i = index[k] % total
+        j = _lane_of(i, edges)
+        start = edges[j]
+        n = max(1, lengths[j])
+        out[k, stack_num - 1] = i
+        for s in range(stack_num - 2, -1, -1):
+            p = (i - start - 1) % n + start
+            if not (done[p] or p == start + last[j]):
+                i = p
+            out[k, s] = i
+    return out
+
+
+@njit(cache=True, nogil=True)
+def next_stack_index(
+    index: np.ndarray,
+    stack_num: int,
+    edges: np.ndarray,
+    lengths: np.ndarray,
+    last: np.ndarray,
+    done: np.ndarray,
+) -> np.ndarray:
+    """Stack slots of ``next(index)``: what obs_next is when it is rebuilt from obs."""
+    nxt = next_index(index, edges, lengths, last, done)
+    return stack_index(nxt, stack_num, edges, lengths, last, done)
+
+
+@njit(cache=True, nogil=True)
+def stack_available(
+    order: np.ndarray,
+    stack_num: int,
+    edges: np.ndarray,
+    lengths: np.ndarray,
+    last: np.ndarray,
+    done: np.ndarray,
+) -> np.ndarray:
+    """The entries of ``order`` whose ``stack_num - 1`` predecessors are all distinct slots."""
+    total = edges[-1]
+    keep = np.zeros(order.shape[0], dtype=np.bool_)
+    for k in range(order.shape[0]):
+        i = order[k] % total
+        j = _lane_of(i, edges)
+        start = edges[j]
+        n = max(1, lengths[j])
+        ok = True
+        for _ in range(stack_num - 1):
+            p = (i - start - 1) % n + start
+            if done[p] or p == start + last[j]:
+                ok = False
+                break
+            i = p
+        keep[k] = ok
+    return order[keep]
+
+
+def warm_up() -> None:
+    """Compile (or load from cache) every kernel once, on tiny inputs."""
+    edges = np.array([0, 2], dtype=np.int64)
+    lengths = np.array([2], dtype=np.int64)
+    last = np.array([1], dtype=np.int64)
+    done = np.zeros(2, dtype=np.bool_)
+    idx = np.array([0, 1], dtype=np.int64)
+    prev_index(idx, edges, lengths, last, done)
+    next_index(idx, edges, lengths, last, done)
+    stack_index(idx, 2, edges, lengths, last, done)
+    next_stack_index(idx, 2, edges, lengths, last, done)
+    stack_available(idx, 2, edges, lengths, last, done)
+    one = np.zeros(1, dtype=np.int64)
+    advance_lanes(
+        one, np.zeros(1), np.zeros(1, dtype=np.bool_), one.copy(), np.ones(1, dtype=np.int64),
+        one.copy(), one.copy(), one.copy(), np.zeros(1), one.copy(), one.copy(),
+    )
+
+
+@njit(cache=True, nogil=True)
+def advance_lanes(
+    lanes: np.ndarray,
+    rew: np.ndarray,
+    done: np.ndarray,
+    offset: np.ndarray,
+    capacity: np.ndarray,
+    cursor: np.ndarray,
+    lengths: np.ndarray,
+    last: np.ndarray,
+    ep_return: np.ndarray,
+    ep_len: np.ndarray,
+    ep_start: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Claim one slot in each of ``lanes`` (distinct) and book one step of scalar reward."""
+    k = lanes.shape[0]
+    slots = np.empty(k, dtype=np.int64)
+    out_ret = np.zeros(k, dtype=np.float64)
+    out_len = np.zeros(k, dtype=np.int64)
+    out_start = np.empty(k, dtype=np.int64)
+    for r in range(k):
+        j = lanes[r]
+        slots[r] = offset[j] + cursor[j]
+        last[j] = cursor[j]
+        cur = cursor[j] + 1
+        if cur == capacity[j]:
+            cur = 0
+        cursor[j] = cur
+        if lengths[j] < capacity[j]:
+            lengths[j] += 1
+        total = ep_return[j] + rew[r]
+        count = ep_len[j] + 1
+        out_start[r] = offset[j] + ep_start[j]
+        if done[r]:
+            out_ret[r] = total
+            out_len[r] = count
+            ep_return[j] = 0.0
+            ep_len[j] = 0
+            ep_start[j] = cur
+        else:
+            ep_return[j] = total
+            ep_len[j] = count
+    return slots, out_ret, out_len, out_start

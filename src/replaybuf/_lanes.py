@@ -1,0 +1,205 @@
+"""Circular-queue bookkeeping for one or many lanes over one contiguous storage.
+
+A *lane* is one circular sub-buffer: lane ``j`` owns the global slots
+``[edges[j], edges[j + 1])``. All lane state lives in plain numpy arrays
+indexed by lane id, so that adding to ``k`` lanes is a handful of array
+operations and the state could later move to shared memory.
+
+Invariants, for every lane ``j`` (``cap = edges[j+1] - edges[j]``):
+
+- ``0 <= lengths[j] <= cap``; ``cursor[j]`` is the next slot to write,
+  relative to ``edges[j]``, in ``[0, cap)``.
+- while the lane is not full, its stored slots are ``edges[j] + [0, lengths[j])``;
+  once full, all ``cap`` slots are stored and the oldest is at ``cursor[j]``.
+- ``last[j]`` is the lane-relative slot of the newest transition (0 while empty).
+- ``ep_return[j]``, ``ep_len[j]`` and ``ep_start[j]`` describe the episode being
+  written to lane ``j`` (return and length count every step of it, even the
+  ones already overwritten); ``ep_start[j]`` is lane-relative.
+- Positions are lane-relative so that a lane's state is a slice of these
+  arrays (see :meth:`LaneState.view`); slots handed out are global.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from replaybuf._lazy import kernels
+
+_STATE_ARRAYS = ("cursor", "lengths", "last", "ep_len", "ep_start")
+
+
+class LaneState:
+    """Pointers, lengths and running episode statistics of ``len(capacities)`` lanes."""
+
+    def __init__(self, capacities: np.ndarray) -> None:
+        caps = np.asarray(capacities, dtype=np.int64)
+        self.num = int(caps.shape[0])
+        self.capacity = caps
+        self.edges = np.zeros(self.num + 1, dtype=np.int64)
+        np.cumsum(caps, out=self.edges[1:])
+        self.offset = self.edges[:-1]
+        self.total = int(self.edges[-1])
+        self.reset(keep_statistics=False)
+
+    # -- state --------------------------------------------------------------------------------
+
+    def reset(self, keep_statistics: bool) -> None:
+        """Forget every stored transition; optionally keep the running episode statistics."""
+        self.cursor = np.zeros(self.num, dtype=np.int64)
+        self.lengths = np.zeros(self.num, dtype=np.int64)
+        self.last = np.zeros(self.num, dtype=np.int64)
+        self.ep_start = np.zeros(self.num, dtype=np.int64)
+        if not keep_statistics or not hasattr(self, "ep_len"):
+            self.ep_len = np.zeros(self.num, dtype=np.int64)
+            self.ep_return: np.ndarray = np.zeros(self.num, dtype=np.float64)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Copies of every state array (for persistence)."""
+        state = {name: getattr(self, name).copy() for name in _STATE_ARRAYS}
+        state["ep_return"] = self.ep_return.copy()
+        state["capacity"] = self.capacity.copy()
+        return state
+
+    def validate_state(self, state: dict[str, Any]) -> None:
+        """Raise ValueError unless ``state`` is a consistent lane state for these capacities."""
+        missing = [k for k in (*_STATE_ARRAYS, "ep_return", "capacity") if k not in state]
+        if missing:
+            raise ValueError(f"lane state lacks {missing}")
+        cap = np.asarray(state["capacity"])
+        if cap.shape != (self.num,) or not np.array_equal(cap, self.capacity):
+            raise ValueError(f"lane capacities {cap.tolist()} differ from {self.capacity.tolist()}")
+        for name in _STATE_ARRAYS:
+            arr = np.asarray(state[name])
+            if arr.shape != (self.num,) or arr.dtype.kind not in "iu":
+                raise ValueError(f"lane state '{name}' must be {self.num} integers")
+        lengths, cursor = np.asarray(state["lengths"]), np.asarray(state["cursor"])
+        if np.any(lengths < 0) or np.any(lengths > self.capacity):
+            raise ValueError("lane lengths out of range")
+        if np.any(cursor < 0) or np.any(cursor >= self.capacity):
+            raise ValueError("lane cursors out of range")
+        not_full = lengths < self.capacity
+        if np.any(cursor[not_full] != lengths[not_full] % self.capacity[not_full]):
+            raise ValueError("lane cursor and length disagree")
+        for name in ("last", "ep_start"):
+            arr = np.asarray(state[name])
+            if np.any(arr < 0) or np.any(arr >= self.capacity):
+                raise ValueError(f"lane state '{name}' points outside its lane")
+        ep_return = np.asarray(state["ep_return"])
+        if ep_return.shape[:1] != (self.num,) or ep_return.dtype.kind not in "fiub":
+            raise ValueError("lane state 'ep_return' must hold one number per lane")
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Adopt a state that :meth:`validate_state` accepted."""
+        for name in _STATE_ARRAYS:
+            setattr(self, name, np.asarray(state[name], dtype=np.int64).copy())
+        self.ep_return = np.asarray(state["ep_return"], dtype=np.float64).copy()
+
+    # -- queries ------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return int(self.lengths.sum())
+
+    def stored_in_order(self) -> np.ndarray:
+        """Global slots of every stored transition, lane by lane, oldest first within a lane."""
+        parts = []
+        for j in np.flatnonzero(self.lengths):
+            start, n, cap = int(self.offset[j]), int(self.lengths[j]), int(self.capacity[j])
+            if n < cap:
+                parts.append(np.arange(start, start + n))
+            else:
+                cur = int(self.cursor[j])
+                parts.append(np.arange(start + cur, start + cap))
+                parts.append(np.arange(start, start + cur))
+        if not parts:
+            return np.zeros(0, dtype=np.int64)
+        return np.concatenate(parts)
+
+    def newest(self) -> np.ndarray:
+        """Global slot of each lane's newest transition."""
+        return self.offset + self.last
+
+    def view(self, lane: int) -> LaneState:
+        """A one-lane state whose arrays are slices of this one's (writes go through)."""
+        sub = LaneState.__new__(LaneState)
+        sl = slice(lane, lane + 1)
+        sub.num = 1
+        sub.capacity = self.capacity[sl]
+        sub.edges = np.array([0, self.capacity[lane]], dtype=np.int64)
+        sub.offset = sub.edges[:-1]
+        sub.total = int(self.capacity[lane])
+        for name in (*_STATE_ARRAYS, "ep_return"):
+            setattr(sub, name, getattr(self, name)[sl])
+        return sub
+
+    def lane_of(self, index: np.ndarray) -> np.ndarray:
+        """Lane id of each global slot."""
+        return np.searchsorted(self.edges, index, side="right") - 1
+
+    # -- writing ------------------------------------------------------------------------------
+
+    def advance(
+        self, lanes: np.ndarray, rew: np.ndarray, done: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Claim one slot in each of ``lanes`` (distinct ids) and book one step.
+
+        Returns ``(slots, ep_return, ep_len, ep_start)`` as the buffers' ``add``
+        does: return and length are zero for episodes that go on.
+        """
+        if self.ep_return.ndim == 1 and rew.ndim == 1:
+            return kernels().advance_lanes(
+                lanes, rew.astype(np.float64, copy=False), done, self.offset, self.capacity,
+                self.cursor, self.lengths, self.last, self.ep_return, self.ep_len, self.ep_start,
+            )
+        slots = self.offset[lanes] + self.cursor[lanes]
+        self.last[lanes] = self.cursor[lanes]
+        cursor = self.cursor[lanes] + 1
+        cap = self.capacity[lanes]
+        cursor[cursor == cap] = 0
+        self.cursor[lanes] = cursor
+        self.lengths[lanes] = np.minimum(self.lengths[lanes] + 1, cap)
+        ep_return = self.ep_return[lanes] + rew
+        ep_len = self.ep_len[lanes] + 1
+        ep_start = self.ep_start[lanes]
+        ended = _rows(done, ep_return)
+        self.ep_return[lanes] = np.where(ended, 0.0, ep_return)
+        self.ep_len[lanes] = np.where(done, 0, ep_len)
+        self.ep_start[lanes] = np.where(done, cursor, ep_start)
+        ep_start = ep_start + self.offset[lanes]
+        return slots, np.where(ended, ep_return, 0.0), np.where(done, ep_len, 0), ep_start
+
+    def advance_one(self, rew: float, done: bool) -> tuple[int, float, int, int]:
+        """:meth:`advance` for one scalar-reward step into lane 0, without temporaries."""
+        cap = int(self.capacity[0])
+        slot = int(self.cursor[0])
+        self.last[0] = slot
+        cur = slot + 1
+        if cur == cap:
+            cur = 0
+        self.cursor[0] = cur
+        if self.lengths[0] < cap:
+            self.lengths[0] += 1
+        start = int(self.ep_start[0])
+        total = float(self.ep_return[0]) + rew
+        count = int(self.ep_len[0]) + 1
+        if done:
+            self.ep_return[0] = 0.0
+            self.ep_len[0] = 0
+            self.ep_start[0] = cur
+            return slot, total, count, start
+        self.ep_return[0] = total
+        self.ep_len[0] = count
+        return slot, 0.0, 0, start
+
+    def widen_return(self, rew_shape: tuple[int, ...]) -> None:
+        """Give the running returns the per-step shape of ``rew`` (vector rewards)."""
+        if self.ep_return.shape[1:] != rew_shape:
+            widened = np.zeros((self.num, *rew_shape), dtype=np.float64)
+            widened[...] = self.ep_return.reshape((self.num,) + (1,) * len(rew_shape))
+            self.ep_return = widened
+
+
+def _rows(flags: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """Broadcast per-row flags against per-row values of any trailing shape."""
+    return flags.reshape(flags.shape + (1,) * (like.ndim - flags.ndim))

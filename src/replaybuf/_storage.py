@@ -1,0 +1,269 @@
+"""The preallocated column tree a buffer writes into.
+
+A storage is a tree of named columns: each leaf is an array of ``capacity``
+rows, each inner node a dict (nested data such as ``info`` or dict
+observations). Columns are allocated from the first row that carries them,
+with its shape and dtype, and a key that first appears later is allocated
+then. Only this module allocates buffer memory, through :func:`_allocate`,
+so that other backings (memory-mapped files) can slot in behind it.
+
+Writing is two-phase: :meth:`ColumnStorage.plan` checks a whole input
+against the columns and raises before anything changes;
+:meth:`ColumnStorage.write` then cannot fail on shapes or dtypes.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator, Mapping
+from typing import Any, Union
+
+import numpy as np
+
+from replaybuf.batch import Batch
+
+Node = Union[np.ndarray, dict[str, "Node"]]
+
+# Columns whose dtype the buffer fixes, whatever the first row carried.
+_BOOL_KEYS = frozenset({"terminated", "truncated", "done"})
+_SCALARS = (bool, int, float, complex, np.generic, str, bytes, np.ndarray)
+
+_cast_ok: dict[tuple[np.dtype, np.dtype], bool] = {}
+
+
+def _allocate(capacity: int, row_shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+    if dtype.kind == "O":
+        return np.full((capacity, *row_shape), None, dtype=object)
+    return np.zeros((capacity, *row_shape), dtype=dtype)
+
+
+def _castable(src: np.dtype, dst: np.dtype) -> bool:
+    key = (src, dst)
+    ok = _cast_ok.get(key)
+    if ok is None:
+        ok = dst.kind == "O" or (src.kind != "O" and np.can_cast(src, dst, "same_kind"))
+        _cast_ok[key] = ok
+    return ok
+
+
+def as_leaf(value: Any, path: str) -> np.ndarray:
+    """One input value as an array, or a TypeError/ValueError that names ``path``."""
+    if type(value) is np.ndarray:
+        return value
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(value, torch.Tensor):
+        return value.detach().cpu().numpy()
+    if isinstance(value, _SCALARS):
+        return np.asarray(value)
+    if isinstance(value, list | tuple):
+        try:
+            arr = np.asarray(value)
+        except ValueError as exc:
+            raise ValueError(f"key '{path}': cannot store a ragged sequence ({exc})") from None
+        if arr.dtype.kind == "O":
+            raise TypeError(f"key '{path}': sequence of unsupported or mixed element types")
+        return arr
+    raise TypeError(f"key '{path}': cannot store a value of type {type(value).__name__}")
+
+
+def _children(value: Any) -> Mapping[str, Any] | None:
+    """The mapping behind a nested value, or None for a leaf."""
+    if type(value) is Batch:
+        return value.__dict__
+    if isinstance(value, Batch | dict):
+        return value.__dict__ if isinstance(value, Batch) else value
+    return None
+
+
+class WritePlan:
+    """What one validated write will do; built by :meth:`ColumnStorage.plan`."""
+
+    __slots__ = ("assign", "new_columns", "untouched")
+
+    def __init__(self) -> None:
+        self.assign: list[tuple[np.ndarray, np.ndarray]] = []
+        # (parent node, key, column) for columns created by this write, children first.
+        self.new_columns: list[tuple[dict[str, Node], str, Node]] = []
+        self.untouched: list[np.ndarray] | None = None
+
+
+class ColumnStorage:
+    """A tree of columns with ``capacity`` rows each.
+
+    Parameters
+    ----------
+    capacity:
+        Rows of every column.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = int(capacity)
+        self.tree: dict[str, Node] = {}
+        self._leaf_count = 0
+        # A view over another storage's rows must not grow columns of its own.
+        self.fixed_schema = False
+
+    # -- reading ------------------------------------------------------------------------------
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.tree
+
+    def keys(self) -> list[str]:
+        """Top-level keys, in the order they were first stored."""
+        return list(self.tree)
+
+    def column(self, key: str) -> np.ndarray | Batch:
+        """The whole column ``key`` (all ``capacity`` rows): an array, or a Batch of views."""
+        return _as_batch_value(self.tree[key])
+
+    def gather(self, key: str, index: Any) -> np.ndarray | Batch:
+        """Rows ``index`` of column ``key`` (a fresh array or Batch)."""
+        return _gather(self.tree[key], index)
+
+    def leaves(self) -> Iterator[tuple[str, np.ndarray]]:
+        """Every leaf column with its ``/``-joined path."""
+        yield from _walk(self.tree, "")
+
+    def inner_nodes(self) -> Iterator[str]:
+        """Paths of every nested node (including empty ones such as ``info`` with no keys)."""
+        stack: list[tuple[str, dict[str, Node]]] = [("", self.tree)]
+        while stack:
+            prefix, node = stack.pop()
+            for key, child in node.items():
+                if isinstance(child, dict):
+                    path = prefix + key
+                    yield path
+                    stack.append((path + "/", child))
+
+    def rows(self, start: int, stop: int) -> ColumnStorage:
+        """A storage over rows ``[start, stop)`` whose columns are views of these."""
+        view = ColumnStorage(stop - start)
+        view.replace_tree(_slice_tree(self.tree, slice(start, stop)))
+        view.fixed_schema = True
+        return view
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by all columns."""
+        return sum(arr.nbytes for _, arr in self.leaves())
+
+    # -- writing ------------------------------------------------------------------------------
+
+    def plan(self, data: Mapping[str, Any], rows: int | None) -> WritePlan:
+        """Check ``data`` against the columns; raise before anything changes.
+
+        ``rows`` is the leading dimension every value must have, or None for a
+        single unstacked transition.
+        """
+        plan = WritePlan()
+        touched = self._plan_node(self.tree, data, rows, "", plan)
+        if plan.new_columns and self.fixed_schema:
+            new = [key for _, key, _ in plan.new_columns]
+            raise ValueError(f"keys {new} are new; add them through the buffer that owns the lane")
+        if touched < self._leaf_count:
+            plan.untouched = self._untouched(plan)
+        return plan
+
+    def write(self, plan: WritePlan, slots: Any) -> None:
+        """Carry out a plan at ``slots`` (an int, or an index array of ``rows`` slots)."""
+        for parent, key, column in plan.new_columns:
+            parent[key] = column
+            if not isinstance(column, dict):
+                self._leaf_count += 1
+        for column, value in plan.assign:
+            column[slots] = value
+        if plan.untouched:
+            for column in plan.untouched:
+                column[slots] = None if column.dtype.kind == "O" else 0
+
+    def replace_tree(self, tree: dict[str, Node]) -> None:
+        """Adopt a ready column tree (loading, ``set_batch``); every leaf has ``capacity`` rows."""
+        self.tree = tree
+        self._leaf_count = sum(1 for _ in _walk(tree, ""))
+
+    def _plan_node(
+        self,
+        node: dict[str, Node],
+        data: Mapping[str, Any],
+        rows: int | None,
+        prefix: str,
+        plan: WritePlan,
+    ) -> int:
+        touched = 0
+        for key, value in data.items():
+            path = prefix + key
+            column = node.get(key)
+            sub = _children(value)
+            if sub is not None:
+                if column is None:
+                    fresh: dict[str, Node] = {}
+                    self._plan_node(fresh, sub, rows, path + "/", plan)
+                    plan.new_columns.append((node, key, fresh))
+                elif isinstance(column, dict):
+                    touched += self._plan_node(column, sub, rows, path + "/", plan)
+                else:
+                    raise TypeError(f"key '{path}': stored as an array, got nested data")
+                continue
+            leaf = as_leaf(value, path)
+            if isinstance(column, dict):
+                raise TypeError(f"key '{path}': stored as nested data, got an array")
+            if column is None:
+                column = self._new_column(leaf, rows, path)
+                plan.new_columns.append((node, key, column))
+                plan.assign.append((column, leaf))
+                continue
+            expected = column.shape[1:]
+            shape = leaf.shape if rows is None else leaf.shape[1:]
+            if shape != expected or (rows is not None and leaf.shape[:1] != (rows,)):
+                want = expected if rows is None else (rows, *expected)
+                raise ValueError(f"key '{path}': shape {leaf.shape} does not match {want}")
+            if leaf.dtype is not column.dtype and not _castable(leaf.dtype, column.dtype):
+                raise TypeError(
+                    f"key '{path}': cannot store dtype {leaf.dtype} in a column of dtype "
+                    f"{column.dtype} without losing information"
+                )
+            plan.assign.append((column, leaf))
+            touched += 1
+        return touched
+
+    def _new_column(self, leaf: np.ndarray, rows: int | None, path: str) -> np.ndarray:
+        if rows is not None and leaf.shape[:1] != (rows,):
+            raise ValueError(f"key '{path}': shape {leaf.shape} lacks the leading dimension {rows}")
+        row_shape = leaf.shape if rows is None else leaf.shape[1:]
+        dtype = leaf.dtype
+        if path in _BOOL_KEYS:
+            dtype = np.dtype(bool)
+        elif path == "rew" and dtype.kind not in "fc":
+            dtype = np.dtype(np.float64)
+        column = _allocate(self.capacity, row_shape, dtype)
+        return column
+
+    def _untouched(self, plan: WritePlan) -> list[np.ndarray]:
+        written = {id(column) for column, _ in plan.assign}
+        return [arr for _, arr in _walk(self.tree, "") if id(arr) not in written]
+
+
+def _walk(node: dict[str, Node], prefix: str) -> Iterator[tuple[str, np.ndarray]]:
+    for key, child in node.items():
+        if isinstance(child, dict):
+            yield from _walk(child, prefix + key + "/")
+        else:
+            yield prefix + key, child
+
+
+def _as_batch_value(node: Node) -> np.ndarray | Batch:
+    if isinstance(node, dict):
+        return Batch._from_dict({k: _as_batch_value(v) for k, v in node.items()})
+    return node
+
+
+def _gather(node: Node, index: Any) -> np.ndarray | Batch:
+    if isinstance(node, dict):
+        return Batch._from_dict({k: _gather(v, index) for k, v in node.items()})
+    return node[index]
+
+
+def _slice_tree(node: dict[str, Node], rows: slice) -> dict[str, Node]:
+    return {
+        k: _slice_tree(v, rows) if isinstance(v, dict) else v[rows] for k, v in node.items()
+    }

@@ -1,0 +1,220 @@
+"""Numba kernels behind :class:`replaybuf.segtree.SegmentTree`.
+
+This module imports numba, so only :mod:`replaybuf.segtree` should import it,
+and only lazily (the first time a tree is used), which keeps ``import
+replaybuf`` fast.
+
+Every kernel works on the tree's plain numpy state, described in
+:class:`~replaybuf.segtree.SegmentTree`:
+
+* ``sums``: float64 array of length ``2 * bound``; node ``j`` has children
+  ``2 * j`` and ``2 * j + 1``, the root is node 1, leaf ``i`` is node
+  ``bound + i``; every internal node holds ``left + right``.
+* ``mins``: same shape; a leaf holds its priority if it is > 0 and ``+inf``
+  otherwise, every internal node holds ``min(left, right)``.
+
+Callers pass C-contiguous float64 / int64 arrays, so each kernel is compiled
+for one signature only.  The kernels that take arrays validate them first and
+return the position of the first bad entry (or a negative status), so that
+Python can raise a precise error without an extra numpy pass on the hot path.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "range_min",
+    "range_sum",
+    "search",
+    "search_one",
+    "set_many",
+    "set_one",
+]
+
+# Status codes returned next to "position of the first bad entry" (numba freezes
+# module globals into the compiled code, so these are constants there).
+OK = -1
+BAD_TOTAL = -2
+
+
+@njit(cache=True, nogil=True)
+def set_one(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: float) -> None:
+    """Set leaf ``index`` to ``value`` (already validated) and fix its ancestors."""
+    s = value + 0.0  # turns -0.0 into +0.0
+    m = s if s > 0.0 else np.inf
+    j = index + bound
+    sums[j] = s
+    mins[j] = m
+    # Carry the new subtree values up in registers: the sibling loads of one
+    # path do not depend on each other, so the CPU can overlap their misses.
+    # IEEE addition is commutative, so ``s + sibling`` gives the same bits as
+    # ``left + right`` whichever side ``j`` is on.
+    while j > 1:
+        sib = j ^ 1
+        s = s + sums[sib]
+        m = min(m, mins[sib])
+        j >>= 1
+        sums[j] = s
+        mins[j] = m
+
+
+@njit(cache=True, nogil=True)
+def set_many(
+    sums: np.ndarray,
+    mins: np.ndarray,
+    bound: int,
+    size: int,
+    indices: np.ndarray,
+    values: np.ndarray,
+) -> int:
+    """Set ``leaf[indices[k]] = values[k]`` in order and fix the ancestors.
+
+    ``values`` has either one entry (broadcast to every index) or one per
+    index.  Duplicate indices: the last write wins, because the leaves are
+    written (and their paths recomputed) in order.
+
+    Returns
+    -------
+    int
+        -1 when everything was applied, otherwise the position ``k`` of the
+        first entry whose index is outside ``[0, size)`` or whose value is not
+        a finite number >= 0; in that case nothing was changed.
+    """
+    n = indices.shape[0]
+    step = 0 if values.shape[0] == 1 else 1
+    # Validate everything first so that a bad entry leaves the tree untouched.
+    for k in range(n):
+        i = indices[k]
+        v = values[k * step]
+        if i < 0 or i >= size or not (v >= 0.0 and v < np.inf):
+            return k
+    for k in range(n):
+        s = values[k * step] + 0.0
+        m = s if s > 0.0 else np.inf
+        j = indices[k] + bound
+        sums[j] = s
+        mins[j] = m
+        while j > 1:
+            sib = j ^ 1
+            s = s + sums[sib]
+            m = min(m, mins[sib])
+            j >>= 1
+            sums[j] = s
+            mins[j] = m
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def search_one(sums: np.ndarray, bound: int, value: float) -> int:
+    """Prefix-sum search for one (already validated) value; see :func:`search`."""
+    v = value
+    j = 1
+    while j < bound:
+        a = 2 * j
+        left = sums[a]
+        if sums[a + 1] > 0.0 and (left < v or left == 0.0):
+            v -= left
+            j = a + 1
+        else:
+            j = a
+    return j - bound
+
+
+@njit(cache=True, nogil=True)
+def search(
+    sums: np.ndarray,
+    bound: int,
+    xs: np.ndarray,
+    limit: float,
+    scale: float,
+    out: np.ndarray,
+) -> int:
+    """Batch prefix-sum search: ``out[k]`` = leaf found for ``xs[k] * scale``.
+
+    With ``scale == 1`` and ``limit == total`` this is the public
+    ``get_prefix_sum_idx``; with ``scale == total`` and ``limit == 1`` it
+    samples proportionally from uniforms in ``[0, 1)``.
+
+    Descent rule at a node with child sums ``left`` and ``right`` and the
+    remaining value ``v``: go right (and subtract ``left``) iff ``right > 0``
+    and (``left < v`` or ``left == 0``).  So ties ``v == left`` go left, as in
+    the reference; a zero-sum subtree is never entered, hence the result
+    always has a positive priority (no padding, no zero leaf) when the total
+    is positive, and a ``v`` pushed past a subtree's sum by rounding ends on
+    the last positive leaf of that subtree.
+
+    Returns
+    -------
+    int
+        -1 on success; -2 when the total is not a positive finite number;
+        otherwise the position of the first ``xs[k]`` that is not in
+        ``[0, limit)`` (NaN included).  ``out`` is only meaningful on success.
+    """
+    n = xs.shape[0]
+    if n == 0:
+        return OK
+    total = sums[1]
+    if not (total > 0.0 and total < np.inf):
+        return BAD_TOTAL
+    rem = np.empty(n, np.float64)
+    for k in range(n):
+        x = xs[k]
+        if not (x >= 0.0 and x < limit):
+            return k
+        rem[k] = x * scale
+        out[k] = 1
+    # Level by level over the whole batch rather than one value at a time:
+    # the loads of one level are independent, so their cache misses overlap
+    # (one descent alone is a chain of dependent loads).  The step is written
+    # without branches because its direction is unpredictable.
+    width = 1
+    while width < bound:
+        for k in range(n):
+            a = 2 * out[k]
+            left = sums[a]
+            v = rem[k]
+            go = (sums[a + 1] > 0.0) & ((left < v) | (left == 0.0))
+            rem[k] = v - left * go
+            out[k] = a + go
+        width <<= 1
+    for k in range(n):
+        out[k] -= bound
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def range_sum(sums: np.ndarray, bound: int, start: int, end: int) -> float:
+    """Sum of the leaves in ``[start, end)`` (a valid, possibly empty range)."""
+    lo = start + bound
+    hi = end + bound
+    acc = 0.0
+    while lo < hi:
+        if lo & 1:
+            acc += sums[lo]
+            lo += 1
+        if hi & 1:
+            hi -= 1
+            acc += sums[hi]
+        lo >>= 1
+        hi >>= 1
+    return acc
+
+
+@njit(cache=True, nogil=True)
+def range_min(mins: np.ndarray, bound: int, start: int, end: int) -> float:
+    """Smallest positive leaf in ``[start, end)``; ``inf`` when there is none."""
+    lo = start + bound
+    hi = end + bound
+    acc = np.inf
+    while lo < hi:
+        if lo & 1:
+            acc = min(acc, mins[lo])
+            lo += 1
+        if hi & 1:
+            hi -= 1
+            acc = min(acc, mins[hi])
+        lo >>= 1
+        hi >>= 1
+    return acc

@@ -1,0 +1,1 @@
+"""The buffer faces: thin configurations of storage, lanes and samplers."""

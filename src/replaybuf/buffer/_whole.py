@@ -1,0 +1,117 @@
+"""Whole-buffer operations of ReplayBuffer: update, set_batch, from_data and persistence state.
+
+Kept apart from ``base.py`` so that the per-step code stays short to read.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from replaybuf._storage import as_leaf
+from replaybuf.batch import Batch
+
+if TYPE_CHECKING:
+    from replaybuf.buffer.base import ReplayBuffer
+
+
+def update_from(target: ReplayBuffer, source: ReplayBuffer) -> np.ndarray:
+    """Append ``source``'s transitions (insertion order) to one-lane ``target``."""
+    from replaybuf.buffer.base import ReplayBuffer
+
+    if not isinstance(source, ReplayBuffer):
+        raise TypeError(f"update() takes a replay buffer, got {type(source).__name__}")
+    order = source._lanes.stored_in_order()
+    if order.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    lanes = target._lanes
+    cap = int(lanes.capacity[0])
+    order = order[-cap:]  # older ones would be overwritten in the same call
+    n = order.size
+    rows = {k: source._storage.gather(k, order) for k in source._storage.keys()}
+    if not target._save_obs_next:
+        rows.pop("obs_next", None)
+    plan = target._storage.plan(rows, n)
+    target._before_write()
+    start = int(lanes.cursor[0])
+    slots = (start + np.arange(n)) % cap
+    lanes.cursor[0] = (start + n) % cap
+    lanes.lengths[0] = min(int(lanes.lengths[0]) + n, cap)
+    lanes.last[0] = slots[-1]
+    target._storage.write(plan, slots)
+    target._after_write(slots)
+    return slots
+
+
+def adopt_columns(target: ReplayBuffer, batch: Any) -> None:
+    """``set_batch``: make ``batch`` (``maxsize`` rows, reserved keys) the buffer's columns."""
+    if not isinstance(batch, Batch):
+        raise TypeError(f"set_batch() takes a Batch, got {type(batch).__name__}")
+    extra = set(batch.keys()) - set(target._reserved_keys)
+    if extra:
+        raise ValueError(f"set_batch(): keys {sorted(extra)} are not reserved buffer keys")
+    tree = _tree_of(batch, target.maxsize, "")
+    target._before_write()
+    target._storage.replace_tree(tree)
+
+
+def _tree_of(batch: Batch, rows: int, prefix: str) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for key, value in batch.items():
+        path = prefix + key
+        if isinstance(value, Batch):
+            tree[key] = _tree_of(value, rows, path + "/")
+            continue
+        arr = as_leaf(value, path)
+        if arr.ndim == 0 or arr.shape[0] != rows:
+            raise ValueError(f"key '{path}' has shape {arr.shape}; every column needs {rows} rows")
+        tree[key] = arr
+    return tree
+
+
+def columns_from_data(**columns: Any) -> tuple[int, dict[str, np.ndarray]]:
+    """Read and check the arrays (or h5py datasets) given to ``from_data``."""
+    out: dict[str, np.ndarray] = {}
+    for key, value in columns.items():
+        if value is None:
+            continue
+        arr = np.asarray(value[()] if hasattr(value, "id") and hasattr(value, "dtype") else value)
+        if arr.ndim == 0:
+            raise ValueError(f"from_data(): '{key}' must have one row per transition")
+        out[key] = arr
+    sizes = {key: arr.shape[0] for key, arr in out.items()}
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"from_data(): columns have different lengths {sizes}")
+    n = next(iter(sizes.values()))
+    if n == 0:
+        raise ValueError("from_data(): the arrays hold no transition")
+    for key in ("terminated", "truncated"):
+        if out[key].dtype.kind not in "biu" or out[key].shape != (n,):
+            raise TypeError(f"from_data(): '{key}' must be {n} bools")
+        out[key] = out[key].astype(bool)
+    if out["rew"].dtype.kind not in "fc":
+        out["rew"] = out["rew"].astype(np.float64)
+    out["done"] = out["terminated"] | out["truncated"]
+    return n, out
+
+
+def fill_lane_state(buffer: ReplayBuffer, n: int) -> None:
+    """Lane state of a one-lane buffer of capacity ``n`` holding ``n`` transitions in order."""
+    lanes = buffer._lanes
+    done = buffer._storage.tree["done"]
+    rew = buffer._storage.tree["rew"]
+    assert isinstance(done, np.ndarray) and isinstance(rew, np.ndarray)
+    ends = np.flatnonzero(done)
+    start = int(ends[-1]) + 1 if ends.size else 0
+    lanes.cursor[0] = 0
+    lanes.lengths[0] = n
+    lanes.last[0] = n - 1
+    # The unfinished tail is the running episode; when the data ends on a
+    # finished episode, the next one starts at the (wrapped) cursor.
+    lanes.ep_start[0] = start % n
+    tail = rew[start:]
+    if tail.ndim > 1:
+        lanes.widen_return(tail.shape[1:])
+    lanes.ep_return[0] = tail.sum(axis=0) if tail.size else 0.0
+    lanes.ep_len[0] = n - start

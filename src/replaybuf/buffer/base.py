@@ -1,0 +1,799 @@
+"""``ReplayBuffer``: circular storage of transitions with episode bookkeeping.
+
+The class is the core every other buffer configures: a :class:`ColumnStorage`
+(columns), a :class:`LaneState` (one or more circular lanes over that
+storage) and a sampler. A plain ``ReplayBuffer`` is one lane;
+``ReplayBufferManager`` and ``VectorReplayBuffer`` are the same class with N
+lanes, so nothing here loops over lanes in Python on the add path.
+
+Invariants (besides those of the lanes and the storage):
+
+- the storage has ``maxsize`` rows; a slot holds a transition iff its lane
+  says it is stored; ``done[s] == terminated[s] | truncated[s]`` for every
+  stored slot ``s``.
+- every public mutating method validates its whole input first; if it
+  raises, the buffer is exactly as before.
+"""
+
+from __future__ import annotations
+
+from abc import ABCMeta
+from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar
+
+import numpy as np
+
+from replaybuf import _hdf5
+from replaybuf._lanes import LaneState
+from replaybuf._lazy import kernels
+from replaybuf._storage import ColumnStorage, as_leaf
+from replaybuf.batch import Batch
+from replaybuf.buffer import _whole
+
+IndexLike = int | slice | np.ndarray | Sequence[int]
+AddResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+_FLAG_KINDS = frozenset("biu")
+_NESTED_DEFAULTS = ("info", "policy")
+
+
+def _positive_int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < 1:
+        raise ValueError(f"{name} must be at least 1, got {value}")
+    return int(value)
+
+
+def _flag(value: Any, key: str) -> bool:
+    if type(value) is bool:
+        return value
+    arr = as_leaf(value, key)
+    if arr.shape != ():
+        raise ValueError(f"key '{key}' must be one flag per transition, got shape {arr.shape}")
+    if arr.dtype.kind not in _FLAG_KINDS:
+        raise TypeError(f"key '{key}' must be a bool, got dtype {arr.dtype}")
+    return bool(arr)
+
+
+def _flags(value: Any, key: str, rows: int) -> np.ndarray:
+    arr = as_leaf(value, key)
+    if arr.shape != (rows,):
+        raise ValueError(f"key '{key}' must have shape ({rows},), got {arr.shape}")
+    if arr.dtype.kind not in _FLAG_KINDS:
+        raise TypeError(f"key '{key}' must hold bools, got dtype {arr.dtype}")
+    return arr.astype(bool, copy=False)
+
+
+class ReplayBuffer(metaclass=ABCMeta):
+    """A circular buffer of transitions that tracks episodes.
+
+    Parameters
+    ----------
+    size:
+        Capacity in transitions; when full, the oldest transition is overwritten.
+    stack_num:
+        Frames stacked by :meth:`get` and in sampled ``obs``/``obs_next``; stacks
+        never reach across an episode start.
+    ignore_obs_next:
+        Do not store ``obs_next``; rebuild it from the next transition's ``obs``.
+    save_only_last_obs:
+        Observations arrive already stacked; store only their last frame.
+    sample_avail:
+        With ``stack_num > 1``, sample only transitions with a complete stack.
+    random_seed:
+        Seed of the sampling generator (NumPy's ``RandomState``, for streams
+        that match the reference's).
+
+    Examples
+    --------
+    >>> buf = ReplayBuffer(size=3)
+    >>> for i in range(4):
+    ...     _ = buf.add(Batch(obs=i, act=0, rew=1.0, terminated=i == 3,
+    ...                       truncated=False, obs_next=i + 1, info={}))
+    >>> buf.obs[: len(buf)]
+    array([3, 1, 2])
+    """
+
+    _reserved_keys: ClassVar[tuple[str, ...]] = (
+        "obs",
+        "act",
+        "rew",
+        "terminated",
+        "truncated",
+        "done",
+        "obs_next",
+        "info",
+        "policy",
+    )
+    _required_keys_for_add: ClassVar[set[str]] = {
+        "obs",
+        "act",
+        "rew",
+        "terminated",
+        "truncated",
+        "done",
+    }
+    # What add() needs from the caller: done is always computed.
+    _input_required: ClassVar[frozenset[str]] = frozenset(
+        {"obs", "act", "rew", "terminated", "truncated"}
+    )
+
+    def __init__(
+        self,
+        size: int,
+        stack_num: int = 1,
+        ignore_obs_next: bool = False,
+        save_only_last_obs: bool = False,
+        sample_avail: bool = False,
+        random_seed: int = 42,
+    ) -> None:
+        size = _positive_int(size, "size")
+        self._configure(
+            np.array([size], dtype=np.int64),
+            stack_num,
+            ignore_obs_next,
+            save_only_last_obs,
+            sample_avail,
+            random_seed,
+        )
+
+    def _configure(
+        self,
+        capacities: np.ndarray,
+        stack_num: int,
+        ignore_obs_next: bool,
+        save_only_last_obs: bool,
+        sample_avail: bool,
+        random_seed: int,
+    ) -> None:
+        stack_num = _positive_int(stack_num, "stack_num")
+        for name, flag in (
+            ("ignore_obs_next", ignore_obs_next),
+            ("save_only_last_obs", save_only_last_obs),
+            ("sample_avail", sample_avail),
+        ):
+            if not isinstance(flag, bool | np.bool_):
+                raise TypeError(f"{name} must be a bool, got {type(flag).__name__}")
+        if isinstance(random_seed, bool) or not isinstance(random_seed, int | np.integer):
+            raise TypeError(f"random_seed must be an int, got {type(random_seed).__name__}")
+        if random_seed < 0:
+            raise ValueError(f"random_seed must be non-negative, got {random_seed}")
+        self.options: dict[str, Any] = {
+            "stack_num": stack_num,
+            "ignore_obs_next": bool(ignore_obs_next),
+            "save_only_last_obs": bool(save_only_last_obs),
+            "sample_avail": bool(sample_avail),
+        }
+        self.stack_num = stack_num
+        self._save_obs_next = not ignore_obs_next
+        self._save_only_last_obs = bool(save_only_last_obs)
+        self._sample_avail = bool(sample_avail)
+        self._random_seed = int(random_seed)
+        self._lanes = LaneState(capacities)
+        self._storage = ColumnStorage(self._lanes.total)
+        self.maxsize = self._lanes.total
+        self._rng = np.random.RandomState(self._random_seed)
+        # One generator per lane plus one to pick lanes: the reference's streams.
+        self._lane_rngs = [np.random.RandomState(self._random_seed) for _ in range(self._lanes.num)]
+        if self._lanes.num == 1:
+            self._lane_rngs[0] = self._rng
+        self._avail_cache: tuple[int, np.ndarray] | None = None
+        self._version = 0
+
+    # -- plain facts --------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self._lanes)
+
+    @property
+    def buffer_num(self) -> int:
+        """Number of lanes (sub-buffers)."""
+        return self._lanes.num
+
+    @property
+    def subbuffer_edges(self) -> np.ndarray:
+        """Lane boundaries: lane ``j`` owns slots ``[edges[j], edges[j + 1])``."""
+        return self._lanes.edges.copy()
+
+    @property
+    def last_index(self) -> np.ndarray:
+        """Slot of the newest transition of each lane."""
+        return self._lanes.newest()
+
+    def __repr__(self) -> str:
+        if not self._storage.tree:
+            return f"{type(self).__name__}()"
+        body = repr(Batch._from_dict({k: self._storage.column(k) for k in self._storage.keys()}))
+        return type(self).__name__ + body[len("Batch") :]
+
+    def __getattr__(self, key: str) -> Any:
+        # Only reached when normal lookup fails: stored columns read as attributes.
+        if key.startswith("_"):
+            raise AttributeError(key)
+        storage = self.__dict__.get("_storage")
+        if storage is not None and key in storage:
+            return storage.column(key)
+        raise AttributeError(f"{type(self).__name__} has no attribute or stored key '{key}'")
+
+    def __setattr__(self, key: str, value: Any) -> None:
+        if key in self._reserved_keys:
+            raise AttributeError(f"'{key}' is stored data; write it with add()")
+        object.__setattr__(self, key, value)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored columns (the buffer's data memory)."""
+        return self._storage.nbytes
+
+    # -- adding -------------------------------------------------------------------------------
+
+    def add(self, batch: Batch | Mapping[str, Any], buffer_ids: Any = None) -> AddResult:
+        """Add one transition, or one per lane with ``buffer_ids``.
+
+        Parameters
+        ----------
+        batch:
+            A Batch or dict with ``obs``, ``act``, ``rew``, ``terminated`` and
+            ``truncated`` (``done`` is computed as their OR), optionally
+            ``obs_next``, ``info``, ``policy``.
+        buffer_ids:
+            For a plain buffer, None (one transition) or ``[0]`` (a batch with a
+            leading dimension of 1). For a multi-lane buffer, the lane of each
+            row (default: every lane in order).
+
+        Returns
+        -------
+        (index, ep_rew, ep_len, ep_start):
+            Arrays with one entry per added transition: where it was stored,
+            and the return, length and start slot of the episode it ends
+            (return and length are 0 while the episode goes on).
+        """
+        data = self._input_mapping(batch)
+        if self._lanes.num == 1 and buffer_ids is None:
+            return self._add_one(data)
+        lanes = self._check_buffer_ids(buffer_ids, data)
+        prepared, rew, done = self._prepare_rows(data, len(lanes))
+        plan = self._storage.plan(prepared, len(lanes))
+        self._before_write()
+        if rew.ndim > 1:
+            self._lanes.widen_return(rew.shape[1:])
+        slots, ep_rew, ep_len, ep_start = self._lanes.advance(lanes, rew, done)
+        self._storage.write(plan, slots)
+        self._after_write(slots)
+        return slots, ep_rew, ep_len, ep_start
+
+    def _add_one(self, data: Mapping[str, Any]) -> AddResult:
+        prepared = dict(data)
+        term = _flag(prepared["terminated"], "terminated")
+        trunc = _flag(prepared["truncated"], "truncated")
+        prepared["terminated"] = term
+        prepared["truncated"] = trunc
+        done = term or trunc
+        prepared["done"] = done
+        self._trim_obs(prepared, stacked=False)
+        rew = prepared["rew"]
+        if type(rew) is not float:
+            rew = prepared["rew"] = as_leaf(rew, "rew")
+            if rew.dtype.kind not in "biuf":
+                raise TypeError(f"key 'rew' must be numeric, got dtype {rew.dtype}")
+        plan = self._storage.plan(prepared, None)
+        self._before_write()
+        lanes = self._lanes
+        if lanes.ep_return.ndim == 1 and np.ndim(rew) == 0:
+            slot, ep_rew, ep_len, ep_start = lanes.advance_one(float(rew), done)
+            self._storage.write(plan, slot)
+            result = (
+                np.array([slot]),
+                np.array([ep_rew]),
+                np.array([ep_len]),
+                np.array([ep_start]),
+            )
+        else:
+            rew_rows = np.asarray(rew, dtype=np.float64)[None]
+            if rew_rows.ndim > 1:
+                lanes.widen_return(rew_rows.shape[1:])
+            zero = np.zeros(1, dtype=np.int64)
+            result = lanes.advance(zero, rew_rows, np.array([done]))
+            slot = int(result[0][0])
+            self._storage.write(plan, slot)
+        self._after_write(result[0])
+        return result
+
+    def _input_mapping(self, batch: Any) -> Mapping[str, Any]:
+        if isinstance(batch, Batch):
+            data: Mapping[str, Any] = batch.__dict__
+        elif isinstance(batch, Mapping):
+            data = batch
+        else:
+            raise TypeError(f"add() takes a Batch or a dict, got {type(batch).__name__}")
+        missing = self._input_required.difference(data.keys())
+        if missing:
+            raise ValueError(
+                f"add() input lacks the required keys {sorted(missing)} "
+                f"(needs {sorted(self._input_required)}; 'done' is computed)"
+            )
+        return data
+
+    def _check_buffer_ids(self, buffer_ids: Any, data: Mapping[str, Any]) -> np.ndarray:
+        num = self._lanes.num
+        if buffer_ids is None:
+            lanes = np.arange(num, dtype=np.int64)
+        else:
+            lanes = np.asarray(buffer_ids)
+            if lanes.ndim != 1 or (lanes.size and lanes.dtype.kind not in "iu"):
+                raise ValueError(f"buffer_ids must be a 1-d sequence of ints, got {buffer_ids!r}")
+            lanes = lanes.astype(np.int64, copy=False)
+            if lanes.size == 0:
+                raise ValueError("buffer_ids is empty: nothing to add")
+            if num == 1 and not np.array_equal(lanes, [0]):
+                raise ValueError(
+                    f"a {type(self).__name__} has one lane: buffer_ids must be None or [0], "
+                    f"got {buffer_ids!r}"
+                )
+            if lanes.min() < 0 or lanes.max() >= num:
+                raise ValueError(f"buffer_ids {lanes.tolist()} out of range [0, {num})")
+            if np.unique(lanes).size != lanes.size:
+                raise ValueError(f"buffer_ids {lanes.tolist()} name a lane more than once")
+        rows = _leading_dim(data["rew"], "rew")
+        if rows != lanes.size:
+            raise IndexError(
+                f"batch has {rows} rows but buffer_ids names {lanes.size} lanes; "
+                "they must match one to one"
+            )
+        return lanes
+
+    def _prepare_rows(
+        self, data: Mapping[str, Any], rows: int
+    ) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
+        prepared = dict(data)
+        term = _flags(prepared["terminated"], "terminated", rows)
+        trunc = _flags(prepared["truncated"], "truncated", rows)
+        done = term | trunc
+        prepared["terminated"], prepared["truncated"], prepared["done"] = term, trunc, done
+        self._trim_obs(prepared, stacked=True)
+        rew = as_leaf(prepared["rew"], "rew")
+        if rew.dtype.kind not in "biuf":
+            raise TypeError(f"key 'rew' must be numeric, got dtype {rew.dtype}")
+        if rew.shape[:1] != (rows,):
+            raise ValueError(f"key 'rew' must have {rows} rows, got shape {rew.shape}")
+        prepared["rew"] = rew
+        return prepared, rew, done
+
+    def _trim_obs(self, prepared: dict[str, Any], stacked: bool) -> None:
+        if self._save_only_last_obs:
+            for key in ("obs", "obs_next"):
+                if key in prepared and (key == "obs" or self._save_obs_next):
+                    prepared[key] = _last_frame(prepared[key], key, stacked)
+        if not self._save_obs_next:
+            prepared.pop("obs_next", None)
+
+    def _before_write(self) -> None:
+        """Called after validation, right before the buffer changes."""
+        self._version += 1
+
+    def _after_write(self, slots: np.ndarray) -> None:
+        """Called with the slots an add has just written (samplers hook in here)."""
+
+    # -- navigating ---------------------------------------------------------------------------
+
+    def _nav_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        lanes = self._lanes
+        done = self._storage.tree.get("done")
+        if not isinstance(done, np.ndarray):
+            done = np.zeros(self.maxsize, dtype=bool)
+        return lanes.edges, lanes.lengths, lanes.last, done
+
+    def prev(self, index: int | np.ndarray | Sequence[int]) -> Any:
+        """Index of the previous transition in the same episode (itself at an episode start).
+
+        Also stops at the oldest stored transition and never leaves a lane.
+        """
+        return self._navigate(index, kernels().prev_index)
+
+    def next(self, index: int | np.ndarray | Sequence[int]) -> Any:
+        """Index of the next transition in the same episode (itself at an episode end).
+
+        Also stops at the newest stored transition and never leaves a lane.
+        """
+        return self._navigate(index, kernels().next_index)
+
+    def _navigate(self, index: Any, kernel: Any) -> Any:
+        arr = np.asarray(index)
+        if arr.dtype.kind not in "iu":
+            raise TypeError(f"indices must be integers, got dtype {arr.dtype}")
+        flat = np.ascontiguousarray(arr, dtype=np.int64).reshape(-1)
+        out = kernel(flat, *self._nav_args())
+        if arr.ndim == 0:
+            return out[0]
+        return out.reshape(arr.shape)
+
+    def unfinished_index(self) -> np.ndarray:
+        """Slots of the newest transition of every lane whose episode has not ended."""
+        lanes = self._lanes
+        if "done" not in self._storage:
+            return np.zeros(0, dtype=np.int64)
+        last = lanes.newest()[lanes.lengths > 0]
+        done = self._storage.tree["done"]
+        assert isinstance(done, np.ndarray)
+        return last[~done[last]]
+
+    def get_buffer_indices(self, start: int, stop: int) -> np.ndarray:
+        """Slots from ``start`` up to ``stop`` (exclusive) within one lane, wrapping around.
+
+        ``stop`` may be smaller than ``start`` when the range wraps past the
+        lane's end. Raises ValueError when the range leaves its lane, touches
+        slots that hold no transition, or contains an episode end before its
+        last slot (it is not one episode's range).
+        """
+        lanes = self._lanes
+        for name, value in (("start", start), ("stop", stop)):
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+        start, stop = int(start), int(stop)
+        if not 0 <= start < self.maxsize or not 0 < stop <= self.maxsize:
+            raise ValueError(f"start={start}, stop={stop} out of range for {self.maxsize} slots")
+        lane = int(lanes.lane_of(np.array([start]))[0])
+        lo, hi = int(lanes.edges[lane]), int(lanes.edges[lane + 1])
+        if not lo < stop <= hi:
+            raise ValueError(
+                f"start={start} and stop={stop} must lie in the same lane [{lo}, {hi})"
+            )
+        if stop > start:
+            indices = np.arange(start, stop, dtype=np.int64)
+        else:
+            indices = np.concatenate([np.arange(start, hi), np.arange(lo, stop)]).astype(np.int64)
+        stored = lo + int(lanes.lengths[lane])
+        if indices.max() >= stored:
+            raise ValueError(f"slots {start}..{stop} include slots that hold no transition")
+        done = self._storage.tree.get("done")
+        if isinstance(done, np.ndarray) and done[indices[:-1]].any():
+            raise ValueError(
+                f"slots {start}..{stop} span more than one episode (an episode ends inside)"
+            )
+        return indices
+
+    # -- reading ------------------------------------------------------------------------------
+
+    def _resolve_index(self, index: Any) -> Any:
+        """Validated slots for ``self[index]``/``get``: an int, or an int64 array."""
+        lanes = self._lanes
+        single = lanes.num == 1
+        bound = len(lanes) if single else self.maxsize
+        if isinstance(index, slice):
+            if index == slice(None):
+                return lanes.stored_in_order()
+            return self._stored_sorted()[index]
+        if isinstance(index, bool | np.bool_):
+            raise TypeError("a buffer cannot be indexed by a single bool")
+        if isinstance(index, int | np.integer):
+            i = int(index)
+            if i < 0:
+                i += bound
+            if not 0 <= i < bound or (not single and not self._is_stored(np.array([i]))[0]):
+                raise IndexError(f"index {index} holds no transition (buffer has {len(self)})")
+            return i
+        arr = np.asarray(index)
+        if arr.dtype.kind == "b":
+            if arr.shape != (bound,):
+                raise IndexError(f"boolean index must have shape ({bound},), got {arr.shape}")
+            return np.flatnonzero(arr)
+        if arr.size == 0:
+            return np.zeros(arr.shape, dtype=np.int64)
+        if arr.dtype.kind not in "iu":
+            raise IndexError(f"cannot index a buffer with dtype {arr.dtype}")
+        arr = arr.astype(np.int64)
+        arr[arr < 0] += bound
+        bad = (arr < 0) | (arr >= bound)
+        if not single:
+            bad |= ~self._is_stored(np.clip(arr, 0, self.maxsize - 1))
+        if bad.any():
+            first = np.asarray(index).reshape(-1)[np.flatnonzero(bad.reshape(-1))[0]]
+            raise IndexError(f"index {first} holds no transition (buffer has {len(self)})")
+        return arr
+
+    def _is_stored(self, slots: np.ndarray) -> np.ndarray:
+        lanes = self._lanes
+        lane = lanes.lane_of(slots)
+        return (slots - lanes.offset[lane]) < lanes.lengths[lane]
+
+    def _stored_sorted(self) -> np.ndarray:
+        lanes = self._lanes
+        parts = [
+            np.arange(lanes.offset[j], lanes.offset[j] + lanes.lengths[j], dtype=np.int64)
+            for j in range(lanes.num)
+        ]
+        return np.concatenate(parts)
+
+    def __getitem__(self, index: str | IndexLike) -> Any:
+        """Transitions at ``index`` as a Batch (stacked obs when ``stack_num > 1``).
+
+        A plain buffer reads like a Batch of its ``len(buf)`` rows in storage
+        order; a multi-lane buffer is indexed by slot. ``buf[:]`` is every
+        stored transition in insertion order; a string gives that column.
+        """
+        if isinstance(index, str):
+            return self._storage.column(index)
+        return self._batch_at(self._resolve_index(index))
+
+    def _batch_at(self, slots: Any) -> Batch:
+        """The Batch of transitions at already-validated ``slots``."""
+        storage = self._storage
+        tree = storage.tree
+        out: dict[str, Any] = {}
+        if isinstance(slots, int):
+            # One transition reads as 0-d arrays (copies), as the spec prints it.
+            return _first_row(self._batch_at(np.array([slots])))
+        stacked = self.stack_num > 1
+        matrix = self._stack_slots(slots) if stacked and "obs" in tree else None
+        for key in self._reserved_keys:
+            if key == "obs_next" and not self._save_obs_next:
+                if "obs" in tree:
+                    out[key] = self._rebuilt_obs_next(slots)
+                else:
+                    out[key] = Batch()
+            elif key in tree:
+                if matrix is not None and key in ("obs", "obs_next"):
+                    out[key] = storage.gather(key, matrix)
+                else:
+                    out[key] = storage.gather(key, slots)
+            elif key in ("obs_next", *_NESTED_DEFAULTS):
+                out[key] = Batch()
+        for key in tree:
+            if key not in out:
+                out[key] = storage.gather(key, slots)
+        return Batch._from_dict(out)
+
+    def _stack_slots(self, slots: Any, stack_num: int | None = None) -> np.ndarray:
+        """Slots of the frames stacked at ``slots``: shape ``slots.shape + (stack_num,)``."""
+        n = self.stack_num if stack_num is None else stack_num
+        arr = np.asarray(slots, dtype=np.int64)
+        flat = kernels().stack_index(arr.reshape(-1), n, *self._nav_args())
+        return flat.reshape((*arr.shape, n))
+
+    def _rebuilt_obs_next(self, slots: Any) -> Any:
+        arr = np.asarray(slots, dtype=np.int64)
+        if self.stack_num > 1:
+            flat = kernels().next_stack_index(arr.reshape(-1), self.stack_num, *self._nav_args())
+            return self._storage.gather("obs", flat.reshape((*arr.shape, self.stack_num)))
+        nxt = kernels().next_index(arr.reshape(-1), *self._nav_args()).reshape(arr.shape)
+        return self._storage.gather("obs", nxt if arr.ndim else int(nxt))
+
+    def get(
+        self,
+        index: int | np.ndarray | Sequence[int],
+        key: str,
+        default_value: Any = None,
+        stack_num: int | None = None,
+    ) -> Any:
+        """Column ``key`` at ``index``, stacked over ``stack_num`` frames (default: the buffer's).
+
+        ``get(t, "obs")`` with ``stack_num=4`` is ``[obs[t-3], obs[t-2], obs[t-1], obs[t]]``,
+        where the stack repeats the first frame instead of crossing an episode start.
+        A key that is not stored gives ``default_value`` when one is given, else KeyError.
+        """
+        if key not in self._storage:
+            if default_value is not None:
+                return default_value
+            raise KeyError(f"'{key}' is not stored in this buffer")
+        n = self.stack_num if stack_num is None else _positive_int(stack_num, "stack_num")
+        slots = self._resolve_index(np.asarray(index) if isinstance(index, list) else index)
+        if n == 1:
+            return self._storage.gather(key, slots)
+        return self._storage.gather(key, self._stack_slots(slots, n))
+
+    # -- sampling -----------------------------------------------------------------------------
+
+    def sample_indices(self, batch_size: int | None) -> np.ndarray:
+        """Slots to sample.
+
+        ``batch_size > 0``: that many, uniformly with replacement; ``None``: every
+        stored (sampleable) transition exactly once, in random order; ``0``: all
+        of them in insertion order; ``< 0``: none. Empty when nothing can be sampled.
+        """
+        if batch_size is not None and (
+            isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer)
+        ):
+            raise TypeError(f"batch_size must be an int or None, got {type(batch_size).__name__}")
+        if batch_size is not None and batch_size < 0:
+            return np.zeros(0, dtype=np.int64)
+        if self.stack_num > 1 and self._sample_avail:
+            pool = self._available()
+            if batch_size == 0:
+                return pool
+            if batch_size is None:
+                return self._rng.permutation(pool)
+            if pool.size == 0:
+                return pool
+            return self._rng.choice(pool, batch_size)
+        if batch_size == 0:
+            return self._lanes.stored_in_order()
+        if batch_size is None:
+            return self._rng.permutation(self._lanes.stored_in_order())
+        return self._uniform(int(batch_size))
+
+    def _uniform(self, batch_size: int) -> np.ndarray:
+        lanes = self._lanes
+        if lanes.num == 1:
+            n = int(lanes.lengths[0])
+            if n == 0:
+                return np.zeros(0, dtype=np.int64)
+            return self._lane_rngs[0].randint(0, n, batch_size)
+        total = int(lanes.lengths.sum())
+        if total == 0:
+            return np.zeros(0, dtype=np.int64)
+        picked = self._rng.choice(lanes.num, batch_size, p=lanes.lengths / total)
+        counts = np.bincount(picked, minlength=lanes.num)
+        parts = [
+            self._lane_rngs[j].randint(0, lanes.lengths[j], counts[j]) + lanes.offset[j]
+            for j in np.flatnonzero(counts)
+        ]
+        return np.concatenate(parts)
+
+    def _available(self) -> np.ndarray:
+        """Stored slots (insertion order) whose frame stack is complete; cached per version."""
+        cache = self._avail_cache
+        if cache is not None and cache[0] == self._version:
+            return cache[1]
+        order = self._lanes.stored_in_order()
+        pool = kernels().stack_available(order, self.stack_num, *self._nav_args())
+        self._avail_cache = (self._version, pool)
+        return pool
+
+    def sample(self, batch_size: int | None) -> tuple[Batch, np.ndarray]:
+        """``(batch, indices)``: a sample of transitions and the slots they came from."""
+        indices = self.sample_indices(batch_size)
+        return self._batch_at(indices), indices
+
+    # -- whole-buffer operations ----------------------------------------------------------------
+
+    def reset(self, keep_statistics: bool = False) -> None:
+        """Forget every transition (the columns stay allocated).
+
+        With ``keep_statistics`` the running episode return and length carry on.
+        """
+        self._before_write()
+        self._lanes.reset(keep_statistics)
+
+    def update(self, buffer: ReplayBuffer) -> np.ndarray:
+        """Append every transition of ``buffer`` (in insertion order); return their slots.
+
+        Episode statistics are left as they are. When ``buffer`` holds more
+        than ``maxsize`` transitions only the newest ``maxsize`` are kept.
+        """
+        return _whole.update_from(self, buffer)
+
+    def set_batch(self, batch: Batch) -> None:
+        """Make ``batch`` (``maxsize`` rows of reserved keys) the buffer's columns.
+
+        The lane state (pointers, lengths) is not changed.
+        """
+        _whole.adopt_columns(self, batch)
+
+    @classmethod
+    def from_data(
+        cls,
+        obs: Any,
+        act: Any,
+        rew: Any,
+        terminated: Any,
+        truncated: Any,
+        done: Any = None,
+        obs_next: Any = None,
+        **buffer_kwargs: Any,
+    ) -> Any:
+        """A full buffer of exactly these transitions (numpy arrays or h5py datasets).
+
+        ``done`` is accepted for compatibility and recomputed as
+        ``terminated | truncated``. ``buffer_kwargs`` go to the constructor
+        (e.g. ``alpha``/``beta`` for a prioritized buffer).
+        """
+        n, columns = _whole.columns_from_data(
+            obs=obs, act=act, rew=rew, terminated=terminated, truncated=truncated,
+            obs_next=obs_next,
+        )
+        buf = cls(n, **buffer_kwargs)
+        order = ("obs", "act", "rew", "terminated", "truncated", "done", "obs_next")
+        buf._storage.replace_tree({k: columns[k] for k in order if k in columns})
+        _whole.fill_lane_state(buf, n)
+        buf._after_write(np.arange(n))
+        return buf
+
+    # -- persistence ----------------------------------------------------------------------------
+
+    def save_hdf5(self, path: str, compression: str | None = None) -> None:
+        """Save data, lane pointers, episode statistics and sampler state to an HDF5 file.
+
+        The file is replaced atomically and contains no pickled objects.
+        ``compression`` is None, ``"gzip"`` or ``"lzf"``.
+        """
+        _hdf5.save(self, path, compression)
+
+    @classmethod
+    def load_hdf5(cls, path: str, device: str | None = None) -> Any:
+        """Load a buffer saved by :meth:`save_hdf5`; adding continues where it stopped.
+
+        Raises :class:`~replaybuf.BufferFileError` for a missing, damaged or
+        foreign file. ``device`` is accepted for compatibility and ignored
+        (buffers hold numpy arrays).
+        """
+        return _hdf5.load(cls, path)
+
+    def _persist_config(self) -> dict[str, Any]:
+        return {
+            "stack_num": self.stack_num,
+            "ignore_obs_next": not self._save_obs_next,
+            "save_only_last_obs": self._save_only_last_obs,
+            "sample_avail": self._sample_avail,
+            "random_seed": self._random_seed,
+        }
+
+    def _persist_extra(self) -> dict[str, np.ndarray]:
+        return {}
+
+    def _generators(self) -> dict[str, np.random.RandomState]:
+        gens = {"main": self._rng}
+        if self._lanes.num > 1:
+            gens.update({f"lane{j}": g for j, g in enumerate(self._lane_rngs)})
+        return gens
+
+    @classmethod
+    def _restore(
+        cls,
+        capacities: np.ndarray,
+        config: dict[str, Any],
+        lanes: dict[str, np.ndarray],
+        tree: dict[str, Any],
+        rngs: dict[str, tuple[Any, ...]],
+        extra: dict[str, np.ndarray],
+    ) -> ReplayBuffer:
+        """Rebuild a buffer from checked file contents (raises ValueError/KeyError/TypeError)."""
+        buf = cls.__new__(cls)
+        buf._configure(
+            capacities.astype(np.int64),
+            int(config["stack_num"]),
+            bool(config["ignore_obs_next"]),
+            bool(config["save_only_last_obs"]),
+            bool(config["sample_avail"]),
+            int(config["random_seed"]),
+        )
+        buf._lanes.validate_state(lanes)
+        buf._restore_extra(config, extra)
+        buf._lanes.load_state(lanes)
+        buf._storage.replace_tree(tree)
+        for name, gen in buf._generators().items():
+            if name not in rngs:
+                raise KeyError(f"generator state '{name}' is missing")
+            gen.set_state(rngs[name])
+        return buf
+
+    def _restore_extra(self, config: dict[str, Any], extra: dict[str, np.ndarray]) -> None:
+        """Subclass settings and state from a file (nothing for a plain buffer)."""
+
+
+def _first_row(batch: Batch) -> Batch:
+    """Row 0 of every leaf as an array (0-d for scalar columns), not as NumPy scalars."""
+    out = {
+        k: _first_row(v) if isinstance(v, Batch) else v[0, ...] for k, v in batch.__dict__.items()
+    }
+    return Batch._from_dict(out)
+
+
+def _leading_dim(value: Any, key: str) -> int:
+    shape = np.shape(value) if not isinstance(value, Batch) else (len(value),)
+    if len(shape) == 0:
+        raise ValueError(f"key '{key}' needs a leading batch dimension when buffer_ids is given")
+    return int(shape[0])
+
+
+def _last_frame(value: Any, key: str, stacked: bool) -> Any:
+    if isinstance(value, Batch | dict):
+        items = value.__dict__ if isinstance(value, Batch) else value
+        return {k: _last_frame(v, f"{key}/{k}", stacked) for k, v in items.items()}
+    arr = as_leaf(value, key)
+    need = 2 if stacked else 1
+    if arr.ndim < need:
+        raise ValueError(
+            f"key '{key}': save_only_last_obs needs stacked frames, got shape {arr.shape}"
+        )
+    return arr[:, -1] if stacked else arr[-1]
