@@ -8,6 +8,8 @@ switches by changing an import::
 
 from replaybuf.batch import Batch
 from replaybuf.buffer.base import ReplayBuffer
+from replaybuf.buffer.cached import CachedReplayBuffer
+from replaybuf.buffer.her import HERReplayBuffer, HERVectorReplayBuffer
 from replaybuf.buffer.manager import (
     PrioritizedVectorReplayBuffer,
     ReplayBufferManager,
@@ -15,13 +17,17 @@ from replaybuf.buffer.manager import (
 )
 from replaybuf.buffer.prio import PrioritizedReplayBuffer
 from replaybuf.segtree import SegmentTree
-from replaybuf.errors import BufferFileError, ReplayBufError
+from replaybuf.errors import BufferFileError, BufferFileNotFoundError, ReplayBufError
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Batch",
     "BufferFileError",
+    "BufferFileNotFoundError",
+    "CachedReplayBuffer",
+    "HERReplayBuffer",
+    "HERVectorReplayBuffer",
     "PrioritizedReplayBuffer",
     "PrioritizedVectorReplayBuffer",
     "ReplayBufError",

@@ -152,6 +152,7 @@ def warm_up() -> None:
     stack_index(idx, 2, edges, lengths, last, done)
     next_stack_index(idx, 2, edges, lengths, last, done)
     stack_available(idx, 2, edges, lengths, last, done)
+    walk_forward(idx, idx.copy(), edges, lengths, last, done)
     one = np.zeros(1, dtype=np.int64)
     advance_lanes(
         one, np.zeros(1), np.zeros(1, dtype=np.bool_), one.copy(), np.ones(1, dtype=np.int64),
@@ -202,3 +203,34 @@ def advance_lanes(
             ep_return[j] = total
             ep_len[j] = count
     return slots, out_ret, out_len, out_start
+
+
+@njit(cache=True, nogil=True)
+def walk_forward(
+    index: np.ndarray,
+    steps: np.ndarray,
+    edges: np.ndarray,
+    lengths: np.ndarray,
+    last: np.ndarray,
+    done: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Follow ``next`` up to ``steps[k]`` times from ``index[k]``: the slot reached and the steps taken.
+
+    The walk stops early at an episode end or at the lane's newest transition.
+    """
+    total = edges[-1]
+    count = index.shape[0]
+    reached = np.empty(count, dtype=np.int64)
+    taken = np.zeros(count, dtype=np.int64)
+    for k in range(count):
+        i = index[k] % total
+        j = _lane_of(i, edges)
+        start = edges[j]
+        n = max(1, lengths[j])
+        for _ in range(steps[k]):
+            if done[i] or i == start + last[j]:
+                break
+            i = (i - start + 1) % n + start
+            taken[k] += 1
+        reached[k] = i
+    return reached, taken

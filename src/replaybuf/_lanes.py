@@ -101,17 +101,16 @@ class LaneState:
     def __len__(self) -> int:
         return int(self.lengths.sum())
 
+    def lane_order(self, lane: int) -> np.ndarray:
+        """Global slots of lane ``lane``'s stored transitions, oldest first."""
+        start, n, cap = int(self.offset[lane]), int(self.lengths[lane]), int(self.capacity[lane])
+        if n < cap:
+            return np.arange(start, start + n, dtype=np.int64)
+        return start + (int(self.cursor[lane]) + np.arange(cap, dtype=np.int64)) % cap
+
     def stored_in_order(self) -> np.ndarray:
         """Global slots of every stored transition, lane by lane, oldest first within a lane."""
-        parts = []
-        for j in np.flatnonzero(self.lengths):
-            start, n, cap = int(self.offset[j]), int(self.lengths[j]), int(self.capacity[j])
-            if n < cap:
-                parts.append(np.arange(start, start + n))
-            else:
-                cur = int(self.cursor[j])
-                parts.append(np.arange(start + cur, start + cap))
-                parts.append(np.arange(start, start + cur))
+        parts = [self.lane_order(int(j)) for j in np.flatnonzero(self.lengths)]
         if not parts:
             return np.zeros(0, dtype=np.int64)
         return np.concatenate(parts)
@@ -191,6 +190,23 @@ class LaneState:
         self.ep_return[0] = total
         self.ep_len[0] = count
         return slot, 0.0, 0, start
+
+    def append_run(self, lane: int, count: int) -> np.ndarray:
+        """Claim ``count`` consecutive slots of ``lane`` (``count <= capacity``) without
+        booking episode statistics; return them (global) in order."""
+        cap = int(self.capacity[lane])
+        start = int(self.cursor[lane])
+        rel = (start + np.arange(count, dtype=np.int64)) % cap
+        self.cursor[lane] = (start + count) % cap
+        self.lengths[lane] = min(int(self.lengths[lane]) + count, cap)
+        self.last[lane] = rel[-1]
+        return self.offset[lane] + rel
+
+    def clear_lane(self, lane: int) -> None:
+        """Empty one lane and forget its running episode."""
+        for name in _STATE_ARRAYS:
+            getattr(self, name)[lane] = 0
+        self.ep_return[lane] = 0.0
 
     def widen_return(self, rew_shape: tuple[int, ...]) -> None:
         """Give the running returns the per-step shape of ``rew`` (vector rewards)."""

@@ -25,20 +25,13 @@ def update_from(target: ReplayBuffer, source: ReplayBuffer) -> np.ndarray:
     order = source._lanes.stored_in_order()
     if order.size == 0:
         return np.zeros(0, dtype=np.int64)
-    lanes = target._lanes
-    cap = int(lanes.capacity[0])
-    order = order[-cap:]  # older ones would be overwritten in the same call
-    n = order.size
+    order = order[-int(target._lanes.capacity[0]) :]  # older ones would be overwritten anyway
     rows = {k: source._storage.gather(k, order) for k in source._storage.keys()}
     if not target._save_obs_next:
         rows.pop("obs_next", None)
-    plan = target._storage.plan(rows, n)
+    plan = target._storage.plan(rows, order.size)
     target._before_write()
-    start = int(lanes.cursor[0])
-    slots = (start + np.arange(n)) % cap
-    lanes.cursor[0] = (start + n) % cap
-    lanes.lengths[0] = min(int(lanes.lengths[0]) + n, cap)
-    lanes.last[0] = slots[-1]
+    slots = target._lanes.append_run(0, order.size)
     target._storage.write(plan, slots)
     target._after_write(slots)
     return slots

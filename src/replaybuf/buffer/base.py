@@ -181,6 +181,16 @@ class ReplayBuffer(metaclass=ABCMeta):
         self._avail_cache: tuple[int, np.ndarray] | None = None
         self._version = 0
 
+    def _settings(self) -> tuple[int, bool, bool, bool, int]:
+        """The constructor settings after ``size``, in :meth:`_configure` order."""
+        return (
+            self.stack_num,
+            not self._save_obs_next,
+            self._save_only_last_obs,
+            self._sample_avail,
+            self._random_seed,
+        )
+
     # -- plain facts --------------------------------------------------------------------------
 
     def __len__(self) -> int:

@@ -89,14 +89,7 @@ class ReplayBufferManager(_LaneViews, ReplayBuffer):
                 raise ValueError(f"buffer_list[{j}] is configured differently from buffer_list[0]")
             if len(buf) or buf._storage.tree:
                 raise ValueError(f"buffer_list[{j}] is not empty; a manager starts from empty buffers")
-        self._configure(
-            np.array([b.maxsize for b in buffers], dtype=np.int64),
-            first.stack_num,
-            not first._save_obs_next,
-            first._save_only_last_obs,
-            first._sample_avail,
-            first._random_seed,
-        )
+        self._configure(np.array([b.maxsize for b in buffers], dtype=np.int64), *first._settings())
 
 class VectorReplayBuffer(ReplayBufferManager):
     """``buffer_num`` lanes of ``ceil(total_size / buffer_num)`` transitions each.
@@ -124,14 +117,7 @@ class VectorReplayBuffer(ReplayBufferManager):
     def __init__(self, total_size: int, buffer_num: int, **kwargs: Any) -> None:
         capacities = _vector_capacities(total_size, buffer_num)
         probe = ReplayBuffer(int(capacities[0]), **kwargs)  # validates kwargs, names bad ones
-        self._configure(
-            capacities,
-            probe.stack_num,
-            not probe._save_obs_next,
-            probe._save_only_last_obs,
-            probe._sample_avail,
-            probe._random_seed,
-        )
+        self._configure(capacities, *probe._settings())
 
 
 class PrioritizedVectorReplayBuffer(_LaneViews, PrioritizedReplayBuffer):
@@ -161,14 +147,7 @@ class PrioritizedVectorReplayBuffer(_LaneViews, PrioritizedReplayBuffer):
         alpha, beta = _check_alpha_beta(alpha, beta)
         capacities = _vector_capacities(total_size, buffer_num)
         probe = ReplayBuffer(int(capacities[0]), **kwargs)
-        self._configure(
-            capacities,
-            probe.stack_num,
-            not probe._save_obs_next,
-            probe._save_only_last_obs,
-            probe._sample_avail,
-            probe._random_seed,
-        )
+        self._configure(capacities, *probe._settings())
         self._init_priorities(alpha, beta, weight_norm)
 
 

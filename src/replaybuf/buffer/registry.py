@@ -20,10 +20,9 @@ def buffer_class(name: str) -> type[ReplayBuffer] | None:
             replaybuf.VectorReplayBuffer,
             replaybuf.PrioritizedReplayBuffer,
             replaybuf.PrioritizedVectorReplayBuffer,
+            replaybuf.CachedReplayBuffer,
+            replaybuf.HERReplayBuffer,
+            replaybuf.HERVectorReplayBuffer,
         )
     }
-    for extra in ("CachedReplayBuffer", "HERReplayBuffer", "HERVectorReplayBuffer"):
-        cls = getattr(replaybuf, extra, None)
-        if cls is not None:
-            known[extra] = cls
     return known.get(name)
