@@ -76,9 +76,7 @@ def check_relabelled(buf: HERReplayBuffer, batch: Batch, indices: np.ndarray) ->
 
 @pytest.mark.parametrize("ignore_obs_next", [False, True])
 def test_her_relabels_samples_not_storage(ignore_obs_next: bool) -> None:
-    buf = HERReplayBuffer(
-        100, reward_fn, horizon=20, future_k=4.0, ignore_obs_next=ignore_obs_next
-    )
+    buf = HERReplayBuffer(100, reward_fn, horizon=20, future_k=4.0, ignore_obs_next=ignore_obs_next)
     fill_her(buf, [5, 8, 3, 6])
     before = buf.obs.desired_goal.copy(), buf.rew.copy()
     total = relabelled = 0

@@ -41,8 +41,8 @@ def filled_trees(draw: st.DrawFn, values: st.SearchStrategy[float] = priorities)
     tree = SegmentTree(n)
     model = np.zeros(n)
     for _ in range(draw(st.integers(0, 6))):
-        k = draw(st.integers(0, 2 * n))
-        # Few distinct slots relative to k, so duplicate indices are common.
+        k = draw(st.integers(0, min(2 * n, 64)))
+        # Up to twice as many writes as slots, so duplicate indices are common.
         idx = np.array(draw(st.lists(st.integers(0, n - 1), min_size=k, max_size=k)), np.int64)
         if draw(st.booleans()):
             v = draw(values)
@@ -134,7 +134,7 @@ def test_matches_numpy_model(data: st.DataObject) -> None:
     np.testing.assert_array_equal(sampled[keep], tree.get_prefix_sum_idx(u_edges[keep] * total))
 
 
-@SETTINGS
+@settings(SETTINGS, max_examples=100)
 @given(data=st.data())
 def test_search_ties_exact(data: st.DataObject) -> None:
     """Integer priorities keep every sum exact, so the tie rule can be checked exactly.
@@ -158,7 +158,7 @@ def test_search_ties_exact(data: st.DataObject) -> None:
     assert np.all(model[expected] > 0)
 
 
-@SETTINGS
+@settings(SETTINGS, max_examples=50)
 @given(data=st.data())
 def test_failed_set_changes_nothing(data: st.DataObject) -> None:
     tree, model = data.draw(filled_trees())

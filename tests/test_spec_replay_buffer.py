@@ -163,7 +163,9 @@ def test_episode_tracking_prints() -> None:
         idx, ep_rew, ep_len, ep_start = traj_buf.add(
             step(i, act=i, rew=float(i + 1), terminated=i == 3)
         )
-        printed.append(f"Step {i}: idx={idx}, ep_rew={ep_rew}, ep_len={ep_len}, ep_start={ep_start}")
+        printed.append(
+            f"Step {i}: idx={idx}, ep_rew={ep_rew}, ep_len={ep_len}, ep_start={ep_start}"
+        )
     assert printed == [
         "Step 0: idx=[0], ep_rew=[0.], ep_len=[0], ep_start=[0]",
         "Step 1: idx=[1], ep_rew=[0.], ep_len=[0], ep_start=[0]",
@@ -172,7 +174,9 @@ def test_episode_tracking_prints() -> None:
     ]
     for i in range(4, 9):
         idx, ep_rew, ep_len, ep_start = traj_buf.add(step(i, rew=float(i + 1), truncated=i == 8))
-    final = f"Final step: idx={idx}, ep_rew={ep_rew[0]:.1f}, ep_len={ep_len[0]}, ep_start={ep_start}"
+    final = (
+        f"Final step: idx={idx}, ep_rew={ep_rew[0]:.1f}, ep_len={ep_len[0]}, ep_start={ep_start}"
+    )
     assert final == "Final step: idx=[8], ep_rew=35.0, ep_len=5, ep_start=[4]"
     for i in range(9, 12):
         idx, ep_rew, ep_len, ep_start = traj_buf.add(step(i, rew=float(i + 1)))
@@ -193,9 +197,7 @@ def test_episode_tracking_prints() -> None:
 def test_basic_sampling_prints() -> None:
     sample_buf = ReplayBuffer(size=100)
     for i in range(50):
-        sample_buf.add(
-            step(i, act=i % 4, rew=np.random.random(), terminated=(i + 1) % 10 == 0)
-        )
+        sample_buf.add(step(i, act=i % 4, rew=np.random.random(), terminated=(i + 1) % 10 == 0))
     batch, indices = sample_buf.sample(batch_size=8)
     assert len(batch) == 8
     assert str(indices) == "[38 28 14 42  7 20 38 18]"
@@ -209,7 +211,7 @@ def test_basic_sampling_prints() -> None:
     assert len(ordered_data) == 50
     assert f"{ordered_indices[:10]}..." == "[0 1 2 3 4 5 6 7 8 9]..."
     empty, empty_idx = sample_buf.sample(batch_size=-1)
-    assert len(empty_idx) == 0 and empty_idx.dtype.kind == "i"
+    assert len(empty) == 0 and len(empty_idx) == 0 and empty_idx.dtype.kind == "i"
 
 
 def frame(i: int, **overrides: object) -> Batch:
@@ -325,9 +327,7 @@ def test_overflow_keeps_episode_statistics() -> None:
     overflow_buf = ReplayBuffer(size=8)
     printed = []
     for i in range(12):
-        idx, ep_rew, ep_len, ep_start = overflow_buf.add(
-            step(i, act=0, rew=1.0, terminated=i == 11)
-        )
+        idx, ep_rew, ep_len, _ = overflow_buf.add(step(i, act=0, rew=1.0, terminated=i == 11))
         if i in [7, 11]:
             printed.append(f"Step {i}: idx={idx}, buffer_len={len(overflow_buf)}")
     assert printed == ["Step 7: idx=[7], buffer_len=8", "Step 11: idx=[3], buffer_len=8"]
@@ -366,9 +366,7 @@ def test_done_is_computed() -> None:
     assert f"Truncated: {demo.truncated[0]}" == "Truncated: False"
     assert f"Done (auto-computed): {demo.done[0]}" == "Done (auto-computed): True"
     # a supplied done is overwritten
-    demo.add(
-        Batch(obs=1, act=0, rew=1.0, terminated=False, truncated=False, done=True, obs_next=2)
-    )
+    demo.add(Batch(obs=1, act=0, rew=1.0, terminated=False, truncated=False, done=True, obs_next=2))
     assert not demo.done[1]
 
 

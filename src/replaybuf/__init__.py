@@ -16,8 +16,8 @@ from replaybuf.buffer.manager import (
     VectorReplayBuffer,
 )
 from replaybuf.buffer.prio import PrioritizedReplayBuffer
-from replaybuf.segtree import SegmentTree
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError, ReplayBufError
+from replaybuf.segtree import SegmentTree
 
 __version__ = "0.1.0"
 

@@ -49,7 +49,9 @@ def save(buffer: ReplayBuffer, path: str | os.PathLike[str], compression: str | 
     columns = _columns_to_save(buffer)
     target = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(target))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(target) + ".", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(
+        dir=folder, prefix="." + os.path.basename(target) + ".", suffix=".tmp"
+    )
     os.close(fd)
     try:
         with h5py.File(tmp, "w") as f:
@@ -112,11 +114,16 @@ def _write(
         if is_str:
             text = np.array(["" if v is None else v for v in arr.reshape(-1)], dtype=object)
             ds = data.create_dataset(
-                path, data=text.reshape(arr.shape), dtype=h5py.string_dtype(), compression=compression
+                path,
+                data=text.reshape(arr.shape),
+                dtype=h5py.string_dtype(),
+                compression=compression,
             )
             ds.attrs["kind"] = _STR_KIND
         elif arr.dtype.kind == "U":
-            ds = data.create_dataset(path, data=np.char.encode(arr, "utf-8"), compression=compression)
+            ds = data.create_dataset(
+                path, data=np.char.encode(arr, "utf-8"), compression=compression
+            )
             ds.attrs["kind"] = "unicode"
         else:
             data.create_dataset(path, data=arr, compression=compression)

@@ -21,6 +21,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+# Columns of the lane table (see replaybuf._lanes); numba freezes these as constants.
+CURSOR, LENGTH, LAST, EP_LEN, EP_START = 0, 1, 2, 3, 4
+
 
 @njit(cache=True, nogil=True)
 def _lane_of(index: int, edges: np.ndarray) -> int:
@@ -38,7 +41,7 @@ def _lane_of(index: int, edges: np.ndarray) -> int:
 
 @njit(cache=True, nogil=True)
 def prev_index(
-    index: np.ndarray, edges: np.ndarray, lengths: np.ndarray, last: np.ndarray, done: np.ndarray
+    index: np.ndarray, edges: np.ndarray, table: np.ndarray, done: np.ndarray
 ) -> np.ndarray:
     """Predecessor of each index, never crossing an episode start or a lane edge."""
     total = edges[-1]
@@ -47,16 +50,16 @@ def prev_index(
         i = index[k] % total
         j = _lane_of(i, edges)
         start = edges[j]
-        n = max(1, lengths[j])
+        n = max(1, table[j, LENGTH])
         p = (i - start - 1) % n + start
-        stop = done[p] or p == start + last[j]
+        stop = done[p] or p == start + table[j, LAST]
         out[k] = (p - start + (1 if stop else 0)) % n + start
     return out
 
 
 @njit(cache=True, nogil=True)
 def next_index(
-    index: np.ndarray, edges: np.ndarray, lengths: np.ndarray, last: np.ndarray, done: np.ndarray
+    index: np.ndarray, edges: np.ndarray, table: np.ndarray, done: np.ndarray
 ) -> np.ndarray:
     """Successor of each index, never crossing an episode end or a lane's newest transition."""
     total = edges[-1]
@@ -65,8 +68,8 @@ def next_index(
         i = index[k] % total
         j = _lane_of(i, edges)
         start = edges[j]
-        n = max(1, lengths[j])
-        stop = done[i] or i == start + last[j]
+        n = max(1, table[j, LENGTH])
+        stop = done[i] or i == start + table[j, LAST]
         out[k] = (i - start + (0 if stop else 1)) % n + start
     return out
 
@@ -76,11 +79,10 @@ def stack_index(
     index: np.ndarray,
     stack_num: int,
     edges: np.ndarray,
-    lengths: np.ndarray,
-    last: np.ndarray,
+    table: np.ndarray,
     done: np.ndarray,
 ) -> np.ndarray:
-    """``(len(index), stack_num)`` slots: column ``-1`` is ``index``, each column to its left the prev."""
+    """``(len(index), stack_num)`` slots: the last column is ``index``, each one left the prev."""
     total = edges[-1]
     count = index.shape[0]
     out = np.empty((count, stack_num), dtype=np.int64)
@@ -88,11 +90,11 @@ def stack_index(
         i = index[k] % total
         j = _lane_of(i, edges)
         start = edges[j]
-        n = max(1, lengths[j])
+        n = max(1, table[j, LENGTH])
         out[k, stack_num - 1] = i
         for s in range(stack_num - 2, -1, -1):
             p = (i - start - 1) % n + start
-            if not (done[p] or p == start + last[j]):
+            if not (done[p] or p == start + table[j, LAST]):
                 i = p
             out[k, s] = i
     return out
@@ -103,13 +105,12 @@ def next_stack_index(
     index: np.ndarray,
     stack_num: int,
     edges: np.ndarray,
-    lengths: np.ndarray,
-    last: np.ndarray,
+    table: np.ndarray,
     done: np.ndarray,
 ) -> np.ndarray:
     """Stack slots of ``next(index)``: what obs_next is when it is rebuilt from obs."""
-    nxt = next_index(index, edges, lengths, last, done)
-    return stack_index(nxt, stack_num, edges, lengths, last, done)
+    nxt = next_index(index, edges, table, done)
+    return stack_index(nxt, stack_num, edges, table, done)
 
 
 @njit(cache=True, nogil=True)
@@ -117,8 +118,7 @@ def stack_available(
     order: np.ndarray,
     stack_num: int,
     edges: np.ndarray,
-    lengths: np.ndarray,
-    last: np.ndarray,
+    table: np.ndarray,
     done: np.ndarray,
 ) -> np.ndarray:
     """The entries of ``order`` whose ``stack_num - 1`` predecessors are all distinct slots."""
@@ -128,11 +128,11 @@ def stack_available(
         i = order[k] % total
         j = _lane_of(i, edges)
         start = edges[j]
-        n = max(1, lengths[j])
+        n = max(1, table[j, LENGTH])
         ok = True
         for _ in range(stack_num - 1):
             p = (i - start - 1) % n + start
-            if done[p] or p == start + last[j]:
+            if done[p] or p == start + table[j, LAST]:
                 ok = False
                 break
             i = p
@@ -140,39 +140,14 @@ def stack_available(
     return order[keep]
 
 
-def warm_up() -> None:
-    """Compile (or load from cache) every kernel once, on tiny inputs."""
-    edges = np.array([0, 2], dtype=np.int64)
-    lengths = np.array([2], dtype=np.int64)
-    last = np.array([1], dtype=np.int64)
-    done = np.zeros(2, dtype=np.bool_)
-    idx = np.array([0, 1], dtype=np.int64)
-    prev_index(idx, edges, lengths, last, done)
-    next_index(idx, edges, lengths, last, done)
-    stack_index(idx, 2, edges, lengths, last, done)
-    next_stack_index(idx, 2, edges, lengths, last, done)
-    stack_available(idx, 2, edges, lengths, last, done)
-    walk_forward(idx, idx.copy(), edges, lengths, last, done)
-    one = np.zeros(1, dtype=np.int64)
-    advance_lanes(
-        one, np.zeros(1), np.zeros(1, dtype=np.bool_), one.copy(), np.ones(1, dtype=np.int64),
-        one.copy(), one.copy(), one.copy(), np.zeros(1), one.copy(), one.copy(),
-    )
-
-
 @njit(cache=True, nogil=True)
 def advance_lanes(
     lanes: np.ndarray,
     rew: np.ndarray,
     done: np.ndarray,
-    offset: np.ndarray,
-    capacity: np.ndarray,
-    cursor: np.ndarray,
-    lengths: np.ndarray,
-    last: np.ndarray,
+    edges: np.ndarray,
+    table: np.ndarray,
     ep_return: np.ndarray,
-    ep_len: np.ndarray,
-    ep_start: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Claim one slot in each of ``lanes`` (distinct) and book one step of scalar reward."""
     k = lanes.shape[0]
@@ -182,26 +157,29 @@ def advance_lanes(
     out_start = np.empty(k, dtype=np.int64)
     for r in range(k):
         j = lanes[r]
-        slots[r] = offset[j] + cursor[j]
-        last[j] = cursor[j]
-        cur = cursor[j] + 1
-        if cur == capacity[j]:
+        offset = edges[j]
+        cap = edges[j + 1] - offset
+        cur = table[j, CURSOR]
+        slots[r] = offset + cur
+        table[j, LAST] = cur
+        cur += 1
+        if cur == cap:
             cur = 0
-        cursor[j] = cur
-        if lengths[j] < capacity[j]:
-            lengths[j] += 1
+        table[j, CURSOR] = cur
+        if table[j, LENGTH] < cap:
+            table[j, LENGTH] += 1
         total = ep_return[j] + rew[r]
-        count = ep_len[j] + 1
-        out_start[r] = offset[j] + ep_start[j]
+        count = table[j, EP_LEN] + 1
+        out_start[r] = offset + table[j, EP_START]
         if done[r]:
             out_ret[r] = total
             out_len[r] = count
             ep_return[j] = 0.0
-            ep_len[j] = 0
-            ep_start[j] = cur
+            table[j, EP_LEN] = 0
+            table[j, EP_START] = cur
         else:
             ep_return[j] = total
-            ep_len[j] = count
+            table[j, EP_LEN] = count
     return slots, out_ret, out_len, out_start
 
 
@@ -210,11 +188,10 @@ def walk_forward(
     index: np.ndarray,
     steps: np.ndarray,
     edges: np.ndarray,
-    lengths: np.ndarray,
-    last: np.ndarray,
+    table: np.ndarray,
     done: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Follow ``next`` up to ``steps[k]`` times from ``index[k]``: the slot reached and the steps taken.
+    """Follow ``next`` up to ``steps[k]`` times from ``index[k]``: slot reached, steps taken.
 
     The walk stops early at an episode end or at the lane's newest transition.
     """
@@ -226,11 +203,41 @@ def walk_forward(
         i = index[k] % total
         j = _lane_of(i, edges)
         start = edges[j]
-        n = max(1, lengths[j])
+        n = max(1, table[j, LENGTH])
         for _ in range(steps[k]):
-            if done[i] or i == start + last[j]:
+            if done[i] or i == start + table[j, LAST]:
                 break
             i = (i - start + 1) % n + start
             taken[k] += 1
         reached[k] = i
     return reached, taken
+
+
+@njit(cache=True, nogil=True)
+def check_lane_ids(lanes: np.ndarray, num: int) -> int:
+    """0 if ``lanes`` are distinct ids in ``[0, num)``; 1 if one is out of range; 2 if repeated."""
+    seen = np.zeros(num, dtype=np.bool_)
+    for r in range(lanes.shape[0]):
+        j = lanes[r]
+        if j < 0 or j >= num:
+            return 1
+        if seen[j]:
+            return 2
+        seen[j] = True
+    return 0
+
+
+def warm_up() -> None:
+    """Compile (or load from cache) every kernel once, on tiny inputs."""
+    edges = np.array([0, 2], dtype=np.int64)
+    table = np.array([[0, 2, 1, 0, 0]], dtype=np.int64)
+    done = np.zeros(2, dtype=np.bool_)
+    idx = np.array([0, 1], dtype=np.int64)
+    prev_index(idx, edges, table, done)
+    next_index(idx, edges, table, done)
+    stack_index(idx, 2, edges, table, done)
+    next_stack_index(idx, 2, edges, table, done)
+    stack_available(idx, 2, edges, table, done)
+    walk_forward(idx, idx.copy(), edges, table, done)
+    advance_lanes(idx[:1], np.zeros(1), done[:1], edges, table, np.zeros(1))
+    check_lane_ids(idx, 2)

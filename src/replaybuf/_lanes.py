@@ -27,11 +27,20 @@ import numpy as np
 
 from replaybuf._lazy import kernels
 
+# Column order of LaneState.table, shared with the kernels (replaybuf._kernels).
 _STATE_ARRAYS = ("cursor", "lengths", "last", "ep_len", "ep_start")
+_EP_LEN = 3
 
 
 class LaneState:
     """Pointers, lengths and running episode statistics of ``len(capacities)`` lanes."""
+
+    # Column views of ``table`` (bound by _bind_columns).
+    cursor: np.ndarray
+    lengths: np.ndarray
+    last: np.ndarray
+    ep_len: np.ndarray
+    ep_start: np.ndarray
 
     def __init__(self, capacities: np.ndarray) -> None:
         caps = np.asarray(capacities, dtype=np.int64)
@@ -47,13 +56,18 @@ class LaneState:
 
     def reset(self, keep_statistics: bool) -> None:
         """Forget every stored transition; optionally keep the running episode statistics."""
-        self.cursor = np.zeros(self.num, dtype=np.int64)
-        self.lengths = np.zeros(self.num, dtype=np.int64)
-        self.last = np.zeros(self.num, dtype=np.int64)
-        self.ep_start = np.zeros(self.num, dtype=np.int64)
-        if not keep_statistics or not hasattr(self, "ep_len"):
-            self.ep_len = np.zeros(self.num, dtype=np.int64)
+        old = getattr(self, "table", None)
+        self.table = np.zeros((self.num, len(_STATE_ARRAYS)), dtype=np.int64)
+        self._bind_columns()
+        if keep_statistics and old is not None:
+            self.ep_len[:] = old[:, _EP_LEN]
+        else:
             self.ep_return: np.ndarray = np.zeros(self.num, dtype=np.float64)
+        self.version = 0
+
+    def _bind_columns(self) -> None:
+        for col, name in enumerate(_STATE_ARRAYS):
+            setattr(self, name, self.table[:, col])
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Copies of every state array (for persistence)."""
@@ -92,8 +106,8 @@ class LaneState:
 
     def load_state(self, state: dict[str, Any]) -> None:
         """Adopt a state that :meth:`validate_state` accepted."""
-        for name in _STATE_ARRAYS:
-            setattr(self, name, np.asarray(state[name], dtype=np.int64).copy())
+        for col, name in enumerate(_STATE_ARRAYS):
+            self.table[:, col] = np.asarray(state[name], dtype=np.int64)
         self.ep_return = np.asarray(state["ep_return"], dtype=np.float64).copy()
 
     # -- queries ------------------------------------------------------------------------------
@@ -128,8 +142,10 @@ class LaneState:
         sub.edges = np.array([0, self.capacity[lane]], dtype=np.int64)
         sub.offset = sub.edges[:-1]
         sub.total = int(self.capacity[lane])
-        for name in (*_STATE_ARRAYS, "ep_return"):
-            setattr(sub, name, getattr(self, name)[sl])
+        sub.table = self.table[sl]
+        sub._bind_columns()
+        sub.ep_return = self.ep_return[sl]
+        sub.version = 0
         return sub
 
     def lane_of(self, index: np.ndarray) -> np.ndarray:
@@ -148,8 +164,12 @@ class LaneState:
         """
         if self.ep_return.ndim == 1 and rew.ndim == 1:
             return kernels().advance_lanes(
-                lanes, rew.astype(np.float64, copy=False), done, self.offset, self.capacity,
-                self.cursor, self.lengths, self.last, self.ep_return, self.ep_len, self.ep_start,
+                lanes,
+                rew.astype(np.float64, copy=False),
+                done,
+                self.edges,
+                self.table,
+                self.ep_return,
             )
         slots = self.offset[lanes] + self.cursor[lanes]
         self.last[lanes] = self.cursor[lanes]
@@ -169,26 +189,23 @@ class LaneState:
         return slots, np.where(ended, ep_return, 0.0), np.where(done, ep_len, 0), ep_start
 
     def advance_one(self, rew: float, done: bool) -> tuple[int, float, int, int]:
-        """:meth:`advance` for one scalar-reward step into lane 0, without temporaries."""
-        cap = int(self.capacity[0])
-        slot = int(self.cursor[0])
-        self.last[0] = slot
+        """:meth:`advance` for one scalar-reward step into lane 0 (lane-relative slots)."""
+        row = self.table[0]
+        slot, length, _, count, start = row.tolist()
+        cap = self.total
         cur = slot + 1
         if cur == cap:
             cur = 0
-        self.cursor[0] = cur
-        if self.lengths[0] < cap:
-            self.lengths[0] += 1
-        start = int(self.ep_start[0])
-        total = float(self.ep_return[0]) + rew
-        count = int(self.ep_len[0]) + 1
+        if length < cap:
+            length += 1
+        total = self.ep_return.item(0) + rew
+        count += 1
         if done:
+            row[:] = (cur, length, slot, 0, cur)
             self.ep_return[0] = 0.0
-            self.ep_len[0] = 0
-            self.ep_start[0] = cur
             return slot, total, count, start
+        row[:] = (cur, length, slot, count, start)
         self.ep_return[0] = total
-        self.ep_len[0] = count
         return slot, 0.0, 0, start
 
     def append_run(self, lane: int, count: int) -> np.ndarray:

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Iterator, Mapping
-from typing import Any, Union
+from typing import Any, TypeAlias
 
 import numpy as np
 
 from replaybuf.batch import Batch
 
-Node = Union[np.ndarray, dict[str, "Node"]]
+Node: TypeAlias = "np.ndarray | dict[str, Node]"
 
 # Columns whose dtype the buffer fixes, whatever the first row carried.
 _BOOL_KEYS = frozenset({"terminated", "truncated", "done"})
@@ -102,6 +102,8 @@ class ColumnStorage:
         self._leaf_count = 0
         # A view over another storage's rows must not grow columns of its own.
         self.fixed_schema = False
+        # key -> (column, row shape, dtype, scalar kinds) or nested dict: plan_row's lookup.
+        self._schema: dict[str, Any] = {}
 
     # -- reading ------------------------------------------------------------------------------
 
@@ -164,12 +166,29 @@ class ColumnStorage:
             plan.untouched = self._untouched(plan)
         return plan
 
+    def plan_row(
+        self, data: Mapping[str, Any], rows: int | None = None
+    ) -> list[tuple[np.ndarray, Any]] | None:
+        """Fast check of one transition (or ``rows`` stacked ones) against existing columns.
+
+        Returns the ``(column, value)`` pairs to assign, or None when the data
+        needs the full :meth:`plan` (new keys, missing keys, conversions, or
+        an error to report). Never accepts what :meth:`plan` would reject.
+        """
+        assign: list[tuple[np.ndarray, Any]] = []
+        touched = _row_node(self._schema, data, assign, rows)
+        if touched != self._leaf_count:
+            return None
+        return assign
+
     def write(self, plan: WritePlan, slots: Any) -> None:
         """Carry out a plan at ``slots`` (an int, or an index array of ``rows`` slots)."""
         for parent, key, column in plan.new_columns:
             parent[key] = column
             if not isinstance(column, dict):
                 self._leaf_count += 1
+        if plan.new_columns:
+            self._schema = _schema_of(self.tree)
         for column, value in plan.assign:
             column[slots] = value
         if plan.untouched:
@@ -180,6 +199,7 @@ class ColumnStorage:
         """Adopt a ready column tree (loading, ``set_batch``); every leaf has ``capacity`` rows."""
         self.tree = tree
         self._leaf_count = sum(1 for _ in _walk(tree, ""))
+        self._schema = _schema_of(tree)
 
     def _plan_node(
         self,
@@ -243,6 +263,74 @@ class ColumnStorage:
         return [arr for _, arr in _walk(self.tree, "") if id(arr) not in written]
 
 
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+# Column kinds a Python scalar of each type may be written into as is.
+_SCALAR_KINDS = {float: "fcO", int: "iufcO", bool: "biufcO"}
+
+
+def _schema_of(node: dict[str, Node]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, column in node.items():
+        if isinstance(column, dict):
+            out[key] = _schema_of(column)
+        else:
+            scalars = frozenset(
+                t
+                for t, allowed in _SCALAR_KINDS.items()
+                if column.ndim == 1 and column.dtype.kind in allowed
+            )
+            out[key] = (column, column.shape[1:], column.dtype, scalars)
+    return out
+
+
+def _row_node(
+    schema: dict[str, Any], data: Mapping[str, Any], assign: list[Any], rows: int | None
+) -> int:
+    """Leaves of ``data`` that fit existing columns as they are; -1 if any doesn't."""
+    touched = 0
+    for key, value in data.items():
+        spec = schema.get(key)
+        if spec is None:
+            return -1
+        kind = type(value)
+        if kind is np.ndarray:
+            if type(spec) is dict:
+                return -1
+            column, row_shape, dtype, _ = spec
+            shape = value.shape
+            if rows is not None:
+                if not shape or shape[0] != rows:
+                    return -1
+                shape = shape[1:]
+            if shape != row_shape or (
+                value.dtype is not dtype and not _castable(value.dtype, dtype)
+            ):
+                return -1
+        elif kind is Batch or kind is dict:
+            if type(spec) is not dict:
+                return -1
+            sub = value.__dict__ if kind is Batch else value
+            if sub:
+                inner = _row_node(spec, sub, assign, rows)
+                if inner < 0:
+                    return -1
+                touched += inner
+            continue
+        else:
+            if type(spec) is dict:
+                return -1
+            column, _, _, scalars = spec
+            if (
+                rows is not None
+                or kind not in scalars
+                or (kind is int and not _INT64_MIN <= value <= _INT64_MAX)
+            ):
+                return -1
+        assign.append((column, value))
+        touched += 1
+    return touched
+
+
 def _walk(node: dict[str, Node], prefix: str) -> Iterator[tuple[str, np.ndarray]]:
     for key, child in node.items():
         if isinstance(child, dict):
@@ -264,6 +352,4 @@ def _gather(node: Node, index: Any) -> np.ndarray | Batch:
 
 
 def _slice_tree(node: dict[str, Node], rows: slice) -> dict[str, Node]:
-    return {
-        k: _slice_tree(v, rows) if isinstance(v, dict) else v[rows] for k, v in node.items()
-    }
+    return {k: _slice_tree(v, rows) if isinstance(v, dict) else v[rows] for k, v in node.items()}

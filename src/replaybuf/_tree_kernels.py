@@ -17,6 +17,8 @@ Callers pass C-contiguous float64 / int64 arrays, so each kernel is compiled
 for one signature only.  The kernels that take arrays validate them first and
 return the position of the first bad entry (or a negative status), so that
 Python can raise a precise error without an extra numpy pass on the hot path.
+The kernels keep the GIL on purpose: each call is then atomic with respect to
+other Python threads, so a sampler never sees a half-updated tree.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "get_many",
     "range_min",
     "range_sum",
     "search",
@@ -39,7 +42,7 @@ OK = -1
 BAD_TOTAL = -2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def set_one(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: float) -> None:
     """Set leaf ``index`` to ``value`` (already validated) and fix its ancestors."""
     s = value + 0.0  # turns -0.0 into +0.0
@@ -60,7 +63,7 @@ def set_one(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: f
         mins[j] = m
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def set_many(
     sums: np.ndarray,
     mins: np.ndarray,
@@ -106,7 +109,21 @@ def set_many(
     return OK
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
+def get_many(sums: np.ndarray, bound: int, size: int, indices: np.ndarray, out: np.ndarray) -> int:
+    """Gather ``out[k] = leaf[indices[k]]``.
+
+    Returns -1, or the position of the first index outside ``[0, size)``.
+    """
+    for k in range(indices.shape[0]):
+        i = indices[k]
+        if i < 0 or i >= size:
+            return k
+        out[k] = sums[i + bound]
+    return OK
+
+
+@njit(cache=True)
 def search_one(sums: np.ndarray, bound: int, value: float) -> int:
     """Prefix-sum search for one (already validated) value; see :func:`search`."""
     v = value
@@ -122,7 +139,7 @@ def search_one(sums: np.ndarray, bound: int, value: float) -> int:
     return j - bound
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def search(
     sums: np.ndarray,
     bound: int,
@@ -184,7 +201,7 @@ def search(
     return OK
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def range_sum(sums: np.ndarray, bound: int, start: int, end: int) -> float:
     """Sum of the leaves in ``[start, end)`` (a valid, possibly empty range)."""
     lo = start + bound
@@ -202,7 +219,7 @@ def range_sum(sums: np.ndarray, bound: int, start: int, end: int) -> float:
     return acc
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def range_min(mins: np.ndarray, bound: int, start: int, end: int) -> float:
     """Smallest positive leaf in ``[start, end)``; ``inf`` when there is none."""
     lo = start + bound

@@ -102,6 +102,15 @@ class SegmentTree:
       nothing.
     * :meth:`get_prefix_sum_idx` never returns a zero-priority or padding
       leaf and never modifies its argument.
+    * :meth:`reduce` (and :meth:`min`) reject ranges with ``start > end`` or
+      bounds past the tree (the reference returns 0.0 or sums unrelated
+      nodes); negative bounds count from the end for both ``start`` and
+      ``end`` (the reference does so for ``end`` only).
+
+    The first call that needs a kernel imports numba and compiles the
+    kernels (or loads them from numba's on-disk cache).  Each method call
+    holds the GIL throughout, so it is atomic with respect to other Python
+    threads.
 
     Examples
     --------
@@ -159,10 +168,14 @@ class SegmentTree:
                 raise IndexError(f"index {i} is out of range for a tree of size {self._size}")
             return self._sum[self._bound + i]
         idx = _as_index_array(index)
-        if idx.size and (idx.min() < 0 or idx.max() >= self._size):
-            bad = idx[(idx < 0) | (idx >= self._size)].flat[0]
-            raise IndexError(f"index {bad} is out of range for a tree of size {self._size}")
-        return self._sum[idx + self._bound]
+        flat_idx = np.ascontiguousarray(idx, dtype=np.int64).reshape(-1)
+        out = np.empty(flat_idx.shape[0], dtype=np.float64)
+        bad = _kernels().get_many(self._sum, self._bound, self._size, flat_idx, out)
+        if bad >= 0:
+            raise IndexError(
+                f"index {idx.reshape(-1)[bad]} is out of range for a tree of size {self._size}"
+            )
+        return out.reshape(idx.shape)
 
     def __setitem__(self, index: int | np.integer | np.ndarray, value: float | np.ndarray) -> None:
         """Set the priority at ``index`` (int or int array) to ``value``.
@@ -215,8 +228,8 @@ class SegmentTree:
             flat_vals = np.ascontiguousarray(vals).reshape(-1)
         bad = kernels.set_many(self._sum, self._min, self._bound, self._size, flat_idx, flat_vals)
         if bad >= 0:
-            i = int(flat_idx[bad])
-            if not 0 <= i < self._size:
+            if not 0 <= flat_idx[bad] < self._size:
+                i = idx.reshape(-1)[bad]  # not flat_idx: a huge uint64 wraps there
                 raise IndexError(f"index {i} is out of range for a tree of size {self._size}")
             v = float(flat_vals[0 if flat_vals.size == 1 else bad])
             raise ValueError(f"priorities must be finite and >= 0, got {v!r}")
@@ -334,7 +347,7 @@ class SegmentTree:
           NaN included; the reference fails an assertion), so a tree whose
           priorities are all 0 cannot be searched.
 
-        The result never is a zero-priority leaf or a padding leaf: where
+        The result is never a zero-priority leaf or a padding leaf: where
         float rounding in the descent carries ``v`` past the end of a
         subtree, the last positive leaf of that subtree is returned (the
         reference can return an index >= size there).
@@ -372,7 +385,7 @@ class SegmentTree:
 
         For the prioritized buffer (private API).  Same as
         ``get_prefix_sum_idx(uniform_u * reduce())`` but with the scaling
-        done inside the kernel, no temporaries, and robust to rounding at
+        done inside the kernel (no temporary array), and robust to rounding at
         the top end: every result is in ``[0, size)`` and has a positive
         priority.
 

@@ -17,7 +17,6 @@ Invariants (besides those of the lanes and the storage):
 
 from __future__ import annotations
 
-from abc import ABCMeta
 from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
@@ -65,7 +64,7 @@ def _flags(value: Any, key: str, rows: int) -> np.ndarray:
     return arr.astype(bool, copy=False)
 
 
-class ReplayBuffer(metaclass=ABCMeta):
+class ReplayBuffer:
     """A circular buffer of transitions that tracks episodes.
 
     Parameters
@@ -179,7 +178,10 @@ class ReplayBuffer(metaclass=ABCMeta):
         if self._lanes.num == 1:
             self._lane_rngs[0] = self._rng
         self._avail_cache: tuple[int, np.ndarray] | None = None
-        self._version = 0
+        self._all_lanes = np.arange(self._lanes.num, dtype=np.int64)
+        self._all_lanes.flags.writeable = False
+        # Whether _after_write does anything (saves a call per add on plain buffers).
+        self._hooks_after_write = type(self)._after_write is not ReplayBuffer._after_write
 
     def _settings(self) -> tuple[int, bool, bool, bool, int]:
         """The constructor settings after ``size``, in :meth:`_configure` order."""
@@ -263,42 +265,54 @@ class ReplayBuffer(metaclass=ABCMeta):
         if self._lanes.num == 1 and buffer_ids is None:
             return self._add_one(data)
         lanes = self._check_buffer_ids(buffer_ids, data)
-        prepared, rew, done = self._prepare_rows(data, len(lanes))
-        plan = self._storage.plan(prepared, len(lanes))
+        rows = len(lanes)
+        prepared, rew, done = self._prepare_rows(data, rows)
+        storage = self._storage
+        assign = storage.plan_row(prepared, rows)
+        plan = storage.plan(prepared, rows) if assign is None else None
         self._before_write()
         if rew.ndim > 1:
             self._lanes.widen_return(rew.shape[1:])
         slots, ep_rew, ep_len, ep_start = self._lanes.advance(lanes, rew, done)
-        self._storage.write(plan, slots)
-        self._after_write(slots)
+        if assign is None:
+            storage.write(plan, slots)  # type: ignore[arg-type]
+        else:
+            for column, value in assign:
+                column[slots] = value
+        if self._hooks_after_write:
+            self._after_write(slots)
         return slots, ep_rew, ep_len, ep_start
 
     def _add_one(self, data: Mapping[str, Any]) -> AddResult:
         prepared = dict(data)
-        term = _flag(prepared["terminated"], "terminated")
-        trunc = _flag(prepared["truncated"], "truncated")
-        prepared["terminated"] = term
-        prepared["truncated"] = trunc
+        term = prepared["terminated"]
+        trunc = prepared["truncated"]
+        if type(term) is not bool:
+            term = prepared["terminated"] = _flag(term, "terminated")
+        if type(trunc) is not bool:
+            trunc = prepared["truncated"] = _flag(trunc, "truncated")
         done = term or trunc
         prepared["done"] = done
-        self._trim_obs(prepared, stacked=False)
+        if self._save_only_last_obs or not self._save_obs_next:
+            self._trim_obs(prepared, stacked=False)
         rew = prepared["rew"]
         if type(rew) is not float:
             rew = prepared["rew"] = as_leaf(rew, "rew")
             if rew.dtype.kind not in "biuf":
                 raise TypeError(f"key 'rew' must be numeric, got dtype {rew.dtype}")
-        plan = self._storage.plan(prepared, None)
-        self._before_write()
+        storage = self._storage
+        assign = storage.plan_row(prepared)
+        plan = storage.plan(prepared, None) if assign is None else None
         lanes = self._lanes
-        if lanes.ep_return.ndim == 1 and np.ndim(rew) == 0:
+        lanes.version += 1
+        if lanes.ep_return.ndim == 1 and (type(rew) is float or rew.ndim == 0):
             slot, ep_rew, ep_len, ep_start = lanes.advance_one(float(rew), done)
-            self._storage.write(plan, slot)
-            result = (
-                np.array([slot]),
-                np.array([ep_rew]),
-                np.array([ep_len]),
-                np.array([ep_start]),
-            )
+            if assign is None:
+                storage.write(plan, slot)  # type: ignore[arg-type]
+            else:
+                for column, value in assign:
+                    column[slot] = value
+            result = _one_result(slot, ep_rew, ep_len, ep_start, done)
         else:
             rew_rows = np.asarray(rew, dtype=np.float64)[None]
             if rew_rows.ndim > 1:
@@ -306,8 +320,11 @@ class ReplayBuffer(metaclass=ABCMeta):
             zero = np.zeros(1, dtype=np.int64)
             result = lanes.advance(zero, rew_rows, np.array([done]))
             slot = int(result[0][0])
-            self._storage.write(plan, slot)
-        self._after_write(result[0])
+            if plan is None:
+                plan = storage.plan(prepared, None)
+            storage.write(plan, slot)
+        if self._hooks_after_write:
+            self._after_write(result[0])
         return result
 
     def _input_mapping(self, batch: Any) -> Mapping[str, Any]:
@@ -328,7 +345,7 @@ class ReplayBuffer(metaclass=ABCMeta):
     def _check_buffer_ids(self, buffer_ids: Any, data: Mapping[str, Any]) -> np.ndarray:
         num = self._lanes.num
         if buffer_ids is None:
-            lanes = np.arange(num, dtype=np.int64)
+            lanes = self._all_lanes
         else:
             lanes = np.asarray(buffer_ids)
             if lanes.ndim != 1 or (lanes.size and lanes.dtype.kind not in "iu"):
@@ -336,14 +353,15 @@ class ReplayBuffer(metaclass=ABCMeta):
             lanes = lanes.astype(np.int64, copy=False)
             if lanes.size == 0:
                 raise ValueError("buffer_ids is empty: nothing to add")
-            if num == 1 and not np.array_equal(lanes, [0]):
+            if num == 1 and not (lanes.size == 1 and lanes[0] == 0):
                 raise ValueError(
                     f"a {type(self).__name__} has one lane: buffer_ids must be None or [0], "
                     f"got {buffer_ids!r}"
                 )
-            if lanes.min() < 0 or lanes.max() >= num:
+            status = kernels().check_lane_ids(lanes, num)
+            if status == 1:
                 raise ValueError(f"buffer_ids {lanes.tolist()} out of range [0, {num})")
-            if np.unique(lanes).size != lanes.size:
+            if status == 2:
                 raise ValueError(f"buffer_ids {lanes.tolist()} name a lane more than once")
         rows = _leading_dim(data["rew"], "rew")
         if rows != lanes.size:
@@ -380,19 +398,19 @@ class ReplayBuffer(metaclass=ABCMeta):
 
     def _before_write(self) -> None:
         """Called after validation, right before the buffer changes."""
-        self._version += 1
+        self._lanes.version += 1
 
     def _after_write(self, slots: np.ndarray) -> None:
         """Called with the slots an add has just written (samplers hook in here)."""
 
     # -- navigating ---------------------------------------------------------------------------
 
-    def _nav_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _nav_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         lanes = self._lanes
         done = self._storage.tree.get("done")
         if not isinstance(done, np.ndarray):
             done = np.zeros(self.maxsize, dtype=bool)
-        return lanes.edges, lanes.lengths, lanes.last, done
+        return lanes.edges, lanes.table, done
 
     def prev(self, index: int | np.ndarray | Sequence[int]) -> Any:
         """Index of the previous transition in the same episode (itself at an episode start).
@@ -643,11 +661,11 @@ class ReplayBuffer(metaclass=ABCMeta):
     def _available(self) -> np.ndarray:
         """Stored slots (insertion order) whose frame stack is complete; cached per version."""
         cache = self._avail_cache
-        if cache is not None and cache[0] == self._version:
+        if cache is not None and cache[0] == self._lanes.version:
             return cache[1]
         order = self._lanes.stored_in_order()
         pool = kernels().stack_available(order, self.stack_num, *self._nav_args())
-        self._avail_cache = (self._version, pool)
+        self._avail_cache = (self._lanes.version, pool)
         return pool
 
     def sample(self, batch_size: int | None) -> tuple[Batch, np.ndarray]:
@@ -699,7 +717,11 @@ class ReplayBuffer(metaclass=ABCMeta):
         (e.g. ``alpha``/``beta`` for a prioritized buffer).
         """
         n, columns = _whole.columns_from_data(
-            obs=obs, act=act, rew=rew, terminated=terminated, truncated=truncated,
+            obs=obs,
+            act=act,
+            rew=rew,
+            terminated=terminated,
+            truncated=truncated,
             obs_next=obs_next,
         )
         buf = cls(n, **buffer_kwargs)
@@ -779,6 +801,23 @@ class ReplayBuffer(metaclass=ABCMeta):
 
     def _restore_extra(self, config: dict[str, Any], extra: dict[str, np.ndarray]) -> None:
         """Subclass settings and state from a file (nothing for a plain buffer)."""
+
+
+_ZERO_F = np.zeros(1)
+_ZERO_I = np.zeros(1, dtype=np.int64)
+_ZERO_F.flags.writeable = False
+_ZERO_I.flags.writeable = False
+
+
+def _one_result(slot: int, ep_rew: float, ep_len: int, ep_start: int, done: bool) -> AddResult:
+    """add()'s arrays for one transition; the zeros of a running episode are shared, read-only."""
+    idx = np.empty(1, dtype=np.int64)
+    idx[0] = slot
+    start = np.empty(1, dtype=np.int64)
+    start[0] = ep_start
+    if not done:
+        return idx, _ZERO_F, _ZERO_I, start
+    return idx, np.array([ep_rew]), np.array([ep_len]), start
 
 
 def _first_row(batch: Batch) -> Batch:

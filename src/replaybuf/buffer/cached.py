@@ -79,7 +79,9 @@ class CachedReplayBuffer(ReplayBufferManager):
         else:
             caches = np.asarray(buffer_ids)
             if caches.ndim != 1 or caches.size == 0 or caches.dtype.kind not in "iu":
-                raise ValueError(f"buffer_ids must be a non-empty 1-d sequence of ints: {buffer_ids!r}")
+                raise ValueError(
+                    f"buffer_ids must be a non-empty 1-d sequence of ints: {buffer_ids!r}"
+                )
             if caches.min() < 0 or caches.max() >= num:
                 raise ValueError(f"buffer_ids {caches.tolist()} out of range [0, {num})")
         idx, ep_rew, ep_len, ep_start = super().add(batch, caches.astype(np.int64) + 1)

@@ -157,9 +157,11 @@ class HERReplayBuffer(ReplayBuffer):
     def _achieved_after(self, slots: np.ndarray) -> np.ndarray:
         """The goal achieved by the step at each slot (``obs_next.achieved_goal``)."""
         if self._save_obs_next and "obs_next" in self._storage:
-            return self._storage.gather("obs_next", slots).achieved_goal
-        nxt = kernels().next_index(slots, *self._nav_args())
-        return self._storage.gather("obs", nxt).achieved_goal
+            source = self._storage.gather("obs_next", slots)
+        else:
+            source = self._storage.gather("obs", kernels().next_index(slots, *self._nav_args()))
+        assert isinstance(source, Batch)
+        return np.asarray(source.achieved_goal)
 
     # -- persistence ----------------------------------------------------------------------------
 
@@ -176,7 +178,7 @@ class HERReplayBuffer(ReplayBuffer):
     def load_hdf5(
         cls, path: str, device: str | None = None, compute_reward_fn: RewardFn | None = None
     ) -> Any:
-        """Load a saved HER buffer; the reward function is code, so it is passed here, not stored."""
+        """Load a saved HER buffer; the reward function is code: it is passed here, not stored."""
         buf = super().load_hdf5(path, device)
         if compute_reward_fn is not None:
             _check_her_args(compute_reward_fn, buf.horizon, buf.future_k)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from abc import ABCMeta
 from collections.abc import Sequence
 from typing import Any
 
@@ -53,7 +54,9 @@ def _vector_capacities(total_size: int, buffer_num: int) -> np.ndarray:
     return np.full(buffer_num, -(-total_size // buffer_num), dtype=np.int64)
 
 
-class ReplayBufferManager(_LaneViews, ReplayBuffer):
+# ABCMeta only for register(): prioritized and HER vector buffers count as managers
+# for isinstance without inheriting from this class.
+class ReplayBufferManager(_LaneViews, ReplayBuffer, metaclass=ABCMeta):
     """One buffer made of several lanes (sub-buffers) laid out in one contiguous storage.
 
     Each lane is a circular queue of its own with its own episode tracking;
@@ -83,13 +86,17 @@ class ReplayBufferManager(_LaneViews, ReplayBuffer):
             if type(buf) is not ReplayBuffer:
                 raise TypeError(
                     f"buffer_list[{j}] is a {type(buf).__name__}; a ReplayBufferManager manages "
-                    "plain ReplayBuffer lanes (for prioritized lanes use PrioritizedVectorReplayBuffer)"
+                    "plain ReplayBuffer lanes (for prioritized lanes use "
+                    "PrioritizedVectorReplayBuffer)"
                 )
             if buf.options != first.options or buf._random_seed != first._random_seed:
                 raise ValueError(f"buffer_list[{j}] is configured differently from buffer_list[0]")
             if len(buf) or buf._storage.tree:
-                raise ValueError(f"buffer_list[{j}] is not empty; a manager starts from empty buffers")
+                raise ValueError(
+                    f"buffer_list[{j}] is not empty; a manager starts from empty buffers"
+                )
         self._configure(np.array([b.maxsize for b in buffers], dtype=np.int64), *first._settings())
+
 
 class VectorReplayBuffer(ReplayBufferManager):
     """``buffer_num`` lanes of ``ceil(total_size / buffer_num)`` transitions each.
