@@ -47,6 +47,8 @@ def adopt_columns(target: ReplayBuffer, batch: Any) -> None:
     tree = _tree_of(batch, target.maxsize, "")
     target._before_write()
     target._storage.replace_tree(tree)
+    if target._avail is not None:
+        target._mark_available(target._lanes.stored_in_order())
 
 
 def _tree_of(batch: Batch, rows: int, prefix: str) -> dict[str, Any]:

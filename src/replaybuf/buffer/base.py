@@ -22,7 +22,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from replaybuf import _hdf5
+from replaybuf._avail import StackAvailability
 from replaybuf._lanes import LaneState
 from replaybuf._lazy import kernels
 from replaybuf._storage import ColumnStorage, as_leaf
@@ -177,11 +177,15 @@ class ReplayBuffer:
         self._lane_rngs = [np.random.RandomState(self._random_seed) for _ in range(self._lanes.num)]
         if self._lanes.num == 1:
             self._lane_rngs[0] = self._rng
-        self._avail_cache: tuple[int, np.ndarray] | None = None
+        self._avail = (
+            StackAvailability(self.maxsize, stack_num) if sample_avail and stack_num > 1 else None
+        )
         self._all_lanes = np.arange(self._lanes.num, dtype=np.int64)
         self._all_lanes.flags.writeable = False
         # Whether _after_write does anything (saves a call per add on plain buffers).
-        self._hooks_after_write = type(self)._after_write is not ReplayBuffer._after_write
+        self._hooks_after_write = (
+            type(self)._after_write is not ReplayBuffer._after_write or self._avail is not None
+        )
 
     def _settings(self) -> tuple[int, bool, bool, bool, int]:
         """The constructor settings after ``size``, in :meth:`_configure` order."""
@@ -401,7 +405,14 @@ class ReplayBuffer:
         self._lanes.version += 1
 
     def _after_write(self, slots: np.ndarray) -> None:
-        """Called with the slots an add has just written (samplers hook in here)."""
+        """Called with the slots just written (samplers hook in here; call super first)."""
+        if self._avail is not None:
+            self._mark_available(np.atleast_1d(np.asarray(slots, dtype=np.int64)))
+
+    def _mark_available(self, slots: np.ndarray) -> None:
+        assert self._avail is not None
+        ok = kernels().stack_available(slots, self.stack_num, *self._nav_args())
+        self._avail.mark(slots, ok)
 
     # -- navigating ---------------------------------------------------------------------------
 
@@ -625,15 +636,12 @@ class ReplayBuffer:
             raise TypeError(f"batch_size must be an int or None, got {type(batch_size).__name__}")
         if batch_size is not None and batch_size < 0:
             return np.zeros(0, dtype=np.int64)
-        if self.stack_num > 1 and self._sample_avail:
-            pool = self._available()
+        if self._avail is not None:
             if batch_size == 0:
-                return pool
+                return self._avail.in_order(self._lanes)
             if batch_size is None:
-                return self._rng.permutation(pool)
-            if pool.size == 0:
-                return pool
-            return self._rng.choice(pool, batch_size)
+                return self._rng.permutation(self._avail.in_order(self._lanes))
+            return self._avail.draw(self._lanes, self._rng, int(batch_size))
         if batch_size == 0:
             return self._lanes.stored_in_order()
         if batch_size is None:
@@ -658,16 +666,6 @@ class ReplayBuffer:
         ]
         return np.concatenate(parts)
 
-    def _available(self) -> np.ndarray:
-        """Stored slots (insertion order) whose frame stack is complete; cached per version."""
-        cache = self._avail_cache
-        if cache is not None and cache[0] == self._lanes.version:
-            return cache[1]
-        order = self._lanes.stored_in_order()
-        pool = kernels().stack_available(order, self.stack_num, *self._nav_args())
-        self._avail_cache = (self._lanes.version, pool)
-        return pool
-
     def sample(self, batch_size: int | None) -> tuple[Batch, np.ndarray]:
         """``(batch, indices)``: a sample of transitions and the slots they came from."""
         indices = self.sample_indices(batch_size)
@@ -682,6 +680,8 @@ class ReplayBuffer:
         """
         self._before_write()
         self._lanes.reset(keep_statistics)
+        if self._avail is not None:
+            self._avail = StackAvailability(self.maxsize, self.stack_num)
 
     def update(self, buffer: ReplayBuffer) -> np.ndarray:
         """Append every transition of ``buffer`` (in insertion order); return their slots.
@@ -739,6 +739,8 @@ class ReplayBuffer:
         The file is replaced atomically and contains no pickled objects.
         ``compression`` is None, ``"gzip"`` or ``"lzf"``.
         """
+        from replaybuf import _hdf5  # h5py is imported on first use
+
         _hdf5.save(self, path, compression)
 
     @classmethod
@@ -749,6 +751,8 @@ class ReplayBuffer:
         foreign file. ``device`` is accepted for compatibility and ignored
         (buffers hold numpy arrays).
         """
+        from replaybuf import _hdf5
+
         return _hdf5.load(cls, path)
 
     def _persist_config(self) -> dict[str, Any]:
@@ -793,6 +797,8 @@ class ReplayBuffer:
         buf._restore_extra(config, extra)
         buf._lanes.load_state(lanes)
         buf._storage.replace_tree(tree)
+        if buf._avail is not None:
+            buf._mark_available(buf._lanes.stored_in_order())
         for name, gen in buf._generators().items():
             if name not in rngs:
                 raise KeyError(f"generator state '{name}' is missing")

@@ -101,6 +101,8 @@ class CachedReplayBuffer(ReplayBufferManager):
         for _, column in self._storage.leaves():
             column[dest] = column[order]
         self._lanes.clear_lane(lane)
+        if self._hooks_after_write:
+            self._after_write(dest)
         return dest
 
     def _restore_extra(self, config: dict[str, Any], extra: dict[str, np.ndarray]) -> None:

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from replaybuf._avail import StackAvailability
 from replaybuf.buffer.base import ReplayBuffer, _positive_int
 from replaybuf.buffer.prio import PrioritizedReplayBuffer, _check_alpha_beta
 
@@ -18,6 +19,7 @@ class _LaneViews:
     _lanes: Any
     _storage: Any
     _lane_rngs: list[np.random.RandomState]
+    _avail: StackAvailability | None
     options: dict[str, Any]
 
     @property
@@ -38,9 +40,13 @@ class _LaneViews:
         state["maxsize"] = hi - lo
         state["_rng"] = self._lane_rngs[lane]
         state["_lane_rngs"] = [self._lane_rngs[lane]]
-        state["_avail_cache"] = None
+        state["_hooks_after_write"] = self._avail is not None
         state["options"] = dict(self.options)
         view.__dict__.update(state)
+        if self._avail is not None:
+            # Flags are per slot of the whole tree: a view rebuilds its own.
+            view._avail = StackAvailability(view.maxsize, view.stack_num)
+            view._mark_available(view._lanes.stored_in_order())
         return view
 
     def update(self, buffer: ReplayBuffer) -> np.ndarray:

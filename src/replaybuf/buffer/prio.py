@@ -92,6 +92,7 @@ class PrioritizedReplayBuffer(ReplayBuffer):
     # -- priorities ---------------------------------------------------------------------------
 
     def _after_write(self, slots: np.ndarray) -> None:
+        super()._after_write(slots)
         self.weight[np.asarray(slots, dtype=np.int64)] = self._max_prio**self._alpha
 
     def init_weight(self, index: int | np.ndarray) -> None:
