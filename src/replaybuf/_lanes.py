@@ -63,7 +63,6 @@ class LaneState:
             self.ep_len[:] = old[:, _EP_LEN]
         else:
             self.ep_return: np.ndarray = np.zeros(self.num, dtype=np.float64)
-        self.version = 0
 
     def _bind_columns(self) -> None:
         for col, name in enumerate(_STATE_ARRAYS):
@@ -145,7 +144,6 @@ class LaneState:
         sub.table = self.table[sl]
         sub._bind_columns()
         sub.ep_return = self.ep_return[sl]
-        sub.version = 0
         return sub
 
     def lane_of(self, index: np.ndarray) -> np.ndarray:

@@ -30,7 +30,6 @@ def update_from(target: ReplayBuffer, source: ReplayBuffer) -> np.ndarray:
     if not target._save_obs_next:
         rows.pop("obs_next", None)
     plan = target._storage.plan(rows, order.size)
-    target._before_write()
     slots = target._lanes.append_run(0, order.size)
     target._storage.write(plan, slots)
     target._after_write(slots)
@@ -45,7 +44,6 @@ def adopt_columns(target: ReplayBuffer, batch: Any) -> None:
     if extra:
         raise ValueError(f"set_batch(): keys {sorted(extra)} are not reserved buffer keys")
     tree = _tree_of(batch, target.maxsize, "")
-    target._before_write()
     target._storage.replace_tree(tree)
     if target._avail is not None:
         target._mark_available(target._lanes.stored_in_order())

@@ -274,7 +274,6 @@ class ReplayBuffer:
         storage = self._storage
         assign = storage.plan_row(prepared, rows)
         plan = storage.plan(prepared, rows) if assign is None else None
-        self._before_write()
         if rew.ndim > 1:
             self._lanes.widen_return(rew.shape[1:])
         slots, ep_rew, ep_len, ep_start = self._lanes.advance(lanes, rew, done)
@@ -308,7 +307,6 @@ class ReplayBuffer:
         assign = storage.plan_row(prepared)
         plan = storage.plan(prepared, None) if assign is None else None
         lanes = self._lanes
-        lanes.version += 1
         if lanes.ep_return.ndim == 1 and (type(rew) is float or rew.ndim == 0):
             slot, ep_rew, ep_len, ep_start = lanes.advance_one(float(rew), done)
             if assign is None:
@@ -399,10 +397,6 @@ class ReplayBuffer:
                     prepared[key] = _last_frame(prepared[key], key, stacked)
         if not self._save_obs_next:
             prepared.pop("obs_next", None)
-
-    def _before_write(self) -> None:
-        """Called after validation, right before the buffer changes."""
-        self._lanes.version += 1
 
     def _after_write(self, slots: np.ndarray) -> None:
         """Called with the slots just written (samplers hook in here; call super first)."""
@@ -678,7 +672,6 @@ class ReplayBuffer:
 
         With ``keep_statistics`` the running episode return and length carry on.
         """
-        self._before_write()
         self._lanes.reset(keep_statistics)
         if self._avail is not None:
             self._avail = StackAvailability(self.maxsize, self.stack_num)

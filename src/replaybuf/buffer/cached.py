@@ -96,7 +96,6 @@ class CachedReplayBuffer(ReplayBufferManager):
     def _commit(self, lane: int) -> np.ndarray:
         """Copy cache ``lane``'s transitions to the end of the main lane; empty the cache."""
         order = self._lanes.lane_order(lane)[-int(self._lanes.capacity[0]) :]
-        self._before_write()
         dest = self._lanes.append_run(0, order.size)
         for _, column in self._storage.leaves():
             column[dest] = column[order]
