@@ -186,26 +186,6 @@ class LaneState:
         ep_start = ep_start + self.offset[lanes]
         return slots, np.where(ended, ep_return, 0.0), np.where(done, ep_len, 0), ep_start
 
-    def advance_one(self, rew: float, done: bool) -> tuple[int, float, int, int]:
-        """:meth:`advance` for one scalar-reward step into lane 0 (lane-relative slots)."""
-        row = self.table[0]
-        slot, length, _, count, start = row.tolist()
-        cap = self.total
-        cur = slot + 1
-        if cur == cap:
-            cur = 0
-        if length < cap:
-            length += 1
-        total = self.ep_return.item(0) + rew
-        count += 1
-        if done:
-            row[:] = (cur, length, slot, 0, cur)
-            self.ep_return[0] = 0.0
-            return slot, total, count, start
-        row[:] = (cur, length, slot, count, start)
-        self.ep_return[0] = total
-        return slot, 0.0, 0, start
-
     def append_run(self, lane: int, count: int) -> np.ndarray:
         """Claim ``count`` consecutive slots of ``lane`` (``count <= capacity``) without
         booking episode statistics; return them (global) in order."""

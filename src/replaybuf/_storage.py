@@ -104,6 +104,8 @@ class ColumnStorage:
         self.fixed_schema = False
         # key -> (column, row shape, dtype, scalar kinds) or nested dict: plan_row's lookup.
         self._schema: dict[str, Any] = {}
+        # (key order, rows) -> per-key specs, so a repeated layout is checked in one pass.
+        self._fast: dict[tuple[tuple[str, ...], int | None], list[tuple[Any, ...]]] = {}
 
     # -- reading ------------------------------------------------------------------------------
 
@@ -175,11 +177,62 @@ class ColumnStorage:
         needs the full :meth:`plan` (new keys, missing keys, conversions, or
         an error to report). Never accepts what :meth:`plan` would reject.
         """
+        keys = tuple(data)
+        specs = self._fast.get((keys, rows))
+        if specs is None:
+            specs = self._fast_specs(keys, rows)
+            if specs is None:
+                return None
         assign: list[tuple[np.ndarray, Any]] = []
-        touched = _row_node(self._schema, data, assign, rows)
+        touched = 0
+        # specs has one entry per key of data (built from the same key tuple).
+        for value, (column, shape, dtype, scalars, sub) in zip(data.values(), specs):  # noqa: B905
+            kind = type(value)
+            if kind is np.ndarray:
+                if sub is not None or value.shape != shape:
+                    return None
+                if value.dtype is not dtype and not _castable(value.dtype, dtype):
+                    return None
+            elif sub is not None:
+                if kind is Batch:
+                    inner = value.__dict__
+                elif kind is dict:
+                    inner = value
+                else:
+                    return None
+                if inner:
+                    count = _row_node(sub, inner, assign, rows)
+                    if count < 0:
+                        return None
+                    touched += count
+                continue
+            elif kind not in scalars or (kind is int and not _INT64_MIN <= value <= _INT64_MAX):
+                return None
+            assign.append((column, value))
+            touched += 1
         if touched != self._leaf_count:
             return None
         return assign
+
+    def _fast_specs(self, keys: tuple[str, ...], rows: int | None) -> list[tuple[Any, ...]] | None:
+        """Per key of ``keys``: (column, expected shape, dtype, scalar types, nested schema)."""
+        specs = []
+        for key in keys:
+            spec = self._schema.get(key)
+            if spec is None:
+                return None
+            if isinstance(spec, dict):
+                specs.append((None, None, None, frozenset(), spec))
+                continue
+            column, row_shape, dtype, scalars = spec
+            if rows is None:
+                specs.append((column, row_shape, dtype, scalars, None))
+            else:
+                specs.append((column, (rows, *row_shape), dtype, frozenset(), None))
+        if len(self._fast) > 64:
+            self._fast.clear()
+        self._fast[(keys, rows)] = specs
+        return specs
 
     def write(self, plan: WritePlan, slots: Any) -> None:
         """Carry out a plan at ``slots`` (an int, or an index array of ``rows`` slots)."""
@@ -189,6 +242,7 @@ class ColumnStorage:
                 self._leaf_count += 1
         if plan.new_columns:
             self._schema = _schema_of(self.tree)
+            self._fast.clear()
         for column, value in plan.assign:
             column[slots] = value
         if plan.untouched:
@@ -200,6 +254,7 @@ class ColumnStorage:
         self.tree = tree
         self._leaf_count = sum(1 for _ in _walk(tree, ""))
         self._schema = _schema_of(tree)
+        self._fast.clear()
 
     def _plan_node(
         self,
@@ -348,6 +403,9 @@ def _as_batch_value(node: Node) -> np.ndarray | Batch:
 def _gather(node: Node, index: Any) -> np.ndarray | Batch:
     if isinstance(node, dict):
         return Batch._from_dict({k: _gather(v, index) for k, v in node.items()})
+    if type(index) is np.ndarray:
+        # take() is several times faster than fancy indexing for row gathers
+        return node.take(index, axis=0)
     return node[index]
 
 

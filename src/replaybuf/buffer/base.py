@@ -44,9 +44,15 @@ def _positive_int(value: Any, name: str) -> int:
     return int(value)
 
 
+_BOOL = np.dtype(bool)
+
+
 def _flag(value: Any, key: str) -> bool:
-    if type(value) is bool:
-        return value
+    kind = type(value)
+    if kind is bool:
+        return value  # type: ignore[no-any-return]
+    if kind is np.ndarray and value.dtype is _BOOL and value.shape == ():
+        return bool(value)
     arr = as_leaf(value, key)
     if arr.shape != ():
         raise ValueError(f"key '{key}' must be one flag per transition, got shape {arr.shape}")
@@ -180,6 +186,7 @@ class ReplayBuffer:
         self._avail = (
             StackAvailability(self.maxsize, stack_num) if sample_avail and stack_num > 1 else None
         )
+        self._trims = self._save_only_last_obs or not self._save_obs_next
         self._all_lanes = np.arange(self._lanes.num, dtype=np.int64)
         self._all_lanes.flags.writeable = False
         # Whether _after_write does anything (saves a call per add on plain buffers).
@@ -287,46 +294,71 @@ class ReplayBuffer:
         return slots, ep_rew, ep_len, ep_start
 
     def _add_one(self, data: Mapping[str, Any]) -> AddResult:
+        # The per-step path: one function, few calls. Anything unusual (first
+        # add, a new key, a conversion, an error to report) goes the general way.
         prepared = dict(data)
-        term = prepared["terminated"]
-        trunc = prepared["truncated"]
-        if type(term) is not bool:
-            term = prepared["terminated"] = _flag(term, "terminated")
-        if type(trunc) is not bool:
-            trunc = prepared["truncated"] = _flag(trunc, "truncated")
+        term = _flag(prepared["terminated"], "terminated")
+        trunc = _flag(prepared["truncated"], "truncated")
+        prepared["terminated"] = term
+        prepared["truncated"] = trunc
         done = term or trunc
         prepared["done"] = done
-        if self._save_only_last_obs or not self._save_obs_next:
+        if self._trims:
             self._trim_obs(prepared, stacked=False)
+        rew = prepared["rew"]
+        lanes = self._lanes
+        assign = self._storage.plan_row(prepared)
+        if (
+            assign is None
+            or lanes.ep_return.ndim != 1
+            or not (type(rew) is float or (type(rew) is np.ndarray and rew.shape == ()))
+        ):
+            return self._add_one_general(prepared, done)
+        # lanes.advance_one, inlined
+        row = lanes.table[0]
+        slot, length, _, count, start = row.tolist()
+        cur = slot + 1
+        if cur == lanes.total:
+            cur = 0
+        if length < lanes.total:
+            length += 1
+        for column, value in assign:
+            column[slot] = value
+        idx = np.empty(1, dtype=np.int64)
+        idx[0] = slot
+        ep_start = np.empty(1, dtype=np.int64)
+        ep_start[0] = start
+        if done:
+            total = lanes.ep_return.item(0) + float(rew)
+            row[:] = (cur, length, slot, 0, cur)
+            lanes.ep_return[0] = 0.0
+            result = (idx, np.array([total]), np.array([count + 1]), ep_start)
+        else:
+            row[:] = (cur, length, slot, count + 1, start)
+            lanes.ep_return[0] = lanes.ep_return.item(0) + float(rew)
+            result = (idx, _ZERO_F, _ZERO_I, ep_start)
+        if self._hooks_after_write:
+            self._after_write(idx)
+        return result
+
+    def _add_one_general(self, prepared: dict[str, Any], done: bool) -> AddResult:
         rew = prepared["rew"]
         if type(rew) is not float:
             rew = prepared["rew"] = as_leaf(rew, "rew")
             if rew.dtype.kind not in "biuf":
                 raise TypeError(f"key 'rew' must be numeric, got dtype {rew.dtype}")
         storage = self._storage
-        assign = storage.plan_row(prepared)
-        plan = storage.plan(prepared, None) if assign is None else None
+        plan = storage.plan(prepared, None)
         lanes = self._lanes
-        if lanes.ep_return.ndim == 1 and (type(rew) is float or rew.ndim == 0):
-            slot, ep_rew, ep_len, ep_start = lanes.advance_one(float(rew), done)
-            if assign is None:
-                storage.write(plan, slot)  # type: ignore[arg-type]
-            else:
-                for column, value in assign:
-                    column[slot] = value
-            result = _one_result(slot, ep_rew, ep_len, ep_start, done)
-        else:
-            rew_rows = np.asarray(rew, dtype=np.float64)[None]
-            if rew_rows.ndim > 1:
-                lanes.widen_return(rew_rows.shape[1:])
-            zero = np.zeros(1, dtype=np.int64)
-            result = lanes.advance(zero, rew_rows, np.array([done]))
-            slot = int(result[0][0])
-            if plan is None:
-                plan = storage.plan(prepared, None)
-            storage.write(plan, slot)
+        rew_rows = np.asarray(rew, dtype=np.float64)[None]
+        if rew_rows.ndim > 1:
+            lanes.widen_return(rew_rows.shape[1:])
+        result = lanes.advance(np.zeros(1, dtype=np.int64), rew_rows, np.array([done]))
+        storage.write(plan, int(result[0][0]))
         if self._hooks_after_write:
             self._after_write(result[0])
+        if not done:
+            result = (result[0], _ZERO_F, _ZERO_I, result[3]) if rew_rows.ndim == 1 else result
         return result
 
     def _input_mapping(self, batch: Any) -> Mapping[str, Any]:
@@ -336,6 +368,8 @@ class ReplayBuffer:
             data = batch
         else:
             raise TypeError(f"add() takes a Batch or a dict, got {type(batch).__name__}")
+        if self._input_required <= data.keys():
+            return data
         missing = self._input_required.difference(data.keys())
         if missing:
             raise ValueError(
@@ -806,17 +840,6 @@ _ZERO_F = np.zeros(1)
 _ZERO_I = np.zeros(1, dtype=np.int64)
 _ZERO_F.flags.writeable = False
 _ZERO_I.flags.writeable = False
-
-
-def _one_result(slot: int, ep_rew: float, ep_len: int, ep_start: int, done: bool) -> AddResult:
-    """add()'s arrays for one transition; the zeros of a running episode are shared, read-only."""
-    idx = np.empty(1, dtype=np.int64)
-    idx[0] = slot
-    start = np.empty(1, dtype=np.int64)
-    start[0] = ep_start
-    if not done:
-        return idx, _ZERO_F, _ZERO_I, start
-    return idx, np.array([ep_rew]), np.array([ep_len]), start
 
 
 def _first_row(batch: Batch) -> Batch:
