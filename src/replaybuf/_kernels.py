@@ -148,19 +148,21 @@ def advance_lanes(
     edges: np.ndarray,
     table: np.ndarray,
     ep_return: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Claim one slot in each of ``lanes`` (distinct) and book one step of scalar reward."""
-    k = lanes.shape[0]
-    slots = np.empty(k, dtype=np.int64)
-    out_ret = np.zeros(k, dtype=np.float64)
-    out_len = np.zeros(k, dtype=np.int64)
-    out_start = np.empty(k, dtype=np.int64)
-    for r in range(k):
+    out: np.ndarray,
+    out_ret: np.ndarray,
+) -> None:
+    """Claim one slot in each of ``lanes`` (distinct) and book one step of scalar reward.
+
+    Writes slots, episode lengths and episode starts to ``out[0:3]`` and
+    episode returns to ``out_ret`` (zeros while an episode goes on); outputs
+    are passed in because boxing returned arrays costs more than the loop.
+    """
+    for r in range(lanes.shape[0]):
         j = lanes[r]
         offset = edges[j]
         cap = edges[j + 1] - offset
         cur = table[j, CURSOR]
-        slots[r] = offset + cur
+        out[0, r] = offset + cur
         table[j, LAST] = cur
         cur += 1
         if cur == cap:
@@ -170,17 +172,18 @@ def advance_lanes(
             table[j, LENGTH] += 1
         total = ep_return[j] + rew[r]
         count = table[j, EP_LEN] + 1
-        out_start[r] = offset + table[j, EP_START]
+        out[2, r] = offset + table[j, EP_START]
         if done[r]:
             out_ret[r] = total
-            out_len[r] = count
+            out[1, r] = count
             ep_return[j] = 0.0
             table[j, EP_LEN] = 0
             table[j, EP_START] = cur
         else:
+            out_ret[r] = 0.0
+            out[1, r] = 0
             ep_return[j] = total
             table[j, EP_LEN] = count
-    return slots, out_ret, out_len, out_start
 
 
 @njit(cache=True, nogil=True)
@@ -239,5 +242,14 @@ def warm_up() -> None:
     next_stack_index(idx, 2, edges, table, done)
     stack_available(idx, 2, edges, table, done)
     walk_forward(idx, idx.copy(), edges, table, done)
-    advance_lanes(idx[:1], np.zeros(1), done[:1], edges, table, np.zeros(1))
+    advance_lanes(
+        idx[:1],
+        np.zeros(1),
+        done[:1],
+        edges,
+        table,
+        np.zeros(1),
+        np.empty((3, 1), np.int64),
+        np.empty(1),
+    )
     check_lane_ids(idx, 2)

@@ -161,14 +161,19 @@ class LaneState:
         does: return and length are zero for episodes that go on.
         """
         if self.ep_return.ndim == 1 and rew.ndim == 1:
-            return kernels().advance_lanes(
+            out = np.empty((3, lanes.shape[0]), dtype=np.int64)
+            ret = np.empty(lanes.shape[0], dtype=np.float64)
+            kernels().advance_lanes(
                 lanes,
                 rew.astype(np.float64, copy=False),
                 done,
                 self.edges,
                 self.table,
                 self.ep_return,
+                out,
+                ret,
             )
+            return out[0], ret, out[1], out[2]
         slots = self.offset[lanes] + self.cursor[lanes]
         self.last[lanes] = self.cursor[lanes]
         cursor = self.cursor[lanes] + 1

@@ -62,6 +62,8 @@ def _flag(value: Any, key: str) -> bool:
 
 
 def _flags(value: Any, key: str, rows: int) -> np.ndarray:
+    if type(value) is np.ndarray and value.dtype is _BOOL and value.shape == (rows,):
+        return value
     arr = as_leaf(value, key)
     if arr.shape != (rows,):
         raise ValueError(f"key '{key}' must have shape ({rows},), got {arr.shape}")
@@ -383,10 +385,11 @@ class ReplayBuffer:
         if buffer_ids is None:
             lanes = self._all_lanes
         else:
-            lanes = np.asarray(buffer_ids)
+            lanes = buffer_ids if type(buffer_ids) is np.ndarray else np.asarray(buffer_ids)
             if lanes.ndim != 1 or (lanes.size and lanes.dtype.kind not in "iu"):
                 raise ValueError(f"buffer_ids must be a 1-d sequence of ints, got {buffer_ids!r}")
-            lanes = lanes.astype(np.int64, copy=False)
+            if lanes.dtype != np.int64:
+                lanes = lanes.astype(np.int64)
             if lanes.size == 0:
                 raise ValueError("buffer_ids is empty: nothing to add")
             if num == 1 and not (lanes.size == 1 and lanes[0] == 0):
@@ -399,7 +402,8 @@ class ReplayBuffer:
                 raise ValueError(f"buffer_ids {lanes.tolist()} out of range [0, {num})")
             if status == 2:
                 raise ValueError(f"buffer_ids {lanes.tolist()} name a lane more than once")
-        rows = _leading_dim(data["rew"], "rew")
+        rew = data["rew"]
+        rows = rew.shape[0] if type(rew) is np.ndarray and rew.ndim else _leading_dim(rew, "rew")
         if rows != lanes.size:
             raise IndexError(
                 f"batch has {rows} rows but buffer_ids names {lanes.size} lanes; "
@@ -415,7 +419,8 @@ class ReplayBuffer:
         trunc = _flags(prepared["truncated"], "truncated", rows)
         done = term | trunc
         prepared["terminated"], prepared["truncated"], prepared["done"] = term, trunc, done
-        self._trim_obs(prepared, stacked=True)
+        if self._trims:
+            self._trim_obs(prepared, stacked=True)
         rew = as_leaf(prepared["rew"], "rew")
         if rew.dtype.kind not in "biuf":
             raise TypeError(f"key 'rew' must be numeric, got dtype {rew.dtype}")
