@@ -21,11 +21,23 @@ from replaybuf.segtree import SegmentTree
 
 __version__ = "0.1.0"
 
+
+def __getattr__(name: str) -> object:
+    # Collector pulls in Gymnasium: import it only when asked for.
+    if name in ("Collector", "CollectStats"):
+        from replaybuf import collector
+
+        return getattr(collector, name)
+    raise AttributeError(f"module 'replaybuf' has no attribute {name!r}")
+
+
 __all__ = [
     "Batch",
     "BufferFileError",
     "BufferFileNotFoundError",
     "CachedReplayBuffer",
+    "CollectStats",
+    "Collector",
     "HERReplayBuffer",
     "HERVectorReplayBuffer",
     "PrioritizedReplayBuffer",
