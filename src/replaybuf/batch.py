@@ -10,7 +10,7 @@ lookup, which matters because a Batch is built and read on every env step.
 
 from __future__ import annotations
 
-import copy as _copy
+import inspect
 import sys
 from collections.abc import Iterator, Mapping, Sequence
 from types import EllipsisType
@@ -25,8 +25,8 @@ _B = TypeVar("_B", bound="Batch")
 
 _ndarray = np.ndarray
 _OBJ = np.dtype(object)
-_FAST_SCALARS = (int, float, bool)
-_SCALARS = (bool, int, float, complex, str, bytes, np.generic)
+_FAST_SCALARS = frozenset((bool, int, float))
+_array = np.array
 _new = object.__new__
 _set = object.__setattr__
 # Keys that already passed validation for plain ``Batch``; a set lookup per
@@ -44,104 +44,6 @@ def _torch_tensor_type() -> Any:
     return None if torch is None else torch.Tensor
 
 
-def _is_tensor(value: Any) -> bool:
-    tensor = _torch_tensor_type()
-    return tensor is not None and isinstance(value, tensor)
-
-
-def _check_keys(cls: type, keys: Any) -> None:
-    """Raise ValueError for the first key that is not a valid Batch key."""
-    reserved = _reserved_names(cls)
-    for key in keys:
-        if not isinstance(key, str):
-            raise ValueError(f"Batch keys must be str, got {key!r} of type {type(key).__name__}")
-        if key.startswith("_"):
-            raise ValueError(f"Batch key {key!r} must not start with '_'")
-        if key in reserved:
-            raise ValueError(
-                f"Batch key {key!r} would shadow the Batch attribute {cls.__name__}.{key}; "
-                "use another name"
-            )
-        if cls is Batch and len(_VALID_KEYS) < _VALID_KEYS_MAX:
-            _VALID_KEYS.add(key)
-
-
-def _reserved_names(cls: type) -> frozenset[str]:
-    names: frozenset[str] | None = cls.__dict__.get("_reserved_names_")
-    if names is None:
-        names = frozenset(n for n in dir(cls) if not n.startswith("_"))
-        type.__setattr__(cls, "_reserved_names_", names)
-    return names
-
-
-def _convert(key: str, value: Any, copy: bool) -> Any:
-    """Turn one user value into a Batch leaf or nested Batch (the general path)."""
-    if isinstance(value, _ndarray):
-        if value.dtype.kind == "O":
-            if value.ndim >= 1 and len(value) > 0 and _all_mappings(value):
-                return Batch.stack(list(value))
-            return _copy.deepcopy(value) if copy else value
-        return value.copy() if copy else value
-    if isinstance(value, Batch):
-        return value.copy(deep=True) if copy else value
-    if isinstance(value, Mapping):
-        if not value:
-            return _new(Batch)
-        return Batch._from_dict(_convert_mapping(Batch, value, copy))
-    if value is None:
-        return None
-    if isinstance(value, _SCALARS):
-        return np.array(value)
-    if isinstance(value, list | tuple):
-        if value and _all_mappings(value):
-            return Batch.stack(value)
-        try:
-            arr = np.array(value)
-        except ValueError as exc:
-            raise ValueError(
-                f"Batch key {key!r}: cannot make an array of this {type(value).__name__} "
-                f"(ragged nested sequence?): {exc}"
-            ) from exc
-        if arr.dtype.kind == "O":
-            raise TypeError(
-                f"Batch key {key!r}: the {type(value).__name__} holds elements NumPy can only "
-                "store as objects; pass an explicit np.array(..., dtype=object) if intended"
-            )
-        return arr
-    if _is_tensor(value):
-        return value.clone() if copy else value
-    raise TypeError(
-        f"Batch key {key!r}: unsupported value of type {type(value).__name__}; "
-        "use an array, a scalar, a list, a dict or a Batch"
-    )
-
-
-def _all_mappings(values: Any) -> bool:
-    return all(isinstance(v, Mapping | Batch) for v in values)
-
-
-def _convert_mapping(cls: type, src: Mapping[Any, Any], copy: bool) -> dict[str, Any]:
-    """Validate keys and convert values of ``src`` into a fresh data dict."""
-    if cls is not Batch or not _VALID_KEYS.issuperset(src):
-        _check_keys(cls, src)
-    if copy:
-        return {k: _convert(k, v, True) for k, v in src.items()}
-    out: dict[str, Any] = {}
-    for k, v in src.items():
-        t = type(v)
-        if t is _ndarray:
-            out[k] = v if v.dtype is not _OBJ else _convert(k, v, False)
-        elif t in _FAST_SCALARS:
-            out[k] = np.array(v)
-        elif t is Batch:
-            out[k] = v
-        elif t is dict and not v:
-            out[k] = _new(Batch)
-        else:
-            out[k] = _convert(k, v, False)
-    return out
-
-
 class _KeyPathError(Exception):
     """Carries the key path of a failing leaf up through nested Batches."""
 
@@ -157,7 +59,8 @@ def _index_dict(d: dict[str, Any], index: Any, take: bool) -> dict[str, Any]:
     try:
         for k, v in d.items():
             if type(v) is _ndarray:
-                out[k] = v.take(index, 0) if take else v[index]
+                # take() beats fancy indexing on 2-D+ arrays, not on 1-D ones
+                out[k] = v.take(index, 0) if take and v.ndim > 1 else v[index]
             elif isinstance(v, Batch):
                 vd = v.__dict__
                 out[k] = _from_dict(type(v), _index_dict(vd, index, take) if vd else {})
@@ -225,44 +128,6 @@ def _min_len(d: dict[str, Any], prefix: str = "") -> int | None:
     return best
 
 
-def _leaf_shapes(d: dict[str, Any], out: list[tuple[int, ...]]) -> None:
-    for v in d.values():
-        if isinstance(v, Batch):
-            _leaf_shapes(v.__dict__, out)
-        elif v is not None:
-            out.append(tuple(getattr(v, "shape", ())))
-
-
-def _leaf_repr(v: Any) -> str:
-    if isinstance(v, np.number | np.bool_):
-        return str(v)  # the spec prints ``step: 0``, not ``np.int64(0)``
-    if isinstance(v, np.generic):
-        return repr(v.item())
-    return repr(v)
-
-
-def _format(b: Batch, level: int) -> str:
-    d = b.__dict__
-    name = type(b).__name__
-    if not d:
-        return f"{name}()"
-    pad = "    " * (level + 1)
-    parts = [f"{name}(\n"]
-    for k, v in d.items():
-        if isinstance(v, Batch):
-            text = _format(v, level + 1)
-        else:
-            text = _leaf_repr(v)
-            if "\n" in text:
-                # keep continuation lines inside this block, aligned after "key: "
-                first, *rest = text.split("\n")
-                cont = pad + " " * (len(k) + 2)
-                text = "\n".join([first, *(cont + line if line else "" for line in rest)])
-        parts.append(f"{pad}{k}: {text},\n")
-    parts.append("    " * level + ")")
-    return "".join(parts)
-
-
 class Batch:
     """A tree of arrays sharing a leading row axis, with attribute access.
 
@@ -292,59 +157,81 @@ class Batch:
 
     __hash__: ClassVar[None] = None  # type: ignore[assignment]
 
-    def __init__(
-        self,
-        batch_dict: Mapping[str, Any] | Batch | Sequence[Mapping[str, Any] | Batch] | None = None,
-        copy: bool = False,
-        **kwargs: Any,
-    ) -> None:
-        if batch_dict is not None:
-            self._init_from(batch_dict, copy)
-            if kwargs:
-                self.__dict__.update(_convert_mapping(type(self), kwargs, copy))
-            return
-        if not kwargs:
-            return
-        cls = type(self)
-        # Hot path: convert ``kwargs`` (a fresh dict we own) in place and adopt it.
-        if cls is not Batch or not _VALID_KEYS.issuperset(kwargs):
-            _check_keys(cls, kwargs)
-        if copy:
-            for k, v in kwargs.items():
-                kwargs[k] = _convert(k, v, True)
-        else:
+    if TYPE_CHECKING:
+
+        def __init__(
+            self,
+            batch_dict: Mapping[str, Any]
+            | Batch
+            | Sequence[Mapping[str, Any] | Batch]
+            | None = None,
+            copy: bool = False,
+            **kwargs: Any,
+        ) -> None: ...
+
+    else:
+
+        def __init__(self, *args, **kwargs):
+            # Hot path (one env step): only keyword data with known-good keys.
+            # ``*args`` avoids CPython binding named parameters, which costs
+            # more than the rest of this loop; "copy" and "batch_dict" are
+            # never in _VALID_KEYS, so they always take the general path.
+            if args or type(self) is not Batch or not _VALID_KEYS.issuperset(kwargs):
+                self._init_general(args, kwargs)
+                return
+            # ``kwargs`` is a fresh dict we own: convert in place and adopt it.
             for k, v in kwargs.items():
                 t = type(v)
                 if t is _ndarray:
                     if v.dtype is _OBJ:
-                        kwargs[k] = _convert(k, v, False)
+                        kwargs[k] = _conv.convert(k, v, False)
                 elif t in _FAST_SCALARS:
-                    kwargs[k] = np.array(v)
-                elif t is Batch:
-                    pass
-                elif t is dict and not v:
-                    kwargs[k] = _new(Batch)
-                else:
-                    kwargs[k] = _convert(k, v, False)
-        _set(self, "__dict__", kwargs)
+                    kwargs[k] = _array(v)
+                elif t is dict:
+                    kwargs[k] = (
+                        _from_dict(Batch, _conv.convert_mapping(Batch, v, False))
+                        if v
+                        else _new(Batch)
+                    )
+                elif t is not Batch:
+                    kwargs[k] = _conv.convert(k, v, False)
+            _set(self, "__dict__", kwargs)
 
-    def _init_from(self, batch_dict: Any, copy: bool) -> None:
+    def _init_general(self, args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+        """``__init__`` with positional arguments, ``copy`` or an unchecked key."""
+        if len(args) > 2:
+            raise TypeError(f"Batch() takes at most 2 positional arguments ({len(args)} given)")
+        batch_dict = args[0] if args else None
+        copy = args[1] if len(args) > 1 else False
+        if "batch_dict" in kwargs:
+            if args:
+                raise TypeError("Batch() got multiple values for argument 'batch_dict'")
+            batch_dict = kwargs.pop("batch_dict")
+        if "copy" in kwargs:
+            if len(args) > 1:
+                raise TypeError("Batch() got multiple values for argument 'copy'")
+            copy = kwargs.pop("copy")
+        data: dict[str, Any] = {}
+        if batch_dict is not None:
+            data.update(self._data_from(batch_dict, bool(copy)))
+        if kwargs:
+            data.update(_conv.convert_mapping(type(self), kwargs, bool(copy)))
+        _set(self, "__dict__", data)
+
+    def _data_from(self, batch_dict: Any, copy: bool) -> dict[str, Any]:
         if isinstance(batch_dict, Batch):
-            self.__dict__.update(_convert_mapping(type(self), batch_dict.__dict__, copy))
-        elif isinstance(batch_dict, Mapping):
-            self.__dict__.update(_convert_mapping(type(self), batch_dict, copy))
-        elif isinstance(batch_dict, list | tuple | _ndarray):
+            return _conv.convert_mapping(type(self), batch_dict.__dict__, copy)
+        if isinstance(batch_dict, Mapping):
+            return _conv.convert_mapping(type(self), batch_dict, copy)
+        if isinstance(batch_dict, list | tuple | _ndarray):
             items = list(batch_dict)
-            if not _all_mappings(items):
+            if not _conv.all_mappings(items):
                 raise TypeError("a list/tuple batch_dict must hold only dicts or Batches")
-            if items:
-                # ``stack`` always builds new arrays, so ``copy`` needs no extra work.
-                self.__dict__.update(_ops.stack_dicts(items, 0))
-        else:
-            raise TypeError(
-                "batch_dict must be a dict, a Batch or a list of them, "
-                f"got {type(batch_dict).__name__}"
-            )
+            # ``stack`` always builds new arrays, so ``copy`` needs no extra work.
+            return _ops.stack_dicts(items, 0) if items else {}
+        raise TypeError(
+            f"batch_dict must be a dict, a Batch or a list of them, got {type(batch_dict).__name__}"
+        )
 
     @classmethod
     def _from_dict(cls: type[_B], d: dict[str, Any]) -> _B:
@@ -365,12 +252,12 @@ class Batch:
     def __setattr__(self, key: str, value: Any) -> None:
         """Set ``self.key = value``, converting ``value`` like the constructor."""
         if type(self) is not Batch or key not in _VALID_KEYS:
-            _check_keys(type(self), (key,))
+            _conv.check_keys(type(self), (key,))
         t = type(value)
         if (t is _ndarray and value.dtype is not _OBJ) or t is Batch:
             self.__dict__[key] = value
         else:
-            self.__dict__[key] = _convert(key, value, False)
+            self.__dict__[key] = _conv.convert(key, value, False)
 
     def __delattr__(self, key: str) -> None:
         try:
@@ -456,7 +343,7 @@ class Batch:
         [3, 4]
         """
         shapes: list[tuple[int, ...]] = []
-        _leaf_shapes(self.__dict__, shapes)
+        _conv.leaf_shapes(self.__dict__, shapes)
         if not shapes:
             return []
         common: list[int] = []
@@ -503,9 +390,9 @@ class Batch:
         cls = type(self)
         if other is not None:
             src = other.__dict__ if isinstance(other, Batch) else other
-            self.__dict__.update(_convert_mapping(cls, src, False))
+            self.__dict__.update(_conv.convert_mapping(cls, src, False))
         if kwargs:
-            self.__dict__.update(_convert_mapping(cls, kwargs, False))
+            self.__dict__.update(_conv.convert_mapping(cls, kwargs, False))
 
     def is_empty(self, recurse: bool = False) -> bool:
         """True if there are no keys; with ``recurse``, also if every value is an empty Batch.
@@ -523,7 +410,7 @@ class Batch:
         return all(isinstance(v, Batch) and v.is_empty(recurse=True) for v in d.values())
 
     def __repr__(self) -> str:
-        return _format(self, 0)
+        return _conv.format_batch(self, 0)
 
     __str__ = __repr__
 
@@ -531,7 +418,7 @@ class Batch:
         """Exact structural equality: same keys everywhere and equal leaves (NaN == NaN)."""
         if not isinstance(other, Batch):
             return NotImplemented
-        return _ops.tree_equal(self.__dict__, other.__dict__)
+        return _tree.tree_equal(self.__dict__, other.__dict__)
 
     def copy(self: _B, deep: bool = True) -> _B:
         """A new Batch tree; ``deep`` also copies the arrays, else they are shared.
@@ -542,13 +429,13 @@ class Batch:
         >>> a.copy().x is a.x, a.copy(deep=False).x is a.x
         (False, True)
         """
-        return _ops.copy_tree(self, deep, None)
+        return _tree.copy_tree(self, deep, None)
 
     def __copy__(self: _B) -> _B:
-        return _ops.copy_tree(self, False, None)
+        return _tree.copy_tree(self, False, None)
 
     def __deepcopy__(self: _B, memo: dict[int, Any]) -> _B:
-        return _ops.copy_tree(self, True, memo)
+        return _tree.copy_tree(self, True, memo)
 
     def to_dict(self, recurse: bool = True, *, recursive: bool | None = None) -> dict[str, Any]:
         """A dict of the data; nested Batches become dicts when ``recurse``.
@@ -591,7 +478,7 @@ class Batch:
                 return
             raise ValueError(f"split size must be a positive int or -1, got {size!r}")
         # The legacy global RNG on purpose: ``np.random.seed`` seeds it, as in Tianshou.
-        order = np.random.permutation(length) if shuffle else np.arange(length)  # noqa: NPY002
+        order = np.random.permutation(length) if shuffle else np.arange(length)
         merge_last = merge_last and length % size > 0
         for start in range(0, length, size):
             if merge_last and start + 2 * size >= length:
@@ -620,11 +507,11 @@ class Batch:
         an empty Batch there) is filled with zeros (None for object dtype) in
         their rows; this needs ``axis=0``.
         """
-        items = [self, *batches] if self.__dict__ else list(batches)
-        data = _ops.stack_dicts(items, axis)
-        if data or items:
-            self.__dict__.clear()
-            self.__dict__.update(data)
+        if not _conv.has_data(batches):
+            return
+        data = _ops.stack_dicts([self, *batches] if self.__dict__ else batches, axis)
+        self.__dict__.clear()
+        self.__dict__.update(data)
 
     @staticmethod
     def cat(batches: Sequence[Mapping[str, Any] | Batch]) -> Batch:
@@ -648,8 +535,9 @@ class Batch:
         """
         if isinstance(batches, Mapping | Batch):
             batches = [batches]
-        items = [self, *batches] if self.__dict__ else list(batches)
-        data = _ops.cat_dicts(items)
+        if not _conv.has_data(batches):
+            return
+        data = _ops.cat_dicts([self, *batches] if self.__dict__ else batches)
         self.__dict__.clear()
         self.__dict__.update(data)
 
@@ -661,7 +549,7 @@ class Batch:
 
     def to_numpy_(self) -> None:
         """Turn every torch tensor into a NumPy array, in place."""
-        _ops.to_numpy_inplace(self)
+        _tree.to_numpy_inplace(self)
 
     def to_torch(self: _B, dtype: Any = None, device: Any = "cpu") -> _B:
         """A deep copy with every array turned into a torch tensor; see :meth:`to_torch_`."""
@@ -674,7 +562,7 @@ class Batch:
 
         Raises ImportError if torch is not installed.
         """
-        _ops.to_torch_inplace(self, dtype, device)
+        _tree.to_torch_inplace(self, dtype, device)
 
     def isnull(self: _B) -> _B:
         """Same tree with bool arrays: NaN (floats) or None/NaN (objects) is True.
@@ -684,23 +572,23 @@ class Batch:
         >>> Batch(a=np.array([1.0, np.nan])).isnull().a
         array([False,  True])
         """
-        return _ops.isnull(self)
+        return _tree.isnull(self)
 
     def hasnull(self) -> bool:
         """True if any leaf holds a null (see :meth:`isnull`)."""
-        return _ops.hasnull(self.__dict__)
+        return _tree.hasnull(self.__dict__)
 
     def dropnull(self: _B) -> _B:
         """The rows where no leaf holds a null (leaves that are None are ignored)."""
-        return _ops.dropnull(self)
+        return _tree.dropnull(self)
 
     def apply_values_transform(self: _B, values_transform: Any, inplace: bool = False) -> _B | None:
         """Apply ``values_transform`` to every leaf; a new tree unless ``inplace``."""
-        return _ops.apply_values(self, values_transform, inplace)
+        return _tree.apply_values(self, values_transform, inplace)
 
     def empty_(self: _B, index: IndexType | None = None) -> _B:
         """Zero the rows ``index`` (all rows if None) of every leaf in place; returns self."""
-        _ops.empty_inplace(self, index)
+        _tree.empty_inplace(self, index)
         return self
 
     @staticmethod
@@ -709,43 +597,57 @@ class Batch:
         return batch.copy(deep=True).empty_(index)
 
     def __add__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "add", False)
+        return _tree.binary(self, other, "add", False)
 
     def __sub__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "sub", False)
+        return _tree.binary(self, other, "sub", False)
 
     def __mul__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "mul", False)
+        return _tree.binary(self, other, "mul", False)
 
     def __truediv__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "truediv", False)
+        return _tree.binary(self, other, "truediv", False)
 
     def __radd__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "radd", False)
+        return _tree.binary(self, other, "radd", False)
 
     def __rsub__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "rsub", False)
+        return _tree.binary(self, other, "rsub", False)
 
     def __rmul__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "rmul", False)
+        return _tree.binary(self, other, "rmul", False)
 
     def __rtruediv__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "rtruediv", False)
+        return _tree.binary(self, other, "rtruediv", False)
 
     def __iadd__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "add", True)
+        return _tree.binary(self, other, "add", True)
 
     def __isub__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "sub", True)
+        return _tree.binary(self, other, "sub", True)
 
     def __imul__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "mul", True)
+        return _tree.binary(self, other, "mul", True)
 
     def __itruediv__(self: _B, other: Any) -> _B:
-        return _ops.binary(self, other, "truediv", True)
+        return _tree.binary(self, other, "truediv", True)
 
 
-_reserved_names(Batch)
-
-# At the end on purpose: _batch_ops imports Batch from this module.
+# At the end on purpose: the helper modules import Batch from this one.
+from replaybuf import _batch_convert as _conv  # noqa: E402
 from replaybuf import _batch_ops as _ops  # noqa: E402
+from replaybuf import _batch_tree as _tree  # noqa: E402
+
+_conv.reserved_names(Batch)
+
+
+def _documented_init(
+    self: Batch,
+    batch_dict: Mapping[str, Any] | Batch | Sequence[Mapping[str, Any] | Batch] | None = None,
+    copy: bool = False,
+    **kwargs: Any,
+) -> None: ...
+
+
+# help() and IDEs show the real parameters, not the hot path's (*args, **kwargs).
+Batch.__init__.__signature__ = inspect.signature(_documented_init)  # type: ignore[attr-defined]

@@ -1,0 +1,188 @@
+"""Key checks, value conversion and text output for :class:`replaybuf.batch.Batch`.
+
+The general (slower) paths behind the constructor, ``__setattr__`` and
+``update``; the constructor's own loop handles the common value types itself.
+"""
+
+from __future__ import annotations
+
+import copy as _copy
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from replaybuf.batch import (
+    _FAST_SCALARS,
+    _OBJ,
+    _VALID_KEYS,
+    _VALID_KEYS_MAX,
+    Batch,
+    _ndarray,
+    _new,
+    _torch_tensor_type,
+)
+
+_SCALARS = (bool, int, float, complex, str, bytes, np.generic)
+
+
+def is_blank(v: Any) -> bool:
+    """None or a Batch without any leaf: a placeholder, not data."""
+    return v is None or (isinstance(v, Batch) and v.is_empty(recurse=True))
+
+
+def shape_of(v: Any) -> tuple[int, ...]:
+    return tuple(getattr(v, "shape", ()))
+
+
+def import_torch() -> Any:
+    """Import torch, or raise ImportError telling how to install it."""
+    try:
+        import torch
+    except ImportError as exc:
+        raise ImportError(
+            'this Batch operation needs PyTorch: pip install "replaybuf[torch]"'
+        ) from exc
+    return torch
+
+
+def is_tensor(value: Any) -> bool:
+    tensor = _torch_tensor_type()
+    return tensor is not None and isinstance(value, tensor)
+
+
+def check_keys(cls: type, keys: Any) -> None:
+    """Raise ValueError for the first key that is not a valid Batch key."""
+    reserved = reserved_names(cls)
+    for key in keys:
+        if not isinstance(key, str):
+            raise ValueError(f"Batch keys must be str, got {key!r} of type {type(key).__name__}")
+        if key.startswith("_"):
+            raise ValueError(f"Batch key {key!r} must not start with '_'")
+        if key in reserved:
+            raise ValueError(
+                f"Batch key {key!r} would shadow the Batch attribute {cls.__name__}.{key}; "
+                "use another name"
+            )
+        # "batch_dict" must keep taking the general path of __init__
+        if cls is Batch and key != "batch_dict" and len(_VALID_KEYS) < _VALID_KEYS_MAX:
+            _VALID_KEYS.add(key)
+
+
+def reserved_names(cls: type) -> frozenset[str]:
+    names: frozenset[str] | None = cls.__dict__.get("_reserved_names_")
+    if names is None:
+        names = frozenset(n for n in dir(cls) if not n.startswith("_"))
+        type.__setattr__(cls, "_reserved_names_", names)
+    return names
+
+
+def convert(key: str, value: Any, copy: bool) -> Any:
+    """Turn one user value into a Batch leaf or nested Batch (the general path)."""
+    if isinstance(value, _ndarray):
+        if value.dtype.kind == "O":
+            if value.ndim >= 1 and len(value) > 0 and all_mappings(value):
+                return Batch.stack(list(value))
+            return _copy.deepcopy(value) if copy else value
+        return value.copy() if copy else value
+    if isinstance(value, Batch):
+        return value.copy(deep=True) if copy else value
+    if isinstance(value, Mapping):
+        if not value:
+            return _new(Batch)
+        return Batch._from_dict(convert_mapping(Batch, value, copy))
+    if value is None:
+        return None
+    if isinstance(value, _SCALARS):
+        return np.array(value)
+    if isinstance(value, list | tuple):
+        if value and all_mappings(value):
+            return Batch.stack(value)
+        try:
+            arr = np.array(value)
+        except ValueError as exc:
+            raise ValueError(
+                f"Batch key {key!r}: cannot make an array of this {type(value).__name__} "
+                f"(ragged nested sequence?): {exc}"
+            ) from exc
+        if arr.dtype.kind == "O":
+            raise TypeError(
+                f"Batch key {key!r}: the {type(value).__name__} holds elements NumPy can only "
+                "store as objects; pass an explicit np.array(..., dtype=object) if intended"
+            )
+        return arr
+    if is_tensor(value):
+        return value.clone() if copy else value
+    raise TypeError(
+        f"Batch key {key!r}: unsupported value of type {type(value).__name__}; "
+        "use an array, a scalar, a list, a dict or a Batch"
+    )
+
+
+def has_data(batches: Any) -> bool:
+    """Whether any of ``batches`` has a key (non-Batch items count: they error later)."""
+    return any(not isinstance(b, Mapping | Batch) or len(b.keys()) > 0 for b in batches)
+
+
+def all_mappings(values: Any) -> bool:
+    return all(isinstance(v, Mapping | Batch) for v in values)
+
+
+def convert_mapping(cls: type, src: Mapping[Any, Any], copy: bool) -> dict[str, Any]:
+    """Validate keys and convert values of ``src`` into a fresh data dict."""
+    if cls is not Batch or not _VALID_KEYS.issuperset(src):
+        check_keys(cls, src)
+    if copy:
+        return {k: convert(k, v, True) for k, v in src.items()}
+    out: dict[str, Any] = {}
+    for k, v in src.items():
+        t = type(v)
+        if t is _ndarray:
+            out[k] = v if v.dtype is not _OBJ else convert(k, v, False)
+        elif t in _FAST_SCALARS:
+            out[k] = np.array(v)
+        elif t is Batch:
+            out[k] = v
+        elif t is dict and not v:
+            out[k] = _new(Batch)
+        else:
+            out[k] = convert(k, v, False)
+    return out
+
+
+def leaf_shapes(d: dict[str, Any], out: list[tuple[int, ...]]) -> None:
+    for v in d.values():
+        if isinstance(v, Batch):
+            leaf_shapes(v.__dict__, out)
+        elif v is not None:
+            out.append(tuple(getattr(v, "shape", ())))
+
+
+def _leaf_repr(v: Any) -> str:
+    if isinstance(v, np.number | np.bool_):
+        return str(v)  # the spec prints ``step: 0``, not ``np.int64(0)``
+    if isinstance(v, np.generic):
+        return repr(v.item())
+    return repr(v)
+
+
+def format_batch(b: Batch, level: int) -> str:
+    d = b.__dict__
+    name = type(b).__name__
+    if not d:
+        return f"{name}()"
+    pad = "    " * (level + 1)
+    parts = [f"{name}(\n"]
+    for k, v in d.items():
+        if isinstance(v, Batch):
+            text = format_batch(v, level + 1)
+        else:
+            text = _leaf_repr(v)
+            if "\n" in text:
+                # keep continuation lines inside this block, aligned after "key: "
+                first, *rest = text.split("\n")
+                cont = pad + " " * (len(k) + 2)
+                text = "\n".join([first, *(cont + line if line else "" for line in rest)])
+        parts.append(f"{pad}{k}: {text},\n")
+    parts.append("    " * level + ")")
+    return "".join(parts)
