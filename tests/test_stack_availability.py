@@ -1,4 +1,4 @@
-"""sample_avail's incremental index agrees with the direct O(n) definition, stream included."""
+"""Frame stacks: sample_avail's incremental index and the rebuilt obs_next, against definitions."""
 
 from __future__ import annotations
 
@@ -54,3 +54,35 @@ def test_available_matches_definition(
     reference = buf._rng.choice(expected, 25) if expected.size else np.zeros(0, dtype=np.int64)
     assert np.array_equal(drawn, reference)
     assert sorted(buf.sample_indices(None).tolist()) == sorted(expected.tolist())
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    lanes=st.integers(1, 3),
+    cap=st.integers(1, 8),
+    stack_num=st.integers(2, 4),
+    ends=st.lists(st.booleans(), max_size=40),
+)
+def test_obs_next_stack_is_the_stack_at_next(
+    lanes: int, cap: int, stack_num: int, ends: list[bool]
+) -> None:
+    buf = VectorReplayBuffer(lanes * cap, lanes, stack_num=stack_num, ignore_obs_next=True)
+    for t, end in enumerate(ends):
+        lane = t % lanes
+        buf.add(
+            dict(
+                obs=np.array([[t, -t]]),
+                act=np.zeros(1, dtype=np.int64),
+                rew=np.ones(1),
+                terminated=np.array([end]),
+                truncated=np.zeros(1, dtype=bool),
+            ),
+            buffer_ids=[lane],
+        )
+    slots = buf.sample_indices(0)
+    if slots.size == 0:
+        return
+    batch = buf[slots]
+    expected = buf.get(buf.next(slots), "obs")
+    assert batch.obs_next.shape == (slots.size, stack_num, 2)
+    assert np.array_equal(batch.obs_next, expected)

@@ -20,6 +20,7 @@ from typing import Any, TypeAlias
 
 import numpy as np
 
+from replaybuf import _outpool
 from replaybuf.batch import Batch
 
 Node: TypeAlias = "np.ndarray | dict[str, Node]"
@@ -216,7 +217,7 @@ class ColumnStorage:
 
     def _fast_specs(self, keys: tuple[str, ...], rows: int | None) -> list[tuple[Any, ...]] | None:
         """Per key of ``keys``: (column, expected shape, dtype, scalar types, nested schema)."""
-        specs = []
+        specs: list[tuple[Any, ...]] = []
         for key in keys:
             spec = self._schema.get(key)
             if spec is None:
@@ -404,7 +405,11 @@ def _gather(node: Node, index: Any) -> np.ndarray | Batch:
     if isinstance(node, dict):
         return Batch._from_dict({k: _gather(v, index) for k, v in node.items()})
     if type(index) is np.ndarray:
-        # take() is several times faster than fancy indexing for row gathers
+        # take() is several times faster than fancy indexing for row gathers.
+        shape = index.shape + node.shape[1:]
+        if _outpool.pooled(shape, node.dtype):
+            # mode="clip" avoids take's buffered path with out= (slots are in range)
+            return node.take(index, axis=0, out=_outpool.empty(shape, node.dtype), mode="clip")
         return node.take(index, axis=0)
     return node[index]
 

@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from replaybuf import _outpool
 from replaybuf._avail import StackAvailability
 from replaybuf._lanes import LaneState
 from replaybuf._lazy import kernels
@@ -50,7 +51,7 @@ _BOOL = np.dtype(bool)
 def _flag(value: Any, key: str) -> bool:
     kind = type(value)
     if kind is bool:
-        return value  # type: ignore[no-any-return]
+        return bool(value)
     if kind is np.ndarray and value.dtype is _BOOL and value.shape == ():
         return bool(value)
     arr = as_leaf(value, key)
@@ -600,10 +601,12 @@ class ReplayBuffer:
         matrix = self._stack_slots(slots) if stacked and "obs" in tree else None
         for key in self._reserved_keys:
             if key == "obs_next" and not self._save_obs_next:
-                if "obs" in tree:
-                    out[key] = self._rebuilt_obs_next(slots)
-                else:
+                if "obs" not in tree:
                     out[key] = Batch()
+                elif matrix is not None and np.ndim(slots) == 1 and type(out["obs"]) is np.ndarray:
+                    out[key] = self._shifted_obs_next(slots, out["obs"])
+                else:
+                    out[key] = self._rebuilt_obs_next(slots)
             elif key in tree:
                 if matrix is not None and key in ("obs", "obs_next"):
                     out[key] = storage.gather(key, matrix)
@@ -622,6 +625,24 @@ class ReplayBuffer:
         arr = np.asarray(slots, dtype=np.int64)
         flat = kernels().stack_index(arr.reshape(-1), n, *self._nav_args())
         return flat.reshape((*arr.shape, n))
+
+    def _shifted_obs_next(self, slots: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """Stacked obs_next from the stacked obs: the next stack is this one shifted by a frame.
+
+        (When ``next(i) != i``, ``prev(next(i)) == i``.) So only one new frame per
+        row is read from the buffer; rows at an episode end repeat their obs.
+        """
+        flat = np.asarray(slots, dtype=np.int64).reshape(-1)
+        nxt = kernels().next_index(flat, *self._nav_args())
+        column = self._storage.tree["obs"]
+        assert isinstance(column, np.ndarray)
+        out = _outpool.empty(obs.shape, obs.dtype)
+        out[:, :-1] = obs[:, 1:]
+        column.take(nxt, axis=0, out=out[:, -1], mode="clip")
+        same = nxt == flat
+        if same.any():
+            out[same] = obs[same]
+        return out
 
     def _rebuilt_obs_next(self, slots: Any) -> Any:
         arr = np.asarray(slots, dtype=np.int64)
