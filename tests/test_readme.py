@@ -30,4 +30,4 @@ def test_readme_examples_run() -> None:
     assert len(blocks) >= 8
     namespace: dict[str, object] = {}
     for block in blocks:
-        exec(compile(block, str(README), "exec"), namespace)  # noqa: S102
+        exec(compile(block, str(README), "exec"), namespace)

@@ -16,7 +16,11 @@ from replaybuf._lazy import kernels
     cap=st.integers(1, 8),
     stack_num=st.integers(2, 5),
     steps=st.lists(
-        st.tuples(st.permutations(range(3)), st.integers(1, 3), st.lists(st.booleans(), min_size=3, max_size=3)),
+        st.tuples(
+            st.permutations(range(3)),
+            st.integers(1, 3),
+            st.lists(st.booleans(), min_size=3, max_size=3),
+        ),
         max_size=40,
     ),
 )

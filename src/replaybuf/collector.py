@@ -1,0 +1,697 @@
+"""Collect transitions from Gymnasium environments into a replay buffer.
+
+:class:`Collector` steps a Gymnasium environment (a single ``Env`` or a
+``gymnasium.vector.VectorEnv``) with a policy and writes each environment's
+transitions into its own lane of a buffer, through
+``buffer.add(batch, buffer_ids=<ids of the envs that stepped>)``::
+
+    import gymnasium as gym
+    from replaybuf import VectorReplayBuffer
+    from replaybuf.collector import Collector
+
+    envs = gym.make_vec("CartPole-v1", num_envs=8, vectorization_mode="sync")
+    collector = Collector(None, envs, VectorReplayBuffer(20_000, 8))  # random actions
+    stats = collector.collect(n_step=10_000, reset_before_collect=True)
+    print(stats.n_collected_episodes, stats.returns_mean)
+
+Importing this module imports Gymnasium only where it is needed (when a
+collector is built), so that ``import replaybuf`` stays free of it.
+
+Decisions worth knowing
+-----------------------
+Autoreset.
+    Gymnasium vector environments reset finished sub-environments by
+    themselves, in one of three modes (``env.metadata["autoreset_mode"]``):
+
+    - ``NEXT_STEP`` (Gymnasium's default): the ``step()`` after an episode end
+      ignores the action and returns the reset observation. That step is no
+      transition: the collector neither stores nor counts it.
+    - ``SAME_STEP``: the step that ends an episode already returns the reset
+      observation; the real last observation is ``info["final_obs"]`` and the
+      step's info is ``info["final_info"]``. The collector stores
+      ``obs_next = final_obs`` (and the final info) and carries on from the
+      reset observation.
+    - ``DISABLED``: the collector resets finished sub-environments itself with
+      ``env.reset(options={"reset_mask": ...})``.
+
+    A single ``Env`` is treated as a vector of one environment that the
+    collector resets when its episode ends.
+
+Info.
+    A vector environment's info is a dict of arrays with one row per
+    sub-environment, each key ``k`` paired with a boolean mask ``_k`` that says
+    which rows hold it. The collector stores every numeric or boolean entry
+    (nested dicts too) *together with its mask*, rows selected for the
+    environments that stepped; entries of other types (objects, strings) and
+    ``final_obs``/``final_info`` themselves are dropped. A key that is absent
+    in one step reads as zeros with its mask ``False`` there (the buffer
+    zero-fills columns a write does not carry), so ``info._k`` always tells
+    whether ``info.k`` is real. A single ``Env``'s info is batched the same
+    way. Pass ``store_info=False`` to store no info at all.
+
+Counting.
+    ``collect(n_step=N)`` stops after the step in which at least ``N``
+    transitions have been stored. A vector environment steps all of its
+    sub-environments at once, so the count can pass ``N`` by up to
+    ``num_envs - 1``; the bogus autoreset steps of ``NEXT_STEP`` are not
+    counted.
+
+    ``collect(n_episode=N)`` gives each sub-environment a quota of episodes
+    (``N // num_envs``, the remainder one each to the first ones) and keeps
+    only the transitions of the quota's episodes: a sub-environment that has
+    finished its quota keeps stepping (a vector environment cannot step a
+    subset), but what it does is discarded. So the episodes returned are not
+    the ``N`` shortest ones that happened to finish first. Afterwards the
+    environments are reset, as the discarded steps left some of them in the
+    middle of an episode that the buffer does not hold. The one exception to
+    "exactly N": a sub-environment whose episode is under way in the buffer
+    (after an earlier ``n_step`` collection) always finishes that episode, and
+    gets quota first; when more of them are under way than ``N``, each still
+    finishes its episode and all of them are returned.
+
+Episode statistics.
+    The collector keeps each sub-environment's running return and length
+    between calls, so an episode that spans several ``collect()`` calls is
+    reported once, whole, by the call in which it ends.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, cast
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+
+    from replaybuf.buffer.base import ReplayBuffer
+
+__all__ = ["CollectStats", "Collector", "Policy"]
+
+# The default buffer's capacity (over all lanes) when none is given.
+DEFAULT_BUFFER_SIZE = 10_000
+
+_NEXT_STEP, _SAME_STEP, _DISABLED = "NextStep", "SameStep", "Disabled"
+_FINAL_KEYS = frozenset({"final_obs", "final_info", "_final_obs", "_final_info"})
+
+
+class Policy(Protocol):
+    """What a collector calls to act: ``policy(obs_batch, info) -> actions``.
+
+    ``obs_batch`` has a leading dimension of ``num_envs`` (a dict of such arrays
+    for dict observations); ``info`` is the info dict of the latest step or
+    reset, as the vector environment returned it. The result is an array (or
+    anything ``np.asarray`` takes, a CPU torch tensor included) with one
+    action per environment.
+    """
+
+    def __call__(self, obs: Any, info: Mapping[str, Any]) -> Any: ...
+
+
+@dataclass(frozen=True)
+class CollectStats:
+    """What one :meth:`Collector.collect` call did.
+
+    Attributes
+    ----------
+    n_collected_steps:
+        Transitions stored in the buffer.
+    n_collected_episodes:
+        Episodes that ended during the call (and were stored).
+    returns, lens:
+        Return and length of each of those episodes, in the order they ended;
+        an episode that began in an earlier call is counted whole.
+    returns_mean, returns_std, lens_mean, lens_std:
+        Their mean and standard deviation (NaN without episodes).
+    collect_time:
+        Wall-clock seconds the call took.
+    steps_per_s:
+        ``n_collected_steps / collect_time``.
+    """
+
+    n_collected_steps: int
+    n_collected_episodes: int
+    returns: np.ndarray = field(repr=False)
+    lens: np.ndarray = field(repr=False)
+    returns_mean: float
+    returns_std: float
+    lens_mean: float
+    lens_std: float
+    collect_time: float
+    steps_per_s: float
+
+    @classmethod
+    def from_episodes(
+        cls, n_steps: int, returns: list[float], lens: list[int], collect_time: float
+    ) -> CollectStats:
+        """Build the statistics from the raw per-episode numbers."""
+        rets = np.asarray(returns, dtype=np.float64)
+        lengths = np.asarray(lens, dtype=np.int64)
+        some = rets.size > 0
+        return cls(
+            n_collected_steps=int(n_steps),
+            n_collected_episodes=int(rets.size),
+            returns=rets,
+            lens=lengths,
+            returns_mean=float(rets.mean()) if some else float("nan"),
+            returns_std=float(rets.std()) if some else float("nan"),
+            lens_mean=float(lengths.mean()) if some else float("nan"),
+            lens_std=float(lengths.std()) if some else float("nan"),
+            collect_time=float(collect_time),
+            steps_per_s=float(n_steps / collect_time) if collect_time > 0 else float("nan"),
+        )
+
+
+class Collector:
+    """Step environments with a policy and store the transitions in a buffer.
+
+    Parameters
+    ----------
+    policy:
+        ``policy(obs_batch, info) -> actions`` (see :class:`Policy`), or None to
+        act uniformly at random from the action space.
+    env:
+        A ``gymnasium.Env`` (treated as one environment) or a
+        ``gymnasium.vector.VectorEnv`` such as ``SyncVectorEnv`` or
+        ``AsyncVectorEnv``, in any autoreset mode.
+    buffer:
+        Where transitions go; environment ``i`` writes to lane ``i``, so the
+        buffer needs at least ``num_envs`` lanes (a plain buffer has one).
+        None makes a :class:`~replaybuf.VectorReplayBuffer` of
+        ``max(DEFAULT_BUFFER_SIZE, num_envs)`` transitions with a lane per
+        environment.
+    exploration_noise:
+        Pass every action batch through ``policy.exploration_noise(actions,
+        obs_batch)`` before stepping (e.g. epsilon-greedy for training, while
+        an evaluation collector of the same policy acts greedily).
+    store_info:
+        Store the numeric entries of the environments' info (see the module
+        documentation); False stores an empty ``info``.
+
+    Raises
+    ------
+    ValueError
+        The buffer has fewer lanes than there are environments.
+    TypeError
+        ``env`` is not a Gymnasium environment, or ``exploration_noise`` is
+        asked of a policy without an ``exploration_noise`` method.
+
+    Examples
+    --------
+    >>> import gymnasium as gym
+    >>> envs = gym.make_vec("CartPole-v1", num_envs=2, vectorization_mode="sync")
+    >>> collector = Collector(None, envs)
+    >>> collector.reset_env(seed=0)
+    >>> stats = collector.collect(n_step=100)
+    >>> 100 <= stats.n_collected_steps == len(collector.buffer) < 102
+    True
+    """
+
+    def __init__(
+        self,
+        policy: Policy | Callable[[Any, Mapping[str, Any]], Any] | None,
+        env: gym.Env[Any, Any] | gym.vector.VectorEnv[Any, Any, Any],
+        buffer: ReplayBuffer | None = None,
+        exploration_noise: bool = False,
+        store_info: bool = True,
+    ) -> None:
+        import gymnasium as gym
+
+        if isinstance(env, gym.vector.VectorEnv):
+            self._env: Any = env
+        elif isinstance(env, gym.Env):
+            self._env = _OneEnv(env)
+        else:
+            raise TypeError(f"env must be a gymnasium Env or VectorEnv, got {type(env).__name__}")
+        self.env = env
+        self.env_num = int(self._env.num_envs)
+        self._mode = _autoreset_mode(self._env)
+        if buffer is None:
+            from replaybuf.buffer.manager import VectorReplayBuffer
+
+            buffer = VectorReplayBuffer(max(DEFAULT_BUFFER_SIZE, self.env_num), self.env_num)
+        if buffer.buffer_num < self.env_num:
+            raise ValueError(
+                f"the buffer has {buffer.buffer_num} lane(s) for {self.env_num} environments; "
+                "each environment needs a lane of its own (use a VectorReplayBuffer with "
+                f"buffer_num >= {self.env_num})"
+            )
+        if exploration_noise and not callable(getattr(policy, "exploration_noise", None)):
+            raise TypeError(
+                "exploration_noise=True needs a policy with an exploration_noise method"
+            )
+        self.policy = policy
+        self.buffer = buffer
+        self.exploration_noise = bool(exploration_noise)
+        self.store_info = bool(store_info)
+        # Observations of a vector env built with copy=False are overwritten by its next step.
+        self._copy_obs = (
+            isinstance(env, gym.vector.VectorEnv) and getattr(env.unwrapped, "copy", True) is False
+        )
+        self._all_ids = np.arange(self.env_num, dtype=np.int64)
+        self._obs: Any = None
+        self._info: dict[str, Any] = {}
+        self._pending = np.zeros(self.env_num, dtype=bool)
+        self._ep_rew = np.zeros(self.env_num, dtype=np.float64)
+        self._ep_len = np.zeros(self.env_num, dtype=np.int64)
+        self.collect_step = 0
+        self.collect_episode = 0
+        self.collect_time = 0.0
+
+    # -- resetting ----------------------------------------------------------------------------
+
+    def reset(
+        self,
+        reset_buffer: bool = True,
+        seed: int | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> None:
+        """Reset the environments, the lifetime counters and (by default) the buffer.
+
+        Parameters
+        ----------
+        reset_buffer:
+            Also empty the buffer.
+        seed, options:
+            Passed to the environments' ``reset`` (see :meth:`reset_env`).
+        """
+        if reset_buffer:
+            self.buffer.reset()
+            self._ep_len[:] = 0  # nothing is under way in an empty buffer
+        self.collect_step, self.collect_episode, self.collect_time = 0, 0, 0.0
+        self.reset_env(seed=seed, options=options)
+
+    def reset_env(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
+        """Reset every environment and the running episode statistics.
+
+        Parameters
+        ----------
+        seed:
+            Seed of the reset (a vector environment seeds sub-environment ``i``
+            with ``seed + i``); also seeds the action space that random actions
+            come from.
+        options:
+            Options for the environments' ``reset``.
+
+        Warns
+        -----
+        RuntimeWarning
+            When an episode is under way in the buffer: its last stored
+            transition is not marked done, so the buffer will join it to the
+            episode that follows in the same lane.
+        """
+        cut = np.flatnonzero(self._ep_len > 0)
+        if cut.size:
+            warnings.warn(
+                f"reset_env() cuts off the episodes under way in lanes {cut.tolist()}: their "
+                "last stored transitions are not marked done, so the buffer joins them to the "
+                "episodes that follow (reset the buffer too, or finish the episodes first)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        obs, info = self._env.reset(seed=seed, options=options)
+        if seed is not None:
+            self._env.action_space.seed(seed)
+        self._obs = _copy_tree(obs) if self._copy_obs else obs
+        self._info = info
+        self._pending[:] = False
+        self._ep_rew[:] = 0.0
+        self._ep_len[:] = 0
+
+    def close(self) -> None:
+        """Close the environment."""
+        self._env.close()
+
+    # -- collecting ---------------------------------------------------------------------------
+
+    def collect(
+        self,
+        n_step: int | None = None,
+        n_episode: int | None = None,
+        random: bool = False,
+        reset_before_collect: bool = False,
+        progress: bool = False,
+    ) -> CollectStats:
+        """Collect ``n_step`` transitions or ``n_episode`` episodes into the buffer.
+
+        Parameters
+        ----------
+        n_step:
+            Store at least this many transitions (at most ``num_envs - 1`` more).
+        n_episode:
+            Store exactly this many whole episodes, spread evenly over the
+            environments (see the module documentation for the one exception).
+        random:
+            Act uniformly at random instead of asking the policy.
+        reset_before_collect:
+            Reset the environments first (they are reset anyway if they never were).
+        progress:
+            Show a tqdm progress bar (needs tqdm: ``pip install "replaybuf[gym]"``).
+
+        Returns
+        -------
+        CollectStats
+            Counts, per-episode returns and lengths, and timing of this call.
+        """
+        if (n_step is None) == (n_episode is None):
+            raise ValueError(
+                f"pass exactly one of n_step and n_episode, got {n_step=}, {n_episode=}"
+            )
+        for name, value in (("n_step", n_step), ("n_episode", n_episode)):
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1
+            ):
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        bar = _progress_bar(n_step if n_step is not None else n_episode, n_step is None, progress)
+        start = time.perf_counter()
+        if reset_before_collect or self._obs is None:
+            self.reset_env()
+        try:
+            if n_step is not None:
+                steps, returns, lens = self._run(int(n_step), None, random, bar)
+            else:
+                assert n_episode is not None
+                try:
+                    steps, returns, lens = self._run(
+                        None, self._quotas(int(n_episode)), random, bar
+                    )
+                except BaseException:
+                    self._obs = None  # some envs are inside unstored episodes: reset next time
+                    raise
+                # Discarded steps left some environments inside episodes the buffer lacks.
+                self.reset_env()
+        finally:
+            if bar is not None:
+                bar.close()
+        elapsed = time.perf_counter() - start
+        self.collect_step += steps
+        self.collect_episode += len(returns)
+        self.collect_time += elapsed
+        return CollectStats.from_episodes(steps, returns, lens, elapsed)
+
+    def _quotas(self, n_episode: int) -> np.ndarray:
+        """Episodes each environment contributes: even shares, under-way episodes first."""
+        num = self.env_num
+        quota = np.full(num, n_episode // num, dtype=np.int64)
+        under_way = np.flatnonzero(self._ep_len > 0)
+        idle = np.flatnonzero(self._ep_len == 0)
+        extra = n_episode % num
+        for i in np.concatenate([under_way, idle])[:extra]:
+            quota[i] += 1
+        quota[under_way] = np.maximum(quota[under_way], 1)
+        return quota
+
+    def _actions(self, obs: Any, random: bool) -> Any:
+        if random or self.policy is None:
+            return self._env.action_space.sample()
+        act = self.policy(obs, self._info)
+        if self.exploration_noise:
+            act = cast(Any, self.policy).exploration_noise(act, obs)
+        act = _to_numpy(act)
+        if act.shape[:1] != (self.env_num,):
+            raise ValueError(
+                f"the policy returned actions of shape {act.shape} for {self.env_num} environments"
+            )
+        return act
+
+    def _run(
+        self, n_step: int | None, quota: np.ndarray | None, random: bool, bar: Any
+    ) -> tuple[int, list[float], list[int]]:
+        """The collection loop; returns (stored steps, episode returns, episode lengths)."""
+        env, buffer, mode = self._env, self.buffer, self._mode
+        all_ids = self._all_ids
+        active = np.ones(self.env_num, dtype=bool) if quota is None else quota > 0
+        returns: list[float] = []
+        lens: list[int] = []
+        steps = 0
+        while True:
+            obs = self._obs
+            act = self._actions(obs, random)
+            obs_next, rew, term, trunc, info = env.step(act)
+            if self._copy_obs:
+                obs_next = _copy_tree(obs_next)
+            rew = np.asarray(rew)
+            term = np.asarray(term, dtype=bool)
+            trunc = np.asarray(trunc, dtype=bool)
+            done = term | trunc
+            # Rows that are real transitions of an episode this buffer is recording.
+            valid = ~self._pending
+            store = valid & active
+            true_next = obs_next
+            step_info = info
+            if mode == _SAME_STEP and done.any():
+                true_next = _with_final_obs(obs_next, info, done)
+                step_info = _with_final_info(info, done)
+            if store.all():
+                ids: np.ndarray = all_ids
+                rows: Any = slice(None)
+            else:
+                ids = np.flatnonzero(store)
+                rows = ids
+            if ids.size:
+                batch = {
+                    "obs": _take(obs, rows),
+                    "act": _take(act, rows),
+                    "rew": _take(rew, rows),
+                    "terminated": term[rows],
+                    "truncated": trunc[rows],
+                    "obs_next": _take(true_next, rows),
+                    "info": _numeric_info(step_info, rows, self.env_num) if self.store_info else {},
+                }
+                buffer.add(batch, buffer_ids=ids)
+                steps += int(ids.size)
+            # Running statistics of the episodes being stored (not of discarded ones).
+            rew_total = rew.reshape(self.env_num, -1).sum(axis=1) if rew.ndim > 1 else rew
+            self._ep_rew[store] += rew_total[store]
+            self._ep_len[store] += 1
+            ended = done & valid
+            finished_before = len(returns)
+            if ended.any():
+                for i in np.flatnonzero(ended & store):
+                    returns.append(float(self._ep_rew[i]))
+                    lens.append(int(self._ep_len[i]))
+                    if quota is not None:
+                        quota[i] -= 1
+                        if quota[i] <= 0:
+                            active[i] = False
+                self._ep_rew[ended] = 0.0
+                self._ep_len[ended] = 0
+            if mode == _NEXT_STEP:
+                # The next step of an env that just ended is its reset, not a transition.
+                self._pending = ended
+            elif mode == _DISABLED and done.any():
+                obs_next, info = env.reset(options={"reset_mask": done.copy()})
+                if self._copy_obs:
+                    obs_next = _copy_tree(obs_next)
+            self._obs = obs_next
+            self._info = info
+            if bar is not None:
+                bar.update(ids.size if quota is None else len(returns) - finished_before)
+            if quota is None:
+                assert n_step is not None
+                if steps >= n_step:
+                    break
+            elif not active.any():
+                break
+        return steps, returns, lens
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(env_num={self.env_num}, autoreset={self._mode}, "
+            f"buffer={type(self.buffer).__name__}(maxsize={self.buffer.maxsize}))"
+        )
+
+
+# -- environments ----------------------------------------------------------------------------
+
+
+def _autoreset_mode(env: Any) -> str:
+    """The autoreset mode as a string; NEXT_STEP when the env does not say (gymnasium 1.0)."""
+    mode = getattr(env, "metadata", {}).get("autoreset_mode", _NEXT_STEP)
+    value = getattr(mode, "value", mode)
+    if value not in (_NEXT_STEP, _SAME_STEP, _DISABLED):
+        raise ValueError(f"unknown autoreset mode {mode!r}")
+    return str(value)
+
+
+class _OneEnv:
+    """A single ``gymnasium.Env`` seen as a vector of one, with autoreset disabled.
+
+    Only what :class:`Collector` uses: batched spaces, ``reset`` (with
+    ``options["reset_mask"]``) and ``step`` with batched inputs and outputs.
+    """
+
+    num_envs = 1
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": _DISABLED}
+
+    def __init__(self, env: Any) -> None:
+        from gymnasium.vector.utils import batch_space
+
+        self.env = env
+        self.unwrapped = env.unwrapped
+        self.single_action_space = env.action_space
+        self.single_observation_space = env.observation_space
+        self.action_space = batch_space(env.action_space, 1)
+        self.observation_space = batch_space(env.observation_space, 1)
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        options = dict(options) if options else {}
+        options.pop("reset_mask", None)  # one env: a partial reset is a reset
+        obs, info = self.env.reset(seed=seed, options=options or None)
+        return _batched(obs), _batched_info(info)
+
+    def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        obs, rew, term, trunc, info = self.env.step(_first(actions))
+        return (
+            _batched(obs),
+            np.array([rew]),
+            np.array([term], dtype=bool),
+            np.array([trunc], dtype=bool),
+            _batched_info(info),
+        )
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _batched(value: Any) -> Any:
+    # A copy: an env may hand out the same array again, changed, on its next step.
+    if isinstance(value, Mapping):
+        return {k: _batched(v) for k, v in value.items()}
+    return np.array(value)[None]
+
+
+def _first(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {k: _first(v) for k, v in value.items()}
+    return value[0]
+
+
+def _batched_info(info: Mapping[str, Any]) -> dict[str, Any]:
+    """A single env's info in the vector layout: arrays of one row plus ``_key`` masks."""
+    out: dict[str, Any] = {}
+    for key, value in info.items():
+        if isinstance(value, Mapping):
+            out[key] = _batched_info(value)
+        elif isinstance(value, bool | int | float | np.number | np.bool_ | np.ndarray):
+            out[key] = np.array(value)[None]
+        else:
+            arr = np.empty(1, dtype=object)
+            arr[0] = value
+            out[key] = arr
+        out["_" + key] = np.ones(1, dtype=bool)
+    return out
+
+
+# -- data helpers -----------------------------------------------------------------------------
+
+
+def _to_numpy(value: Any) -> np.ndarray:
+    if hasattr(value, "detach") and hasattr(value, "cpu"):
+        value = value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+def _take(value: Any, rows: Any) -> Any:
+    """Rows of an array, or of every array in a (nested) dict of arrays."""
+    if isinstance(value, Mapping):
+        return {k: _take(v, rows) for k, v in value.items()}
+    if isinstance(rows, slice):
+        return value
+    return value[rows]
+
+
+def _copy_tree(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {k: _copy_tree(v) for k, v in value.items()}
+    return np.array(value, copy=True)
+
+
+def _with_final_obs(obs: Any, info: Mapping[str, Any], done: np.ndarray) -> Any:
+    """SAME_STEP autoreset: the returned obs with ``info["final_obs"]`` put back where done."""
+    final = info.get("final_obs")
+    if final is None:
+        raise ValueError("a SAME_STEP vector env ended an episode without info['final_obs']")
+    out = _copy_tree(obs)
+    for i in np.flatnonzero(done):
+        _set_row(out, int(i), final[i])
+    return out
+
+
+def _set_row(dst: Any, i: int, value: Any) -> None:
+    if isinstance(dst, dict):
+        for k in dst:
+            _set_row(dst[k], i, value[k])
+    else:
+        dst[i] = value
+
+
+def _with_final_info(info: Mapping[str, Any], done: np.ndarray) -> dict[str, Any]:
+    """SAME_STEP autoreset: rows that ended take their info from ``info["final_info"]``."""
+    final = info.get("final_info")
+    top = {k: v for k, v in info.items() if k not in _FINAL_KEYS}
+    if not isinstance(final, Mapping):
+        return top
+    return _merge_rows(top, final, done)
+
+
+def _merge_rows(top: Mapping[str, Any], final: Mapping[str, Any], rows: np.ndarray) -> dict:
+    out: dict[str, Any] = {}
+    for key in [*top, *(k for k in final if k not in top)]:
+        a, b = top.get(key), final.get(key)
+        if isinstance(a, Mapping) or isinstance(b, Mapping):
+            out[key] = _merge_rows(
+                a if isinstance(a, Mapping) else {}, b if isinstance(b, Mapping) else {}, rows
+            )
+            continue
+        if (
+            a is not None
+            and b is not None
+            and (
+                not isinstance(a, np.ndarray) or not isinstance(b, np.ndarray) or a.shape != b.shape
+            )
+        ):
+            out[key] = a  # incompatible layouts: keep the top level's
+            continue
+        base = np.array(a if a is not None else np.zeros_like(b), copy=True)
+        if b is not None:
+            base[rows] = b[rows]
+        else:
+            base[rows] = None if base.dtype.kind == "O" else 0
+        out[key] = base
+    return out
+
+
+def _numeric_info(info: Mapping[str, Any], rows: Any, num: int) -> dict[str, Any]:
+    """The numeric and boolean entries of a vector info (masks included), at ``rows``."""
+    out: dict[str, Any] = {}
+    for key, value in info.items():
+        if key in _FINAL_KEYS:
+            continue
+        if isinstance(value, Mapping):
+            sub = _numeric_info(value, rows, num)
+            if sub:
+                out[key] = sub
+        elif (
+            isinstance(value, np.ndarray)
+            and value.dtype.kind in "biuf"
+            and value.shape[:1] == (num,)
+        ):
+            out[key] = value if isinstance(rows, slice) else value[rows]
+    return out
+
+
+def _progress_bar(total: int | None, episodes: bool, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError as exc:  # pragma: no cover - tqdm comes with the gym extra
+        raise ModuleNotFoundError('progress=True needs tqdm: pip install "replaybuf[gym]"') from exc
+    return tqdm(total=total, unit="ep" if episodes else "step", dynamic_ncols=True, leave=False)

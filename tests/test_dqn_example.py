@@ -1,0 +1,119 @@
+"""examples/dqn_cartpole.py: a tiny run works, and its n-step targets are right."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import re
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("gymnasium")
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "dqn_cartpole.py"
+
+
+def load_example() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("dqn_cartpole", EXAMPLE)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_tiny_run_prints_progress() -> None:
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(EXAMPLE),
+            "--total-steps",
+            "400",
+            "--learning-starts",
+            "100",
+            "--eval-every",
+            "200",
+            "--eval-episodes",
+            "2",
+            "--eval-envs",
+            "2",
+            "--envs",
+            "2",
+            "--batch-size",
+            "32",
+            "--updates",
+            "2",
+            "--collect-steps",
+            "8",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    progress = re.findall(r"^step\s+(\d+) .*eval return\s+([\d.]+)", proc.stdout, re.M)
+    assert len(progress) == 2, proc.stdout
+    assert [int(s) for s, _ in progress] == sorted(int(s) for s, _ in progress)
+    assert re.search(r"target 475: eval return [\d.]+ after \d+ steps", proc.stdout)
+    assert "Traceback" not in proc.stderr
+
+
+def test_n_step_targets() -> None:
+    dqn = load_example()
+    from replaybuf import PrioritizedVectorReplayBuffer
+
+    args = dqn.parse_args(["--n-step", "3", "--gamma", "0.5", "--envs", "2"])
+    buf = PrioritizedVectorReplayBuffer(20, 2, alpha=0.6, beta=0.4)
+    # Lane 0: rewards 1, 2, 4 (terminated), 8, 16 (under way); lane 1: 1, 1 (truncated).
+    for lane, rew, term, trunc in [
+        (0, 1.0, False, False),
+        (0, 2.0, False, False),
+        (0, 4.0, True, False),
+        (0, 8.0, False, False),
+        (0, 16.0, False, False),
+        (1, 1.0, False, False),
+        (1, 1.0, False, True),
+    ]:
+        buf.add(
+            {
+                "obs": np.zeros((1, 4), np.float32),
+                "act": np.array([0]),
+                "rew": np.array([rew]),
+                "terminated": np.array([term]),
+                "truncated": np.array([trunc]),
+                "obs_next": np.zeros((1, 4), np.float32),
+            },
+            buffer_ids=[lane],
+        )
+    learner = dqn.Learner(dqn.QNet(4, 2, 8), buf, args)
+    idx = np.array([0, 1, 3, 4, 10, 11])
+    ret, last, disc = learner.n_step_targets(idx)
+    np.testing.assert_allclose(ret, [1 + 1 + 1, 2 + 2, 8 + 8, 16, 1 + 0.5, 1])
+    np.testing.assert_array_equal(last, [2, 2, 4, 4, 11, 11])
+    # Bootstrap discounts: none after a termination, gamma**k otherwise (truncation included).
+    np.testing.assert_allclose(disc, [0, 0, 0.25, 0.5, 0.25, 0.5])
+
+
+def test_policy_explores_only_through_exploration_noise() -> None:
+    dqn = load_example()
+    policy = dqn.DQNPolicy(dqn.QNet(4, 2, 8), 2, seed=0)
+    obs = np.zeros((64, 4), np.float32)
+    greedy = policy(obs, {})
+    assert (greedy == greedy[0]).all()  # one observation, one greedy action
+    policy.eps = 1.0
+    noisy = policy.exploration_noise(greedy, obs)
+    assert set(noisy.tolist()) == {0, 1}
+    policy.eps = 0.0
+    np.testing.assert_array_equal(policy.exploration_noise(greedy, obs), greedy)
+
+
+def test_arguments() -> None:
+    dqn = load_example()
+    args = dqn.parse_args([])
+    assert isinstance(args, argparse.Namespace)
+    assert args.target == 475 and args.eval_episodes >= 10
