@@ -1,0 +1,255 @@
+"""Adapter for libraries with Tianshou 2.x's buffer API: replaybuf and tianshou itself.
+
+Both are driven through the same public calls only, so the two columns do
+exactly the same work. Filling (untimed) uses the bulk paths the API has:
+``ReplayBuffer.from_data`` for a uniform buffer, ``PrioritizedReplayBuffer.update``
+(copy from a filled buffer) for a prioritized one, ``add`` of one row per lane
+for a vector buffer and ``add`` of one frame per step for a frame-stacked one.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from rbbench.data import Frames, Transitions
+from rbbench.harness import Case, Op
+from rbbench.libs import Built, Library, cycle, import_module
+
+
+def _rows(pool: Transitions) -> list[tuple[Any, ...]]:
+    """Per-transition inputs: ``(obs, obs_next, act, rew, terminated)`` as a user passes them."""
+    return list(
+        zip(
+            list(pool.obs),
+            list(pool.obs_next),
+            pool.act.tolist(),
+            pool.rew.tolist(),
+            pool.terminated.tolist(),
+            strict=True,
+        )
+    )
+
+
+class TianshouAPI(Library):
+    """Adapter over a module exposing ``Batch``, ``ReplayBuffer``, ``VectorReplayBuffer``..."""
+
+    save_suffix = ".hdf5"
+
+    def __init__(self, name: str, module: str, distributions: tuple[str, ...]) -> None:
+        self.name = name
+        self.module = module
+        self.distributions = distributions
+        self._mod: Any = None
+
+    def versions(self) -> dict[str, str]:
+        out = super().versions()
+        name = self.distributions[0]
+        if out.get(name) == "not installed":
+            try:
+                out[name] = f"{self.mod.__version__} (from src/, not installed)"
+            except Exception:
+                pass
+        return out
+
+    @property
+    def mod(self) -> Any:
+        """The imported module (raises the ImportError into the cell if it fails)."""
+        if self._mod is None:
+            self._mod = import_module(self.module)
+        return self._mod
+
+    # ---- builders -----------------------------------------------------------
+    def _add_each(self, buf: Any, data: Transitions) -> None:
+        """Fill ``buf`` by one public ``add`` per transition (the slow, always-valid path)."""
+        batch_cls = self.mod.Batch
+        for o, on, a, r, t, tr in zip(
+            list(data.obs),
+            list(data.obs_next),
+            data.act.tolist(),
+            data.rew.tolist(),
+            data.terminated.tolist(),
+            data.truncated.tolist(),
+            strict=True,
+        ):
+            buf.add(batch_cls(obs=o, act=a, rew=r, terminated=t, truncated=tr, obs_next=on))
+
+    def build_plain(self, data: Transitions) -> Built:
+        """``ReplayBuffer.from_data`` on fresh copies of the columns."""
+        n = len(data)
+        d = data.copy()
+        note = ""
+        try:
+            buf = self.mod.ReplayBuffer.from_data(
+                obs=d.obs,
+                act=d.act,
+                rew=d.rew,
+                terminated=d.terminated,
+                truncated=d.truncated,
+                done=d.done,
+                obs_next=d.obs_next,
+            )
+        except (AttributeError, NotImplementedError, TypeError) as exc:
+            buf = self.mod.ReplayBuffer(n)
+            self._add_each(buf, d)
+            note = f"filled by add() (from_data failed: {type(exc).__name__})"
+        if len(buf) != n:
+            raise RuntimeError(f"buffer holds {len(buf)} transitions after filling {n}")
+        return Built(buf, note)
+
+    def build_vector(self, data: Transitions, n_envs: int) -> Built:
+        """``VectorReplayBuffer(total_size=n, buffer_num=n_envs)``, one row per lane per add."""
+        n = len(data)
+        buf = self.mod.VectorReplayBuffer(total_size=n, buffer_num=n_envs)
+        batch_cls = self.mod.Batch
+        ids = np.arange(n_envs)
+        for start in range(0, n - n % n_envs, n_envs):
+            c = data.slice(start, start + n_envs)
+            buf.add(
+                batch_cls(
+                    obs=c.obs,
+                    act=c.act,
+                    rew=c.rew,
+                    terminated=c.terminated,
+                    truncated=c.truncated,
+                    obs_next=c.obs_next,
+                ),
+                buffer_ids=ids,
+            )
+        if len(buf) != n - n % n_envs:
+            raise RuntimeError(f"vector buffer holds {len(buf)} transitions after filling {n}")
+        return Built(buf)
+
+    def build_prio(self, data: Transitions, alpha: float, beta: float) -> Built:
+        """``PrioritizedReplayBuffer.update(filled buffer)``, then random priorities for all."""
+        n = len(data)
+        buf = self.mod.PrioritizedReplayBuffer(n, alpha=alpha, beta=beta)
+        note = ""
+        try:
+            buf.update(self.build_plain(data).obj)
+        except (AttributeError, NotImplementedError, TypeError) as exc:
+            buf = self.mod.PrioritizedReplayBuffer(n, alpha=alpha, beta=beta)
+            self._add_each(buf, data.copy())
+            note = f"filled by add() (update failed: {type(exc).__name__})"
+        if len(buf) != n:
+            raise RuntimeError(f"buffer holds {len(buf)} transitions after filling {n}")
+        rng = np.random.default_rng(7)
+        buf.update_weight(np.arange(n), np.abs(rng.standard_normal(n)) + 1e-3)
+        return Built(buf, note)
+
+    def build_frames(self, frames: Frames, stack: int) -> Built:
+        """``ReplayBuffer(n, stack_num=stack, ignore_obs_next=True)``: one frame per add."""
+        n = len(frames)
+        buf = self.mod.ReplayBuffer(n, stack_num=stack, ignore_obs_next=True)
+        batch_cls = self.mod.Batch
+        for f, a, r, d in zip(
+            list(frames.frames),
+            frames.act.tolist(),
+            frames.rew.tolist(),
+            frames.done.tolist(),
+            strict=True,
+        ):
+            buf.add(batch_cls(obs=f, act=a, rew=r, terminated=d, truncated=False))
+        if len(buf) != n:
+            raise RuntimeError(f"buffer holds {len(buf)} transitions after filling {n}")
+        return Built(buf)
+
+    # ---- cases ----------------------------------------------------------------
+    def case_batch(self, pool: Transitions) -> Case:
+        batch_cls = self.mod.Batch
+        rows = cycle(_rows(pool))
+
+        def op() -> Any:
+            o, on, a, r, t = next(rows)
+            return batch_cls(
+                obs=o, act=a, rew=r, terminated=t, truncated=False, obs_next=on, info={}
+            )
+
+        return Case(op)
+
+    def case_add(self, buf: Built, pool: Transitions) -> Case:
+        batch_cls = self.mod.Batch
+        rows = cycle(_rows(pool))
+        add = buf.obj.add
+
+        def op() -> Any:
+            o, on, a, r, t = next(rows)
+            return add(
+                batch_cls(obs=o, act=a, rew=r, terminated=t, truncated=False, obs_next=on, info={})
+            )
+
+        return Case(op, note=buf.note)
+
+    def case_vec_add(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        batch_cls = self.mod.Batch
+        chunks = cycle(
+            [pool.slice(s, s + n_envs) for s in range(0, len(pool) - n_envs + 1, n_envs)]
+        )
+        ids = np.arange(n_envs)
+        add = buf.obj.add
+
+        def op() -> Any:
+            c = next(chunks)
+            return add(
+                batch_cls(
+                    obs=c.obs,
+                    act=c.act,
+                    rew=c.rew,
+                    terminated=c.terminated,
+                    truncated=c.truncated,
+                    obs_next=c.obs_next,
+                    info={},
+                ),
+                buffer_ids=ids,
+            )
+
+        return Case(op, items_per_op=n_envs, note=buf.note)
+
+    def case_sample(self, buf: Built, batch_size: int) -> Case:
+        sample = buf.obj.sample
+        batch, _ = sample(batch_size)
+        if batch.obs.shape[0] != batch_size:
+            raise RuntimeError(f"sample returned obs of shape {batch.obs.shape}")
+        return Case(lambda: sample(batch_size), items_per_op=batch_size, note=buf.note)
+
+    def case_vec_sample(self, buf: Built, batch_size: int) -> Case:
+        return self.case_sample(buf, batch_size)
+
+    def case_prio(self, buf: Built, batch_size: int, weights: list[np.ndarray]) -> Case:
+        b = buf.obj
+        ws = cycle(weights)
+        batch, _ = b.sample(batch_size)
+        if batch.weight.shape != (batch_size,):
+            raise RuntimeError(f"prioritized sample returned weight of shape {batch.weight.shape}")
+
+        def op() -> None:
+            _, idx = b.sample(batch_size)
+            b.update_weight(idx, next(ws))
+
+        return Case(op, items_per_op=batch_size, note=buf.note)
+
+    def case_frames(self, buf: Built, batch_size: int) -> Case:
+        sample = buf.obj.sample
+        batch, _ = sample(batch_size)
+        stack = buf.obj.stack_num
+        if batch.obs.shape[:2] != (batch_size, stack) or batch.obs_next.shape != batch.obs.shape:
+            raise RuntimeError(
+                f"stacked sample has obs {batch.obs.shape}, obs_next {batch.obs_next.shape}"
+            )
+        return Case(lambda: sample(batch_size), items_per_op=batch_size, note=buf.note)
+
+    def save_op(self, buf: Built, path: str) -> Op:
+        b = buf.obj
+        return lambda: b.save_hdf5(path)
+
+    def load_op(self, path: str, capacity: int) -> Op:
+        cls = self.mod.ReplayBuffer
+
+        def op() -> Any:
+            loaded = cls.load_hdf5(path)
+            if len(loaded) != capacity:
+                raise RuntimeError(f"loaded {len(loaded)} transitions, expected {capacity}")
+            return loaded
+
+        return op

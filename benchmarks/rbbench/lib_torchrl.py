@@ -1,0 +1,159 @@
+"""Adapter for TorchRL's replay buffers (torch tensors in a ``LazyTensorStorage``).
+
+The fastest idiomatic single add measured on this machine is a plain
+``ReplayBuffer(storage=LazyTensorStorage(n))`` fed a flat ``TensorDict``
+(about 40 % faster than ``TensorDictReplayBuffer.add`` or adding a plain dict
+or tuple), so that is what every workload uses; ``extend`` takes the rows of a
+vector step. Inputs are pre-converted to tensors (a TorchRL user has tensors),
+so only the ``TensorDict`` construction is timed with the add. Prioritized
+sampling uses ``PrioritizedSampler`` (which needs TorchRL's C++ extension).
+TorchRL has no per-environment lanes and no frame stacking inside the buffer
+(it stacks with a ``CatFrames`` transform over sampled slices).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+
+from rbbench.data import Transitions
+from rbbench.harness import Case
+from rbbench.libs import Built, Library, cycle, import_module
+
+
+class TorchRL(Library):
+    """TorchRL ``ReplayBuffer`` over ``LazyTensorStorage``."""
+
+    name = "torchrl"
+    distributions = ("torchrl", "tensordict", "torch")
+
+    def __init__(self) -> None:
+        self._mods: Any = None
+
+    def _load(self) -> tuple[Any, Any, Any]:
+        if self._mods is None:
+            torch = import_module("torch")
+            data = import_module("torchrl.data")
+            td = import_module("tensordict")
+            logging.getLogger("torchrl").setLevel(logging.WARNING)  # no per-storage INFO lines
+            self._mods = (torch, data, td)
+        return self._mods
+
+    def _tensordict(self, data: Transitions) -> Any:
+        torch, _, td = self._load()
+        return td.TensorDict(
+            {
+                "obs": torch.from_numpy(data.obs.copy()),
+                "act": torch.from_numpy(data.act.copy()),
+                "rew": torch.from_numpy(data.rew.copy()),
+                "done": torch.from_numpy(data.done.copy()),
+                "next_obs": torch.from_numpy(data.obs_next.copy()),
+            },
+            batch_size=[len(data)],
+        )
+
+    def _filled(self, rb: Any, data: Transitions) -> Any:
+        chunk = 1_000_000
+        for start in range(0, len(data), chunk):
+            rb.extend(self._tensordict(data.slice(start, min(len(data), start + chunk))))
+        if len(rb) != len(data):
+            raise RuntimeError(f"torchrl holds {len(rb)} of {len(data)}")
+        return rb
+
+    def build_plain(self, data: Transitions) -> Built:
+        _, trl, _ = self._load()
+        return Built(self._filled(trl.ReplayBuffer(storage=trl.LazyTensorStorage(len(data))), data))
+
+    def build_vector(self, data: Transitions, n_envs: int) -> Built:
+        # no lanes: a vector step is one extend() of n_envs rows into the same buffer
+        return self.build_plain(data)
+
+    def build_prio(self, data: Transitions, alpha: float, beta: float) -> Built:
+        torch, trl, _ = self._load()
+        from torchrl.data.replay_buffers.samplers import PrioritizedSampler
+
+        try:
+            import_module("torchrl._torchrl")
+        except ImportError as exc:
+            # PrioritizedSampler's segment trees live in this extension
+            why = "undefined symbol" if "undefined symbol" in str(exc) else str(exc)[:40]
+            raise RuntimeError(
+                f"torchrl._torchrl (C++ extension) fails to load with torch "
+                f"{torch.__version__} ({why}); PrioritizedSampler needs it"
+            ) from exc
+        n = len(data)
+        rb = trl.ReplayBuffer(
+            storage=trl.LazyTensorStorage(n),
+            sampler=PrioritizedSampler(n, alpha=alpha, beta=beta),
+        )
+        self._filled(rb, data)
+        rng = np.random.default_rng(7)
+        rb.update_priority(torch.arange(n), torch.from_numpy(np.abs(rng.standard_normal(n)) + 1e-3))
+        return Built(rb)
+
+    def _rows(self, pool: Transitions) -> list[tuple[Any, ...]]:
+        torch, _, _ = self._load()
+        return [
+            (
+                torch.from_numpy(pool.obs[i].copy()),
+                torch.tensor(int(pool.act[i])),
+                torch.tensor(float(pool.rew[i])),
+                torch.tensor(bool(pool.done[i])),
+                torch.from_numpy(pool.obs_next[i].copy()),
+            )
+            for i in range(len(pool))
+        ]
+
+    def case_add(self, buf: Built, pool: Transitions) -> Case:
+        _, _, td = self._load()
+        tensordict = td.TensorDict
+        rows = cycle(self._rows(pool))
+        add = buf.obj.add
+
+        def op() -> Any:
+            o, a, r, d, on = next(rows)
+            return add(
+                tensordict({"obs": o, "act": a, "rew": r, "done": d, "next_obs": on}, batch_size=[])
+            )
+
+        return Case(op, note="ReplayBuffer(LazyTensorStorage).add(TensorDict)")
+
+    def case_vec_add(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        chunks = cycle(
+            [
+                self._tensordict(pool.slice(s, s + n_envs))
+                for s in range(0, len(pool) - n_envs + 1, n_envs)
+            ]
+        )
+        _, _, td = self._load()
+        tensordict = td.TensorDict
+        extend = buf.obj.extend
+
+        def op() -> Any:
+            c = next(chunks)
+            # rebuild the TensorDict from its tensors, as a step's output would be built
+            return extend(tensordict(dict(c.items()), batch_size=[n_envs]))
+
+        return Case(op, items_per_op=n_envs, note="extend(TensorDict of n_envs rows), no lanes")
+
+    def case_sample(self, buf: Built, batch_size: int) -> Case:
+        sample = buf.obj.sample
+        got = sample(batch_size)
+        if got["obs"].shape[0] != batch_size:
+            raise RuntimeError(f"sample returned obs of shape {tuple(got['obs'].shape)}")
+        return Case(lambda: sample(batch_size), items_per_op=batch_size)
+
+    def case_prio(self, buf: Built, batch_size: int, weights: list[np.ndarray]) -> Case:
+        torch, _, _ = self._load()
+        rb = buf.obj
+        ws = cycle([torch.from_numpy(w) for w in weights])
+        sample = rb.sample
+        update = rb.update_priority
+
+        def op() -> None:
+            _, info = sample(batch_size, return_info=True)
+            update(info["index"], next(ws))
+
+        return Case(op, items_per_op=batch_size, note="PrioritizedSampler + update_priority")
