@@ -372,3 +372,26 @@ def test_import_does_not_import_numba() -> None:
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60
     )
     assert proc.returncode == 0, proc.stderr
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    size=st.integers(1, 200),
+    writes=st.lists(
+        st.tuples(st.integers(0, 199), st.floats(0, 100, allow_nan=False)), max_size=60
+    ),
+)
+def test_untracked_min_agrees_with_tracked(size: int, writes: list[tuple[int, float]]) -> None:
+    tracked, untracked = SegmentTree(size), SegmentTree(size, track_min=False)
+    for i, v in writes:
+        if i < size:
+            tracked[i] = v
+            untracked[np.array([i])] = np.array([v])
+    assert untracked.reduce() == tracked.reduce()
+    assert untracked.min() == tracked.min()
+    assert untracked.min(0, size // 2) == tracked.min(0, size // 2)
+    if tracked.reduce() > 0:
+        u = np.linspace(0, tracked.reduce() * 0.999, 7)
+        assert np.array_equal(untracked.get_prefix_sum_idx(u), tracked.get_prefix_sum_idx(u))
+    with pytest.raises(ValueError):
+        untracked._assign(np.array([0]), np.array([-1.0]))

@@ -230,6 +230,43 @@ def check_lane_ids(lanes: np.ndarray, num: int) -> int:
     return 0
 
 
+@njit(cache=True, nogil=True)
+def priorities_from_errors(
+    index: np.ndarray,
+    error: np.ndarray,
+    alpha: float,
+    eps: float,
+    edges: np.ndarray,
+    table: np.ndarray,
+    out: np.ndarray,
+) -> tuple[int, int, float, float]:
+    """``out[k] = (|error[k]| + eps) ** alpha`` after checking every entry.
+
+    Returns ``(status, position, largest, smallest)`` of ``|error| + eps``;
+    status 0 is success, 1 an index that holds no transition, 2 a value that
+    is not finite; ``position`` is the first bad entry. Nothing is written
+    to ``out`` past a failure, and the caller changes nothing then.
+    """
+    total = edges[-1]
+    largest = 0.0
+    smallest = np.inf
+    for k in range(index.shape[0]):
+        i = index[k]
+        if i < 0 or i >= total:
+            return 1, k, largest, smallest
+        j = _lane_of(i, edges)
+        if i - edges[j] >= table[j, LENGTH]:
+            return 1, k, largest, smallest
+        w = abs(error[k])
+        if not w < np.inf:
+            return 2, k, largest, smallest
+        w += eps
+        largest = max(largest, w)
+        smallest = min(smallest, w)
+        out[k] = w**alpha
+    return 0, -1, largest, smallest
+
+
 def warm_up() -> None:
     """Compile (or load from cache) every kernel once, on tiny inputs."""
     edges = np.array([0, 2], dtype=np.int64)
@@ -253,3 +290,4 @@ def warm_up() -> None:
         np.empty(1),
     )
     check_lane_ids(idx, 2)
+    priorities_from_errors(idx, np.ones(2), 0.5, 1e-6, edges, table, np.empty(2))

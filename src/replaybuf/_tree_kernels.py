@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "set_many_sum",
     "get_many",
     "range_min",
     "range_sum",
@@ -120,6 +121,33 @@ def get_many(sums: np.ndarray, bound: int, size: int, indices: np.ndarray, out: 
         if i < 0 or i >= size:
             return k
         out[k] = sums[i + bound]
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def set_many_sum(
+    sums: np.ndarray,
+    bound: int,
+    size: int,
+    indices: np.ndarray,
+    values: np.ndarray,
+) -> int:
+    """:func:`set_many` for a tree without a min-tree (half the memory traffic)."""
+    n = indices.shape[0]
+    step = 0 if values.shape[0] == 1 else 1
+    for k in range(n):
+        i = indices[k]
+        v = values[k * step]
+        if i < 0 or i >= size or not (v >= 0.0 and v < np.inf):
+            return k
+    for k in range(n):
+        s = values[k * step] + 0.0
+        j = indices[k] + bound
+        sums[j] = s
+        while j > 1:
+            s = s + sums[j ^ 1]
+            j >>= 1
+            sums[j] = s
     return OK
 
 

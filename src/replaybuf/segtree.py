@@ -73,7 +73,7 @@ class SegmentTree:
       are bit-identical to the reference tree's for the same leaves.  As
       sums of non-negative floats never round to 0, ``_sum[j] > 0`` exactly
       when some leaf below ``j`` is > 0; the search relies on this.
-    * ``_min[bound + i]`` is leaf ``i`` if it is > 0, else ``+inf``;
+    * (When tracked) ``_min[bound + i]`` is leaf ``i`` if it is > 0, else ``+inf``;
       ``_min[j] == min(_min[2j], _min[2j+1])``.  So ``_min[1]`` is the
       smallest positive priority, in O(1).
 
@@ -81,6 +81,10 @@ class SegmentTree:
     ----------
     size : int
         Number of leaves, >= 1.
+    track_min : bool, default True
+        Keep the min-tree. Without it every write touches half the memory
+        and :meth:`min` scans the leaves (O(size)); prioritized buffers with
+        ``weight_norm=True`` never need the minimum.
 
     Raises
     ------
@@ -124,14 +128,16 @@ class SegmentTree:
 
     __slots__ = ("_bound", "_min", "_size", "_sum")
 
-    def __init__(self, size: int) -> None:
+    def __init__(self, size: int, track_min: bool = True) -> None:
         size = _as_int(size, "size")
         if size < 1:
             raise ValueError(f"size must be >= 1, got {size}")
         self._size = size
         self._bound = 1 << (size - 1).bit_length()
         self._sum = np.zeros(2 * self._bound, dtype=np.float64)
-        self._min = np.full(2 * self._bound, np.inf, dtype=np.float64)
+        self._min: np.ndarray | None = (
+            np.full(2 * self._bound, np.inf, dtype=np.float64) if track_min else None
+        )
 
     def __len__(self) -> int:
         return self._size
@@ -210,7 +216,12 @@ class SegmentTree:
                 raise IndexError(f"index {i} is out of range for a tree of size {self._size}")
             if not (v >= 0.0 and v < math.inf):
                 raise ValueError(f"priorities must be finite and >= 0, got {v!r}")
-            kernels.set_one(self._sum, self._min, self._bound, i, v)
+            if self._min is None:
+                kernels.set_many_sum(
+                    self._sum, self._bound, self._size, np.array([i]), np.array([v])
+                )
+            else:
+                kernels.set_one(self._sum, self._min, self._bound, i, v)
             return
         idx = _as_index_array(index)
         flat_idx = np.ascontiguousarray(idx, dtype=np.int64).reshape(-1)
@@ -226,13 +237,32 @@ class SegmentTree:
                         f"cannot set {idx.shape}-shaped indices from {vals.shape}-shaped values"
                     ) from None
             flat_vals = np.ascontiguousarray(vals).reshape(-1)
-        bad = kernels.set_many(self._sum, self._min, self._bound, self._size, flat_idx, flat_vals)
+        if self._min is None:
+            bad = kernels.set_many_sum(self._sum, self._bound, self._size, flat_idx, flat_vals)
+        else:
+            bad = kernels.set_many(
+                self._sum, self._min, self._bound, self._size, flat_idx, flat_vals
+            )
         if bad >= 0:
             if not 0 <= flat_idx[bad] < self._size:
                 i = idx.reshape(-1)[bad]  # not flat_idx: a huge uint64 wraps there
                 raise IndexError(f"index {i} is out of range for a tree of size {self._size}")
             v = float(flat_vals[0 if flat_vals.size == 1 else bad])
             raise ValueError(f"priorities must be finite and >= 0, got {v!r}")
+
+    def _assign(self, index: np.ndarray, value: np.ndarray) -> None:
+        """Set leaves from C-contiguous int64 ``index`` and float64 ``value`` of equal length.
+
+        For callers that already hold such arrays (the prioritized buffer);
+        the kernel still checks every entry and changes nothing on error.
+        """
+        kernels = _kernels()
+        if self._min is None:
+            bad = kernels.set_many_sum(self._sum, self._bound, self._size, index, value)
+        else:
+            bad = kernels.set_many(self._sum, self._min, self._bound, self._size, index, value)
+        if bad >= 0:
+            raise ValueError(f"entry {bad}: index {index[bad]} or value {value[bad]} is invalid")
 
     # -- range queries -----------------------------------------------------
 
@@ -296,7 +326,8 @@ class SegmentTree:
         Zero priorities are skipped on purpose: such leaves are never
         sampled, and the prioritized buffer divides by this value to
         normalise importance-sampling weights, ``w_i = (p_i / min)**-beta``.
-        The whole tree is O(1), any other range O(log size).
+        The whole tree is O(1), any other range O(log size); without the
+        min-tree (``track_min=False``) a scan of the range.
 
         Parameters
         ----------
@@ -316,6 +347,11 @@ class SegmentTree:
         >>> tree.min(), tree.min(0, 2), tree.min(3)
         (0.5, 2.0, inf)
         """
+        if self._min is None:
+            lo, hi = self._range(start, end)
+            leaves = self._sum[self._bound + lo : self._bound + hi]
+            positive = leaves[leaves > 0]
+            return float(positive.min()) if positive.size else math.inf
         if end is None and type(start) is int and start == 0:
             return float(self._min[1])
         lo, hi = self._range(start, end)

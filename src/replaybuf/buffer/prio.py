@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from replaybuf._lazy import kernels
 from replaybuf.batch import Batch
 from replaybuf.buffer.base import ReplayBuffer
 from replaybuf.segtree import SegmentTree
@@ -86,7 +87,8 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         self._alpha, self._beta = alpha, beta
         self._weight_norm = bool(weight_norm)
         self._max_prio = self._min_prio = 1.0
-        self.weight = SegmentTree(self.maxsize)
+        # Only weight_norm=False needs the minimum priority on every sample.
+        self.weight = SegmentTree(self.maxsize, track_min=not self._weight_norm)
         self.options.update(alpha=alpha, beta=beta, weight_norm=self._weight_norm)
 
     # -- priorities ---------------------------------------------------------------------------
@@ -112,29 +114,29 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         value per index. Indices must hold transitions and the values must be
         finite; nothing changes if either check fails.
         """
-        idx = np.asarray(index)
+        idx = index if type(index) is np.ndarray else np.asarray(index)
         if idx.dtype.kind not in "iu":
             raise TypeError(f"index must hold integers, got dtype {idx.dtype}")
-        idx = idx.astype(np.int64, copy=False).reshape(-1)
+        idx = np.ascontiguousarray(idx, dtype=np.int64).reshape(-1)
         torch = sys.modules.get("torch")
         if torch is not None and isinstance(new_weight, torch.Tensor):
             new_weight = new_weight.detach().cpu().numpy()
-        weight = np.asarray(new_weight, dtype=np.float64).reshape(-1)
-        if weight.shape != idx.shape:
-            raise ValueError(f"got {weight.size} weights for {idx.size} indices")
+        error = np.ascontiguousarray(new_weight, dtype=np.float64).reshape(-1)
+        if error.shape != idx.shape:
+            raise ValueError(f"got {error.size} weights for {idx.size} indices")
         if idx.size == 0:
             return
-        if not np.isfinite(weight).all():
-            raise ValueError("new_weight holds NaN or infinite values")
-        if idx.min() < 0 or idx.max() >= self.maxsize or not self._is_stored(idx).all():
-            bad = idx[(idx < 0) | (idx >= self.maxsize)]
-            if bad.size == 0:
-                bad = idx[~self._is_stored(idx)]
-            raise IndexError(f"index {int(bad[0])} holds no transition")
-        weight = np.abs(weight) + _EPS
-        self.weight[idx] = weight**self._alpha
-        self._max_prio = max(self._max_prio, float(weight.max()))
-        self._min_prio = min(self._min_prio, float(weight.min()))
+        prio = np.empty(idx.size, dtype=np.float64)
+        status, bad, largest, smallest = kernels().priorities_from_errors(
+            idx, error, self._alpha, _EPS, self._lanes.edges, self._lanes.table, prio
+        )
+        if status == 1:
+            raise IndexError(f"index {int(idx[bad])} holds no transition")
+        if status == 2:
+            raise ValueError(f"new_weight holds a NaN or infinite value at position {bad}")
+        self.weight._assign(idx, prio)
+        self._max_prio = max(self._max_prio, largest)
+        self._min_prio = min(self._min_prio, smallest)
 
     def get_weight(self, index: int | np.ndarray) -> Any:
         """Importance-sampling weights ``(p / p_min) ** -beta``, ``p = priority ** alpha``.
@@ -198,4 +200,4 @@ class PrioritizedReplayBuffer(ReplayBuffer):
     def reset(self, keep_statistics: bool = False) -> None:
         """Forget every transition and its priority."""
         super().reset(keep_statistics)
-        self.weight = SegmentTree(self.maxsize)
+        self.weight = SegmentTree(self.maxsize, track_min=not self._weight_norm)
