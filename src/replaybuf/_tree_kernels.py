@@ -27,13 +27,13 @@ import numpy as np
 from numba import njit
 
 __all__ = [
-    "set_many_sum",
     "get_many",
     "range_min",
     "range_sum",
     "search",
     "search_one",
     "set_many",
+    "set_many_sum",
     "set_one",
 ]
 
