@@ -52,10 +52,11 @@ def test_available_matches_definition(
     for slot in expected:
         stack = buf._stack_slots(np.array([slot]))[0]
         assert len(set(stack.tolist())) == stack_num
-    state = buf._rng.get_state()
+    state = buf._streams.state_arrays()
     drawn = buf.sample_indices(25)
-    buf._rng.set_state(state)
-    reference = buf._rng.choice(expected, 25) if expected.size else np.zeros(0, dtype=np.int64)
+    buf._streams.load_arrays(state)
+    with buf._streams.borrowed(0) as rng:
+        reference = rng.choice(expected, 25) if expected.size else np.zeros(0, dtype=np.int64)
     assert np.array_equal(drawn, reference)
     assert sorted(buf.sample_indices(None).tolist()) == sorted(expected.tolist())
 
@@ -90,3 +91,34 @@ def test_obs_next_stack_is_the_stack_at_next(
     expected = buf.get(buf.next(slots), "obs")
     assert batch.obs_next.shape == (slots.size, stack_num, 2)
     assert np.array_equal(batch.obs_next, expected)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    fills=st.lists(st.integers(0, 2**33), min_size=1, max_size=6),
+    sizes=st.lists(st.integers(0, 300), min_size=1, max_size=6),
+)
+def test_compiled_streams_equal_numpy_random_state(
+    seed: int, fills: list[int], sizes: list[int]
+) -> None:
+    from replaybuf._rng import Streams
+
+    streams = Streams(seed, 2)
+    reference = [np.random.RandomState(seed), np.random.RandomState(seed)]
+    for n, size in zip(fills, sizes, strict=False):
+        if n >= 1:
+            assert np.array_equal(streams.integers(1, n, size), reference[1].randint(0, n, size))
+        assert np.array_equal(streams.uniform(0, size), reference[0].random_sample(size))
+    lengths = np.array([fills[0] % 50 + 1, 7, 0, 30])
+    offset = np.array([0, 100, 200, 300])
+    lanes = Streams(seed, 5)
+    main, per_lane = np.random.RandomState(seed), [np.random.RandomState(seed) for _ in range(4)]
+    for size in sizes:
+        picked = main.choice(4, size, p=lengths / lengths.sum())
+        counts = np.bincount(picked, minlength=4)
+        expected = [
+            per_lane[j].randint(0, lengths[j], counts[j]) + offset[j] for j in range(4) if counts[j]
+        ]
+        got = lanes.lanes_then_slots(lengths, offset, size)
+        assert np.array_equal(got, np.concatenate(expected) if expected else np.zeros(0))

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from replaybuf._lanes import LaneState
+from replaybuf._rng import Streams
 from replaybuf.segtree import SegmentTree
 
 
@@ -60,8 +61,9 @@ class StackAvailability:
             return np.zeros(0, dtype=np.int64)
         return np.concatenate(out)
 
-    def draw(self, lanes: LaneState, rng: np.random.RandomState, batch_size: int) -> np.ndarray:
-        """``batch_size`` available slots, as ``rng.choice(self.in_order(lanes), batch_size)``.
+    def draw(self, lanes: LaneState, streams: Streams, batch_size: int) -> np.ndarray:
+        """``batch_size`` available slots: ``choice(self.in_order(lanes), batch_size)`` with
+        the buffer's generator.
 
         The same stream as that O(n) expression, in O(lanes + batch_size * log n).
         """
@@ -82,7 +84,7 @@ class StackAvailability:
         total = int(count.sum()) if count.size else 0
         if total == 0:
             return np.zeros(0, dtype=np.int64)
-        ranks = rng.randint(0, total, batch_size)
+        ranks = streams.integers(0, total, batch_size)
         ends = np.cumsum(count)
         lane = np.searchsorted(ends, ranks, side="right")
         local = ranks - (ends[lane] - count[lane])

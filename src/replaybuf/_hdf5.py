@@ -9,7 +9,7 @@ Layout (``FORMAT_VERSION`` 1)::
                       dataset capacities (one per lane)
     /lanes/<name>     lane state arrays (cursor, lengths, last, ep_len, ep_start, ep_return)
     /data/...         the column tree: groups for nested keys, one dataset per column
-    /rng/<name>       MT19937 state of each sampling generator
+    /rng/keys,pos,gauss  MT19937 states of the sampling generators
     /extra/...        subclass state (priorities, ...)
 
 Nothing is pickled and only plain numeric, bool and string datasets are read,
@@ -128,12 +128,8 @@ def _write(
         else:
             data.create_dataset(path, data=arr, compression=compression)
     rng = f.create_group("rng")
-    for name, gen in buffer._generators().items():
-        _, keys, pos, has_gauss, cached = gen.get_state(legacy=True)
-        ds = rng.create_dataset(name, data=np.asarray(keys, dtype=np.uint32))
-        ds.attrs["pos"] = int(pos)
-        ds.attrs["has_gauss"] = int(has_gauss)
-        ds.attrs["cached_gaussian"] = float(cached)
+    for key, value in buffer._streams.state_arrays().items():
+        rng.create_dataset(key, data=value)
     extra = f.create_group("extra")
     for key, value in buffer._persist_extra().items():
         extra.create_dataset(key, data=value)
@@ -185,18 +181,7 @@ def _read(cls: type[ReplayBuffer], f: h5py.File, target: str) -> ReplayBuffer:
     lanes = {key: _numeric(ds, f"lanes/{key}", "biuf") for key, ds in f["lanes"].items()}
     maxsize = int(capacities.sum())
     tree = _read_tree(f["data"], maxsize, "")
-    rngs = {}
-    for key, ds in f["rng"].items():
-        keys = _numeric(ds, f"rng/{key}", "u")
-        if keys.shape != (624,):
-            raise BufferFileError(f"{target}: generator state '{key}' is malformed")
-        rngs[key] = (
-            "MT19937",
-            keys.astype(np.uint32),
-            int(ds.attrs["pos"]),
-            int(ds.attrs["has_gauss"]),
-            float(ds.attrs["cached_gaussian"]),
-        )
+    rngs = {key: _numeric(f[f"rng/{key}"], f"rng/{key}", "uif") for key in ("keys", "pos", "gauss")}
     extra = {key: _numeric(ds, f"extra/{key}", "biuf") for key, ds in f.get("extra", {}).items()}
     try:
         return file_cls._restore(capacities, config, lanes, tree, rngs, extra)

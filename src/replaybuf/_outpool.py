@@ -10,6 +10,7 @@ that is still referenced is ever reused.
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 
@@ -29,13 +30,13 @@ _FREE_REFS = 3
 
 def pooled(shape: tuple[int, ...], dtype: np.dtype) -> bool:
     """Whether :func:`empty` would serve this request from the pool."""
-    return not dtype.hasobject and int(np.prod(shape)) * dtype.itemsize >= _MIN_BYTES
+    return not dtype.hasobject and math.prod(shape) * dtype.itemsize >= _MIN_BYTES
 
 
 def empty(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
     """An uninitialised array like ``np.empty(shape, dtype)``, from a reused block if large."""
     dtype = np.dtype(dtype)
-    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    nbytes = math.prod(shape) * dtype.itemsize
     if nbytes < _MIN_BYTES or dtype.hasobject:
         return np.empty(shape, dtype)
     with _lock:

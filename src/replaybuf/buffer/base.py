@@ -26,6 +26,7 @@ from replaybuf import _outpool
 from replaybuf._avail import StackAvailability
 from replaybuf._lanes import LaneState
 from replaybuf._lazy import kernels
+from replaybuf._rng import Streams
 from replaybuf._storage import ColumnStorage, as_leaf
 from replaybuf.batch import Batch
 from replaybuf.buffer import _whole
@@ -181,11 +182,10 @@ class ReplayBuffer:
         self._lanes = LaneState(capacities)
         self._storage = ColumnStorage(self._lanes.total)
         self.maxsize = self._lanes.total
-        self._rng = np.random.RandomState(self._random_seed)
-        # One generator per lane plus one to pick lanes: the reference's streams.
-        self._lane_rngs = [np.random.RandomState(self._random_seed) for _ in range(self._lanes.num)]
-        if self._lanes.num == 1:
-            self._lane_rngs[0] = self._rng
+        # One generator for the buffer, plus one per lane when there are several:
+        # the reference's streams (see replaybuf._rng).
+        lanes = self._lanes.num
+        self._streams = Streams(self._random_seed, 1 if lanes == 1 else lanes + 1)
         self._avail = (
             StackAvailability(self.maxsize, stack_num) if sample_avail and stack_num > 1 else None
         )
@@ -694,12 +694,12 @@ class ReplayBuffer:
             if batch_size == 0:
                 return self._avail.in_order(self._lanes)
             if batch_size is None:
-                return self._rng.permutation(self._avail.in_order(self._lanes))
-            return self._avail.draw(self._lanes, self._rng, int(batch_size))
+                return self._permutation(self._avail.in_order(self._lanes))
+            return self._avail.draw(self._lanes, self._streams, int(batch_size))
         if batch_size == 0:
             return self._lanes.stored_in_order()
         if batch_size is None:
-            return self._rng.permutation(self._lanes.stored_in_order())
+            return self._permutation(self._lanes.stored_in_order())
         return self._uniform(int(batch_size))
 
     def _uniform(self, batch_size: int) -> np.ndarray:
@@ -708,17 +708,14 @@ class ReplayBuffer:
             n = int(lanes.lengths[0])
             if n == 0:
                 return np.zeros(0, dtype=np.int64)
-            return self._lane_rngs[0].randint(0, n, batch_size)
-        total = int(lanes.lengths.sum())
-        if total == 0:
+            return self._streams.integers(0, n, batch_size)
+        if not lanes.lengths.any():
             return np.zeros(0, dtype=np.int64)
-        picked = self._rng.choice(lanes.num, batch_size, p=lanes.lengths / total)
-        counts = np.bincount(picked, minlength=lanes.num)
-        parts = [
-            self._lane_rngs[j].randint(0, lanes.lengths[j], counts[j]) + lanes.offset[j]
-            for j in np.flatnonzero(counts)
-        ]
-        return np.concatenate(parts)
+        return self._streams.lanes_then_slots(lanes.lengths, lanes.offset, batch_size)
+
+    def _permutation(self, slots: np.ndarray) -> np.ndarray:
+        with self._streams.borrowed(0) as rs:
+            return rs.permutation(slots)
 
     def sample(self, batch_size: int | None) -> tuple[Batch, np.ndarray]:
         """``(batch, indices)``: a sample of transitions and the slots they came from."""
@@ -820,12 +817,6 @@ class ReplayBuffer:
     def _persist_extra(self) -> dict[str, np.ndarray]:
         return {}
 
-    def _generators(self) -> dict[str, np.random.RandomState]:
-        gens = {"main": self._rng}
-        if self._lanes.num > 1:
-            gens.update({f"lane{j}": g for j, g in enumerate(self._lane_rngs)})
-        return gens
-
     @classmethod
     def _restore(
         cls,
@@ -833,7 +824,7 @@ class ReplayBuffer:
         config: dict[str, Any],
         lanes: dict[str, np.ndarray],
         tree: dict[str, Any],
-        rngs: dict[str, tuple[Any, ...]],
+        rngs: dict[str, np.ndarray],
         extra: dict[str, np.ndarray],
     ) -> ReplayBuffer:
         """Rebuild a buffer from checked file contents (raises ValueError/KeyError/TypeError)."""
@@ -852,10 +843,7 @@ class ReplayBuffer:
         buf._storage.replace_tree(tree)
         if buf._avail is not None:
             buf._mark_available(buf._lanes.stored_in_order())
-        for name, gen in buf._generators().items():
-            if name not in rngs:
-                raise KeyError(f"generator state '{name}' is missing")
-            gen.set_state(rngs[name])
+        buf._streams.load_arrays(rngs)
         return buf
 
     def _restore_extra(self, config: dict[str, Any], extra: dict[str, np.ndarray]) -> None:

@@ -130,10 +130,12 @@ class HERReplayBuffer(ReplayBuffer):
         first = np.ones(order.size, dtype=bool)
         first[1:] = inverse[order][1:] != inverse[order][:-1]
         latest, best = indices[order][first], to_end[order][first]
-        chosen = self._rng.choice(episodes.size, int(episodes.size * self.future_p), replace=False)
+        with self._streams.borrowed(0) as rng:
+            chosen = rng.choice(episodes.size, int(episodes.size * self.future_p), replace=False)
+            draws = rng.uniform(size=chosen.size)
         if chosen.size == 0:
             return
-        offset = np.round(self._rng.uniform(size=chosen.size) * best[chosen]).astype(np.int64)
+        offset = np.round(draws * best[chosen]).astype(np.int64)
         future, _ = k.walk_forward(latest[chosen], offset, *nav)
         goal = self._achieved_after(future)
         rows = np.flatnonzero(np.isin(inverse, chosen))

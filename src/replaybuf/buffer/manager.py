@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from replaybuf._avail import StackAvailability
+from replaybuf._rng import Streams
 from replaybuf.buffer.base import ReplayBuffer, _positive_int
 from replaybuf.buffer.prio import PrioritizedReplayBuffer, _check_alpha_beta
 
@@ -18,7 +19,7 @@ class _LaneViews:
 
     _lanes: Any
     _storage: Any
-    _lane_rngs: list[np.random.RandomState]
+    _streams: Streams
     _avail: StackAvailability | None
     options: dict[str, Any]
 
@@ -38,8 +39,7 @@ class _LaneViews:
         state["_lanes"] = self._lanes.view(lane)
         state["_storage"] = self._storage.rows(lo, hi)
         state["maxsize"] = hi - lo
-        state["_rng"] = self._lane_rngs[lane]
-        state["_lane_rngs"] = [self._lane_rngs[lane]]
+        state["_streams"] = self._streams.view(lane + 1)
         state["_hooks_after_write"] = self._avail is not None
         state["options"] = dict(self.options)
         view.__dict__.update(state)

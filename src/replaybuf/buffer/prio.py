@@ -161,7 +161,7 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         ):
             if len(self) == 0:
                 return np.zeros(0, dtype=np.int64)
-            return self.weight.sample_proportional(self._rng.random_sample(int(batch_size)))
+            return self.weight.sample_proportional(self._streams.uniform(0, int(batch_size)))
         return super().sample_indices(batch_size)
 
     def _batch_at(self, slots: Any) -> Batch:
