@@ -265,29 +265,3 @@ def priorities_from_errors(
         smallest = min(smallest, w)
         out[k] = w**alpha
     return 0, -1, largest, smallest
-
-
-def warm_up() -> None:
-    """Compile (or load from cache) every kernel once, on tiny inputs."""
-    edges = np.array([0, 2], dtype=np.int64)
-    table = np.array([[0, 2, 1, 0, 0]], dtype=np.int64)
-    done = np.zeros(2, dtype=np.bool_)
-    idx = np.array([0, 1], dtype=np.int64)
-    prev_index(idx, edges, table, done)
-    next_index(idx, edges, table, done)
-    stack_index(idx, 2, edges, table, done)
-    next_stack_index(idx, 2, edges, table, done)
-    stack_available(idx, 2, edges, table, done)
-    walk_forward(idx, idx.copy(), edges, table, done)
-    advance_lanes(
-        idx[:1],
-        np.zeros(1),
-        done[:1],
-        edges,
-        table,
-        np.zeros(1),
-        np.empty((3, 1), np.int64),
-        np.empty(1),
-    )
-    check_lane_ids(idx, 2)
-    priorities_from_errors(idx, np.ones(2), 0.5, 1e-6, edges, table, np.empty(2))
