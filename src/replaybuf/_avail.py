@@ -51,6 +51,16 @@ class StackAvailability:
             parts.append((int(j), segments, excluded))
         return parts
 
+    def contains(self, slots: np.ndarray, lanes: LaneState) -> np.ndarray:
+        """Whether each of ``slots`` is available now."""
+        ok = self.flags[slots] > 0
+        head = self.stack_num - 1
+        full = np.flatnonzero(lanes.lengths == lanes.capacity)
+        if head and full.size:
+            first = np.concatenate([lanes.lane_order(int(j))[:head] for j in full])
+            ok &= ~np.isin(slots, first)
+        return ok
+
     def in_order(self, lanes: LaneState) -> np.ndarray:
         """Every available slot, lane by lane, oldest first (O(n))."""
         out = []

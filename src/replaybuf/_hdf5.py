@@ -191,8 +191,12 @@ def _read(cls: type[ReplayBuffer], f: h5py.File, target: str) -> ReplayBuffer:
 
 def _read_tree(group: h5py.Group, rows: int, prefix: str) -> dict[str, Any]:
     tree: dict[str, Any] = {}
-    for key, item in group.items():
+    for key in group:
         path = prefix + key
+        if not isinstance(group.get(key, getlink=True), h5py.HardLink):
+            # Soft links may dangle; external links would read another file.
+            raise BufferFileError(f"'data/{path}' is a link; buffer files hold only data")
+        item = group[key]
         if isinstance(item, h5py.Group):
             tree[key] = _read_tree(item, rows, path + "/")
             continue

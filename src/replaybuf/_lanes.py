@@ -64,6 +64,14 @@ class LaneState:
         else:
             self.ep_return: np.ndarray = np.zeros(self.num, dtype=np.float64)
 
+    def __getstate__(self) -> dict[str, object]:
+        # The column attributes are views of table: pickle the table only.
+        return {k: v for k, v in self.__dict__.items() if k not in _STATE_ARRAYS}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._bind_columns()
+
     def _bind_columns(self) -> None:
         for col, name in enumerate(_STATE_ARRAYS):
             setattr(self, name, self.table[:, col])

@@ -47,6 +47,19 @@ def _castable(src: np.dtype, dst: np.dtype) -> bool:
     return ok
 
 
+_safe_ok: dict[tuple[np.dtype, np.dtype], bool] = {}
+
+
+def _safe(src: np.dtype, dst: np.dtype) -> bool:
+    """Whether the fast path may write ``src`` into ``dst`` without a closer look."""
+    key = (src, dst)
+    ok = _safe_ok.get(key)
+    if ok is None:
+        ok = np.can_cast(src, dst, "safe")
+        _safe_ok[key] = ok
+    return ok
+
+
 def as_leaf(value: Any, path: str) -> np.ndarray:
     """One input value as an array, or a TypeError/ValueError that names ``path``."""
     if type(value) is np.ndarray:
@@ -190,9 +203,9 @@ class ColumnStorage:
         for value, (column, shape, dtype, scalars, sub) in zip(data.values(), specs):  # noqa: B905
             kind = type(value)
             if kind is np.ndarray:
-                if sub is not None or value.shape != shape:
+                if sub is not None or value.shape != shape or dtype.hasobject:
                     return None
-                if value.dtype is not dtype and not _castable(value.dtype, dtype):
+                if value.dtype is not dtype and not _safe(value.dtype, dtype):
                     return None
             elif sub is not None:
                 if kind is Batch:
@@ -286,19 +299,21 @@ class ColumnStorage:
             if column is None:
                 column = self._new_column(leaf, rows, path)
                 plan.new_columns.append((node, key, column))
-                plan.assign.append((column, leaf))
+                plan.assign.append((column, _for_column(leaf, column)))
                 continue
             expected = column.shape[1:]
             shape = leaf.shape if rows is None else leaf.shape[1:]
             if shape != expected or (rows is not None and leaf.shape[:1] != (rows,)):
                 want = expected if rows is None else (rows, *expected)
                 raise ValueError(f"key '{path}': shape {leaf.shape} does not match {want}")
-            if leaf.dtype is not column.dtype and not _castable(leaf.dtype, column.dtype):
-                raise TypeError(
-                    f"key '{path}': cannot store dtype {leaf.dtype} in a column of dtype "
-                    f"{column.dtype} without losing information"
-                )
-            plan.assign.append((column, leaf))
+            if leaf.dtype is not column.dtype:
+                if not _castable(leaf.dtype, column.dtype):
+                    raise TypeError(
+                        f"key '{path}': cannot store dtype {leaf.dtype} in a column of dtype "
+                        f"{column.dtype} without losing information"
+                    )
+                _check_range(leaf, column.dtype, path)
+            plan.assign.append((column, _for_column(leaf, column)))
             touched += 1
         return touched
 
@@ -307,6 +322,9 @@ class ColumnStorage:
             raise ValueError(f"key '{path}': shape {leaf.shape} lacks the leading dimension {rows}")
         row_shape = leaf.shape if rows is None else leaf.shape[1:]
         dtype = leaf.dtype
+        if dtype.kind in "US":
+            # Strings go to object columns, so a longer one later is kept whole.
+            dtype = np.dtype(object)
         if path in _BOOL_KEYS:
             dtype = np.dtype(bool)
         elif path == "rew" and dtype.kind not in "fc":
@@ -320,8 +338,28 @@ class ColumnStorage:
 
 
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
-# Column kinds a Python scalar of each type may be written into as is.
-_SCALAR_KINDS = {float: "fcO", int: "iufcO", bool: "biufcO"}
+# Column kinds a Python scalar of each type may be written into as is (ints only
+# into int64 columns here: narrower ones need the range check of the full plan).
+_SCALAR_KINDS = {float: "fcO", int: "fcO", bool: "biufcO", str: "O"}
+_INT64 = np.dtype(np.int64)
+
+
+def _for_column(leaf: np.ndarray, column: np.ndarray) -> Any:
+    """The value to assign: an object column stores a 0-d array's element, not the array."""
+    if column.dtype.kind == "O" and leaf.ndim == 0:
+        return leaf[()]
+    return leaf
+
+
+def _check_range(leaf: np.ndarray, dtype: np.dtype, path: str) -> None:
+    """Integers going into a narrower integer column must fit it."""
+    if dtype.kind not in "iu" or leaf.dtype.kind not in "iu" or leaf.size == 0:
+        return
+    info = np.iinfo(dtype)
+    low, high = leaf.min(), leaf.max()
+    if low < info.min or high > info.max:
+        bad = low if low < info.min else high
+        raise ValueError(f"key '{path}': value {bad} does not fit the column's dtype {dtype}")
 
 
 def _schema_of(node: dict[str, Node]) -> dict[str, Any]:
@@ -335,6 +373,8 @@ def _schema_of(node: dict[str, Node]) -> dict[str, Any]:
                 for t, allowed in _SCALAR_KINDS.items()
                 if column.ndim == 1 and column.dtype.kind in allowed
             )
+            if column.ndim == 1 and column.dtype == _INT64:
+                scalars = scalars | {int}
             out[key] = (column, column.shape[1:], column.dtype, scalars)
     return out
 
@@ -358,8 +398,10 @@ def _row_node(
                 if not shape or shape[0] != rows:
                     return -1
                 shape = shape[1:]
-            if shape != row_shape or (
-                value.dtype is not dtype and not _castable(value.dtype, dtype)
+            if (
+                shape != row_shape
+                or dtype.hasobject
+                or (value.dtype is not dtype and not _safe(value.dtype, dtype))
             ):
                 return -1
         elif kind is Batch or kind is dict:

@@ -38,8 +38,10 @@ def update_from(target: ReplayBuffer, source: ReplayBuffer) -> np.ndarray:
 
 def adopt_columns(target: ReplayBuffer, batch: Any) -> None:
     """``set_batch``: make ``batch`` (``maxsize`` rows, reserved keys) the buffer's columns."""
+    if isinstance(batch, dict):
+        batch = Batch(batch)
     if not isinstance(batch, Batch):
-        raise TypeError(f"set_batch() takes a Batch, got {type(batch).__name__}")
+        raise TypeError(f"set_batch() takes a Batch or a dict, got {type(batch).__name__}")
     extra = set(batch.keys()) - set(target._reserved_keys)
     if extra:
         raise ValueError(f"set_batch(): keys {sorted(extra)} are not reserved buffer keys")

@@ -123,6 +123,8 @@ class ReplayBuffer:
         "truncated",
         "done",
     }
+    # Whether add() takes one row per lane (many-lane faces) rather than one transition.
+    _rows_per_lane: ClassVar[bool] = False
     # What add() needs from the caller: done is always computed.
     _input_required: ClassVar[frozenset[str]] = frozenset(
         {"obs", "act", "rew", "terminated", "truncated"}
@@ -276,7 +278,7 @@ class ReplayBuffer:
             (return and length are 0 while the episode goes on).
         """
         data = self._input_mapping(batch)
-        if self._lanes.num == 1 and buffer_ids is None:
+        if buffer_ids is None and not self._rows_per_lane:
             return self._add_one(data)
         lanes = self._check_buffer_ids(buffer_ids, data)
         rows = len(lanes)
@@ -829,18 +831,20 @@ class ReplayBuffer:
     ) -> ReplayBuffer:
         """Rebuild a buffer from checked file contents (raises ValueError/KeyError/TypeError)."""
         buf = cls.__new__(cls)
+        flags = {k: _setting(config, k, bool) for k in _FLAG_SETTINGS}
         buf._configure(
             capacities.astype(np.int64),
-            int(config["stack_num"]),
-            bool(config["ignore_obs_next"]),
-            bool(config["save_only_last_obs"]),
-            bool(config["sample_avail"]),
-            int(config["random_seed"]),
+            _setting(config, "stack_num", int),
+            flags["ignore_obs_next"],
+            flags["save_only_last_obs"],
+            flags["sample_avail"],
+            _setting(config, "random_seed", int),
         )
         buf._lanes.validate_state(lanes)
-        buf._restore_extra(config, extra)
         buf._lanes.load_state(lanes)
+        _check_columns(tree, buf._lanes.stored_in_order(), buf._save_obs_next)
         buf._storage.replace_tree(tree)
+        buf._restore_extra(config, extra)
         if buf._avail is not None:
             buf._mark_available(buf._lanes.stored_in_order())
         buf._streams.load_arrays(rngs)
@@ -854,6 +858,38 @@ _ZERO_F = np.zeros(1)
 _ZERO_I = np.zeros(1, dtype=np.int64)
 _ZERO_F.flags.writeable = False
 _ZERO_I.flags.writeable = False
+
+
+_FLAG_SETTINGS = ("ignore_obs_next", "save_only_last_obs", "sample_avail")
+_COLUMNS_OF_A_TRANSITION = ("obs", "act", "rew", "terminated", "truncated", "done")
+
+
+def _setting(config: dict[str, Any], key: str, kind: type) -> Any:
+    """A setting read from a file, of exactly the expected type (bool is no int here)."""
+    value = config[key]
+    if kind is int and isinstance(value, bool):
+        raise TypeError(f"setting '{key}' must be an int, got {value!r}")
+    if not isinstance(value, kind):
+        raise TypeError(f"setting '{key}' must be a {kind.__name__}, got {value!r}")
+    return value
+
+
+def _check_columns(tree: dict[str, Any], stored: np.ndarray, with_obs_next: bool) -> None:
+    """A non-empty buffer's file must hold its transitions' columns, consistent with each other."""
+    if stored.size == 0:
+        return
+    for key in _COLUMNS_OF_A_TRANSITION:
+        if key not in tree:
+            raise KeyError(f"column '{key}' is missing")
+        if key != "obs" and not isinstance(tree[key], np.ndarray):
+            raise TypeError(f"column '{key}' must be an array")
+    flags = {k: tree[k] for k in ("terminated", "truncated", "done")}
+    for key, column in flags.items():
+        if column.dtype != np.bool_:
+            raise TypeError(f"column '{key}' must hold bools, got {column.dtype}")
+    done = flags["done"][stored]
+    if not np.array_equal(done, flags["terminated"][stored] | flags["truncated"][stored]):
+        raise ValueError("column 'done' contradicts terminated | truncated")
 
 
 def _first_row(batch: Batch) -> Batch:

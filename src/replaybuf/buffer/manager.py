@@ -17,6 +17,7 @@ from replaybuf.buffer.prio import PrioritizedReplayBuffer, _check_alpha_beta
 class _LaneViews:
     """Per-lane views and the operations that a many-lane buffer refuses."""
 
+    _rows_per_lane = True
     _lanes: Any
     _storage: Any
     _streams: Streams

@@ -161,8 +161,34 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         ):
             if len(self) == 0:
                 return np.zeros(0, dtype=np.int64)
-            return self.weight.sample_proportional(self._streams.uniform(0, int(batch_size)))
+            slots = self.weight.sample_proportional(self._streams.uniform(0, int(batch_size)))
+            if self._avail is not None:
+                slots = self._redraw_incomplete_stacks(slots)
+            return slots
         return super().sample_indices(batch_size)
+
+    def _redraw_incomplete_stacks(self, slots: np.ndarray) -> np.ndarray:
+        """With ``sample_avail``, draw again (by priority) for slots without a full stack.
+
+        Rejection keeps the distribution proportional to priority over the
+        available slots; a buffer with none gives an empty sample.
+        """
+        assert self._avail is not None
+        for _ in range(64):
+            bad = np.flatnonzero(~self._avail.contains(slots, self._lanes))
+            if bad.size == 0:
+                return slots
+            slots[bad] = self.weight.sample_proportional(self._streams.uniform(0, bad.size))
+        # Rarely reached (almost all priority sits on incomplete stacks): draw the
+        # rest exactly, by priority over the available slots, in O(n).
+        pool = self._avail.in_order(self._lanes)
+        cdf = np.cumsum(self.weight[pool]) if pool.size else np.zeros(0)
+        if cdf.size == 0 or cdf[-1] <= 0:
+            return np.zeros(0, dtype=np.int64)
+        bad = np.flatnonzero(~self._avail.contains(slots, self._lanes))
+        u = self._streams.uniform(0, bad.size) * cdf[-1]
+        slots[bad] = pool[np.minimum(np.searchsorted(cdf, u, side="right"), pool.size - 1)]
+        return slots
 
     def _batch_at(self, slots: Any) -> Batch:
         batch = super()._batch_at(slots)
@@ -189,12 +215,25 @@ class PrioritizedReplayBuffer(ReplayBuffer):
 
     def _restore_extra(self, config: dict[str, Any], extra: dict[str, np.ndarray]) -> None:
         alpha, beta = _check_alpha_beta(config["alpha"], config["beta"])
-        self._init_priorities(alpha, beta, bool(config["weight_norm"]))
+        weight_norm = config["weight_norm"]
+        if not isinstance(weight_norm, bool):
+            raise TypeError(f"setting 'weight_norm' must be a bool, got {weight_norm!r}")
+        self._init_priorities(alpha, beta, weight_norm)
+        for key in ("max_prio", "min_prio"):
+            value = config[key]
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise TypeError(f"setting '{key}' must be a number, got {value!r}")
+            if not (0 < value < np.inf):
+                raise ValueError(f"setting '{key}' must be finite and positive, got {value!r}")
         self._max_prio = float(config["max_prio"])
         self._min_prio = float(config["min_prio"])
         prio = np.asarray(extra["priorities"], dtype=np.float64)
         if prio.shape != (self.maxsize,) or not np.isfinite(prio).all() or (prio < 0).any():
             raise ValueError("priorities must be maxsize finite non-negative numbers")
+        stored = np.zeros(self.maxsize, dtype=bool)
+        stored[self._lanes.stored_in_order()] = True
+        if (prio[~stored] != 0).any() or (prio[stored] <= 0).any():
+            raise ValueError("priorities must be positive exactly on the stored slots")
         self.weight[np.arange(self.maxsize)] = prio
 
     def reset(self, keep_statistics: bool = False) -> None:
