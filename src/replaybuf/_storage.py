@@ -47,17 +47,30 @@ def _castable(src: np.dtype, dst: np.dtype) -> bool:
     return ok
 
 
-_safe_ok: dict[tuple[np.dtype, np.dtype], bool] = {}
+_fast_ok: dict[tuple[np.dtype, np.dtype], int] = {}
+_NO, _YES, _IF_IN_RANGE = 0, 1, 2
 
 
-def _safe(src: np.dtype, dst: np.dtype) -> bool:
-    """Whether the fast path may write ``src`` into ``dst`` without a closer look."""
+def _fast_cast(src: np.dtype, dst: np.dtype) -> int:
+    """How the fast path may write ``src`` values into a ``dst`` column.
+
+    ``_YES`` for safe casts and float narrowing (a Python float into a
+    float32 column), ``_IF_IN_RANGE`` for integer narrowing of a single
+    value, ``_NO`` otherwise (the full plan decides, and explains).
+    """
     key = (src, dst)
-    ok = _safe_ok.get(key)
-    if ok is None:
-        ok = np.can_cast(src, dst, "safe")
-        _safe_ok[key] = ok
-    return ok
+    code = _fast_ok.get(key)
+    if code is None:
+        if src.kind == "O" or dst.kind == "O":
+            code = _NO
+        elif np.can_cast(src, dst, "safe") or (src.kind == "f" and dst.kind == "f"):
+            code = _YES
+        elif src.kind in "iu" and dst.kind in "iu":
+            code = _IF_IN_RANGE
+        else:
+            code = _NO
+        _fast_ok[key] = code
+    return code
 
 
 def as_leaf(value: Any, path: str) -> np.ndarray:
@@ -200,13 +213,20 @@ class ColumnStorage:
         assign: list[tuple[np.ndarray, Any]] = []
         touched = 0
         # specs has one entry per key of data (built from the same key tuple).
-        for value, (column, shape, dtype, scalars, sub) in zip(data.values(), specs):  # noqa: B905
+        for value, (column, shape, dtype, scalars, sub, bounds) in zip(  # noqa: B905
+            data.values(), specs
+        ):
             kind = type(value)
             if kind is np.ndarray:
                 if sub is not None or value.shape != shape or dtype.hasobject:
                     return None
-                if value.dtype is not dtype and not _safe(value.dtype, dtype):
-                    return None
+                if value.dtype is not dtype:
+                    code = _fast_cast(value.dtype, dtype)
+                    if code == _NO or (
+                        code == _IF_IN_RANGE
+                        and (rows is not None or not bounds[0] <= value <= bounds[1])
+                    ):
+                        return None
             elif sub is not None:
                 if kind is Batch:
                     inner = value.__dict__
@@ -236,13 +256,13 @@ class ColumnStorage:
             if spec is None:
                 return None
             if isinstance(spec, dict):
-                specs.append((None, None, None, frozenset(), spec))
+                specs.append((None, None, None, frozenset(), spec, None))
                 continue
-            column, row_shape, dtype, scalars = spec
+            column, row_shape, dtype, scalars, bounds = spec
             if rows is None:
-                specs.append((column, row_shape, dtype, scalars, None))
+                specs.append((column, row_shape, dtype, scalars, None, bounds))
             else:
-                specs.append((column, (rows, *row_shape), dtype, frozenset(), None))
+                specs.append((column, (rows, *row_shape), dtype, frozenset(), None, bounds))
         if len(self._fast) > 64:
             self._fast.clear()
         self._fast[(keys, rows)] = specs
@@ -375,7 +395,9 @@ def _schema_of(node: dict[str, Node]) -> dict[str, Any]:
             )
             if column.ndim == 1 and column.dtype == _INT64:
                 scalars = scalars | {int}
-            out[key] = (column, column.shape[1:], column.dtype, scalars)
+            info = np.iinfo(column.dtype) if column.dtype.kind in "iu" else None
+            bounds = (int(info.min), int(info.max)) if info is not None else None
+            out[key] = (column, column.shape[1:], column.dtype, scalars, bounds)
     return out
 
 
@@ -392,18 +414,21 @@ def _row_node(
         if kind is np.ndarray:
             if type(spec) is dict:
                 return -1
-            column, row_shape, dtype, _ = spec
+            column, row_shape, dtype, _, bounds = spec
             shape = value.shape
             if rows is not None:
                 if not shape or shape[0] != rows:
                     return -1
                 shape = shape[1:]
-            if (
-                shape != row_shape
-                or dtype.hasobject
-                or (value.dtype is not dtype and not _safe(value.dtype, dtype))
-            ):
+            if shape != row_shape or dtype.hasobject:
                 return -1
+            if value.dtype is not dtype:
+                code = _fast_cast(value.dtype, dtype)
+                if code == _NO or (
+                    code == _IF_IN_RANGE
+                    and (rows is not None or not bounds[0] <= value <= bounds[1])
+                ):
+                    return -1
         elif kind is Batch or kind is dict:
             if type(spec) is not dict:
                 return -1
@@ -417,7 +442,7 @@ def _row_node(
         else:
             if type(spec) is dict:
                 return -1
-            column, _, _, scalars = spec
+            column, _, _, scalars, _ = spec
             if (
                 rows is not None
                 or kind not in scalars
