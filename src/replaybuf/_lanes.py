@@ -129,6 +129,20 @@ class LaneState:
             return np.arange(start, start + n, dtype=np.int64)
         return start + (int(self.cursor[lane]) + np.arange(cap, dtype=np.int64)) % cap
 
+    def stored_ranges(self) -> list[tuple[int, int]]:
+        """``[start, stop)`` of each non-empty lane's stored slots (a lane fills from its start)."""
+        return [
+            (int(self.offset[j]), int(self.offset[j] + self.lengths[j]))
+            for j in np.flatnonzero(self.lengths)
+        ]
+
+    def stored_mask(self) -> np.ndarray:
+        """One bool per global slot: does it hold a transition?"""
+        mask = np.zeros(self.total, dtype=bool)
+        for start, stop in self.stored_ranges():
+            mask[start:stop] = True
+        return mask
+
     def stored_in_order(self) -> np.ndarray:
         """Global slots of every stored transition, lane by lane, oldest first within a lane."""
         parts = [self.lane_order(int(j)) for j in np.flatnonzero(self.lengths)]

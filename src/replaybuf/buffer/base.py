@@ -573,12 +573,10 @@ class ReplayBuffer:
         return (slots - lanes.offset[lane]) < lanes.lengths[lane]
 
     def _stored_sorted(self) -> np.ndarray:
-        lanes = self._lanes
-        parts = [
-            np.arange(lanes.offset[j], lanes.offset[j] + lanes.lengths[j], dtype=np.int64)
-            for j in range(lanes.num)
-        ]
-        return np.concatenate(parts)
+        ranges = self._lanes.stored_ranges()
+        if not ranges:
+            return np.zeros(0, dtype=np.int64)
+        return np.concatenate([np.arange(lo, hi, dtype=np.int64) for lo, hi in ranges])
 
     def __getitem__(self, index: str | IndexLike) -> Any:
         """Transitions at ``index`` as a Batch (stacked obs when ``stack_num > 1``).
@@ -842,7 +840,7 @@ class ReplayBuffer:
         )
         buf._lanes.validate_state(lanes)
         buf._lanes.load_state(lanes)
-        _check_columns(tree, buf._lanes.stored_in_order(), buf._save_obs_next)
+        _check_columns(tree, buf._lanes.stored_ranges())
         buf._storage.replace_tree(tree)
         buf._restore_extra(config, extra)
         if buf._avail is not None:
@@ -874,9 +872,9 @@ def _setting(config: dict[str, Any], key: str, kind: type) -> Any:
     return value
 
 
-def _check_columns(tree: dict[str, Any], stored: np.ndarray, with_obs_next: bool) -> None:
+def _check_columns(tree: dict[str, Any], stored: list[tuple[int, int]]) -> None:
     """A non-empty buffer's file must hold its transitions' columns, consistent with each other."""
-    if stored.size == 0:
+    if not stored:
         return
     for key in _COLUMNS_OF_A_TRANSITION:
         if key not in tree:
@@ -887,9 +885,10 @@ def _check_columns(tree: dict[str, Any], stored: np.ndarray, with_obs_next: bool
     for key, column in flags.items():
         if column.dtype != np.bool_:
             raise TypeError(f"column '{key}' must hold bools, got {column.dtype}")
-    done = flags["done"][stored]
-    if not np.array_equal(done, flags["terminated"][stored] | flags["truncated"][stored]):
-        raise ValueError("column 'done' contradicts terminated | truncated")
+    done, term, trunc = flags["done"], flags["terminated"], flags["truncated"]
+    for lo, hi in stored:
+        if not np.array_equal(done[lo:hi], term[lo:hi] | trunc[lo:hi]):
+            raise ValueError("column 'done' contradicts terminated | truncated")
 
 
 def _first_row(batch: Batch) -> Batch:

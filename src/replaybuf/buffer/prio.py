@@ -230,8 +230,7 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         prio = np.asarray(extra["priorities"], dtype=np.float64)
         if prio.shape != (self.maxsize,) or not np.isfinite(prio).all() or (prio < 0).any():
             raise ValueError("priorities must be maxsize finite non-negative numbers")
-        stored = np.zeros(self.maxsize, dtype=bool)
-        stored[self._lanes.stored_in_order()] = True
+        stored = self._lanes.stored_mask()
         if (prio[~stored] != 0).any() or (prio[stored] <= 0).any():
             raise ValueError("priorities must be positive exactly on the stored slots")
         self.weight[np.arange(self.maxsize)] = prio
