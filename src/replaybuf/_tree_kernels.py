@@ -64,6 +64,21 @@ def set_one(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: f
         mins[j] = m
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _first_bad(indices: np.ndarray, values: np.ndarray, size: int) -> int:
+    """Position of the first index outside ``[0, size)`` or value not finite and >= 0; -1 if none.
+
+    ``values`` holds one entry (for every index) or one per index.
+    """
+    step = 0 if values.shape[0] == 1 else 1
+    for k in range(indices.shape[0]):
+        i = indices[k]
+        v = values[k * step]
+        if i < 0 or i >= size or not (v >= 0.0 and v < np.inf):
+            return k
+    return OK
+
+
 @njit(cache=True)
 def set_many(
     sums: np.ndarray,
@@ -89,11 +104,9 @@ def set_many(
     n = indices.shape[0]
     step = 0 if values.shape[0] == 1 else 1
     # Validate everything first so that a bad entry leaves the tree untouched.
-    for k in range(n):
-        i = indices[k]
-        v = values[k * step]
-        if i < 0 or i >= size or not (v >= 0.0 and v < np.inf):
-            return k
+    bad = _first_bad(indices, values, size)
+    if bad >= 0:
+        return bad
     for k in range(n):
         s = values[k * step] + 0.0
         m = s if s > 0.0 else np.inf
@@ -135,11 +148,9 @@ def set_many_sum(
     """:func:`set_many` for a tree without a min-tree (half the memory traffic)."""
     n = indices.shape[0]
     step = 0 if values.shape[0] == 1 else 1
-    for k in range(n):
-        i = indices[k]
-        v = values[k * step]
-        if i < 0 or i >= size or not (v >= 0.0 and v < np.inf):
-            return k
+    bad = _first_bad(indices, values, size)
+    if bad >= 0:
+        return bad
     for k in range(n):
         s = values[k * step] + 0.0
         j = indices[k] + bound
