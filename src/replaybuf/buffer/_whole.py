@@ -110,3 +110,65 @@ def fill_lane_state(buffer: ReplayBuffer, n: int) -> None:
         lanes.widen_return(tail.shape[1:])
     lanes.ep_return[0] = tail.sum(axis=0) if tail.size else 0.0
     lanes.ep_len[0] = n - start
+
+
+def restore_into(
+    buf: ReplayBuffer,
+    capacities: np.ndarray,
+    config: dict[str, Any],
+    lanes: dict[str, np.ndarray],
+    tree: dict[str, Any],
+    rngs: dict[str, np.ndarray],
+    extra: dict[str, np.ndarray],
+) -> None:
+    """Set up a bare buffer from checked file contents (ValueError/KeyError/TypeError if bad)."""
+    flags = {k: _setting(config, k, bool) for k in _FLAG_SETTINGS}
+    buf._configure(
+        capacities.astype(np.int64),
+        _setting(config, "stack_num", int),
+        flags["ignore_obs_next"],
+        flags["save_only_last_obs"],
+        flags["sample_avail"],
+        _setting(config, "random_seed", int),
+    )
+    buf._lanes.validate_state(lanes)
+    buf._lanes.load_state(lanes)
+    _check_columns(tree, buf._lanes.stored_ranges())
+    buf._storage.replace_tree(tree)
+    buf._restore_extra(config, extra)
+    if buf._avail is not None:
+        buf._mark_available(buf._lanes.stored_in_order())
+    buf._streams.load_arrays(rngs)
+
+
+_FLAG_SETTINGS = ("ignore_obs_next", "save_only_last_obs", "sample_avail")
+_COLUMNS_OF_A_TRANSITION = ("obs", "act", "rew", "terminated", "truncated", "done")
+
+
+def _setting(config: dict[str, Any], key: str, kind: type) -> Any:
+    """A setting read from a file, of exactly the expected type (bool is no int here)."""
+    value = config[key]
+    if kind is int and isinstance(value, bool):
+        raise TypeError(f"setting '{key}' must be an int, got {value!r}")
+    if not isinstance(value, kind):
+        raise TypeError(f"setting '{key}' must be a {kind.__name__}, got {value!r}")
+    return value
+
+
+def _check_columns(tree: dict[str, Any], stored: list[tuple[int, int]]) -> None:
+    """A non-empty buffer's file must hold its transitions' columns, consistent with each other."""
+    if not stored:
+        return
+    for key in _COLUMNS_OF_A_TRANSITION:
+        if key not in tree:
+            raise KeyError(f"column '{key}' is missing")
+        if key != "obs" and not isinstance(tree[key], np.ndarray):
+            raise TypeError(f"column '{key}' must be an array")
+    flags = {k: tree[k] for k in ("terminated", "truncated", "done")}
+    for key, column in flags.items():
+        if column.dtype != np.bool_:
+            raise TypeError(f"column '{key}' must hold bools, got {column.dtype}")
+    done, term, trunc = flags["done"], flags["terminated"], flags["truncated"]
+    for lo, hi in stored:
+        if not np.array_equal(done[lo:hi], term[lo:hi] | trunc[lo:hi]):
+            raise ValueError("column 'done' contradicts terminated | truncated")

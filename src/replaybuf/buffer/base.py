@@ -30,48 +30,17 @@ from replaybuf._rng import Streams
 from replaybuf._storage import ColumnStorage, as_leaf
 from replaybuf.batch import Batch
 from replaybuf.buffer import _whole
+from replaybuf.buffer._inputs import (
+    _NESTED_DEFAULTS,
+    flag,
+    flags,
+    last_frame,
+    leading_dim,
+    positive_int,
+)
 
 IndexLike = int | slice | np.ndarray | Sequence[int]
 AddResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-
-_FLAG_KINDS = frozenset("biu")
-_NESTED_DEFAULTS = ("info", "policy")
-
-
-def _positive_int(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value < 1:
-        raise ValueError(f"{name} must be at least 1, got {value}")
-    return int(value)
-
-
-_BOOL = np.dtype(bool)
-
-
-def _flag(value: Any, key: str) -> bool:
-    kind = type(value)
-    if kind is bool:
-        return bool(value)
-    if kind is np.ndarray and value.dtype is _BOOL and value.shape == ():
-        return bool(value)
-    arr = as_leaf(value, key)
-    if arr.shape != ():
-        raise ValueError(f"key '{key}' must be one flag per transition, got shape {arr.shape}")
-    if arr.dtype.kind not in _FLAG_KINDS:
-        raise TypeError(f"key '{key}' must be a bool, got dtype {arr.dtype}")
-    return bool(arr)
-
-
-def _flags(value: Any, key: str, rows: int) -> np.ndarray:
-    if type(value) is np.ndarray and value.dtype is _BOOL and value.shape == (rows,):
-        return value
-    arr = as_leaf(value, key)
-    if arr.shape != (rows,):
-        raise ValueError(f"key '{key}' must have shape ({rows},), got {arr.shape}")
-    if arr.dtype.kind not in _FLAG_KINDS:
-        raise TypeError(f"key '{key}' must hold bools, got dtype {arr.dtype}")
-    return arr.astype(bool, copy=False)
 
 
 class ReplayBuffer:
@@ -139,7 +108,7 @@ class ReplayBuffer:
         sample_avail: bool = False,
         random_seed: int = 42,
     ) -> None:
-        size = _positive_int(size, "size")
+        size = positive_int(size, "size")
         self._configure(
             np.array([size], dtype=np.int64),
             stack_num,
@@ -158,14 +127,14 @@ class ReplayBuffer:
         sample_avail: bool,
         random_seed: int,
     ) -> None:
-        stack_num = _positive_int(stack_num, "stack_num")
-        for name, flag in (
+        stack_num = positive_int(stack_num, "stack_num")
+        for name, setting in (
             ("ignore_obs_next", ignore_obs_next),
             ("save_only_last_obs", save_only_last_obs),
             ("sample_avail", sample_avail),
         ):
-            if not isinstance(flag, bool | np.bool_):
-                raise TypeError(f"{name} must be a bool, got {type(flag).__name__}")
+            if not isinstance(setting, bool | np.bool_):
+                raise TypeError(f"{name} must be a bool, got {type(setting).__name__}")
         if isinstance(random_seed, bool) or not isinstance(random_seed, int | np.integer):
             raise TypeError(f"random_seed must be an int, got {type(random_seed).__name__}")
         if random_seed < 0:
@@ -302,8 +271,8 @@ class ReplayBuffer:
         # The per-step path: one function, few calls. Anything unusual (first
         # add, a new key, a conversion, an error to report) goes the general way.
         prepared = dict(data)
-        term = _flag(prepared["terminated"], "terminated")
-        trunc = _flag(prepared["truncated"], "truncated")
+        term = flag(prepared["terminated"], "terminated")
+        trunc = flag(prepared["truncated"], "truncated")
         prepared["terminated"] = term
         prepared["truncated"] = trunc
         done = term or trunc
@@ -406,7 +375,7 @@ class ReplayBuffer:
             if status == 2:
                 raise ValueError(f"buffer_ids {lanes.tolist()} name a lane more than once")
         rew = data["rew"]
-        rows = rew.shape[0] if type(rew) is np.ndarray and rew.ndim else _leading_dim(rew, "rew")
+        rows = rew.shape[0] if type(rew) is np.ndarray and rew.ndim else leading_dim(rew, "rew")
         if rows != lanes.size:
             raise IndexError(
                 f"batch has {rows} rows but buffer_ids names {lanes.size} lanes; "
@@ -418,8 +387,8 @@ class ReplayBuffer:
         self, data: Mapping[str, Any], rows: int
     ) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
         prepared = dict(data)
-        term = _flags(prepared["terminated"], "terminated", rows)
-        trunc = _flags(prepared["truncated"], "truncated", rows)
+        term = flags(prepared["terminated"], "terminated", rows)
+        trunc = flags(prepared["truncated"], "truncated", rows)
         done = term | trunc
         prepared["terminated"], prepared["truncated"], prepared["done"] = term, trunc, done
         if self._trims:
@@ -436,7 +405,7 @@ class ReplayBuffer:
         if self._save_only_last_obs:
             for key in ("obs", "obs_next"):
                 if key in prepared and (key == "obs" or self._save_obs_next):
-                    prepared[key] = _last_frame(prepared[key], key, stacked)
+                    prepared[key] = last_frame(prepared[key], key, stacked)
         if not self._save_obs_next:
             prepared.pop("obs_next", None)
 
@@ -669,7 +638,7 @@ class ReplayBuffer:
             if default_value is not None:
                 return default_value
             raise KeyError(f"'{key}' is not stored in this buffer")
-        n = self.stack_num if stack_num is None else _positive_int(stack_num, "stack_num")
+        n = self.stack_num if stack_num is None else positive_int(stack_num, "stack_num")
         slots = self._resolve_index(np.asarray(index) if isinstance(index, list) else index)
         if n == 1:
             return self._storage.gather(key, slots)
@@ -829,23 +798,7 @@ class ReplayBuffer:
     ) -> ReplayBuffer:
         """Rebuild a buffer from checked file contents (raises ValueError/KeyError/TypeError)."""
         buf = cls.__new__(cls)
-        flags = {k: _setting(config, k, bool) for k in _FLAG_SETTINGS}
-        buf._configure(
-            capacities.astype(np.int64),
-            _setting(config, "stack_num", int),
-            flags["ignore_obs_next"],
-            flags["save_only_last_obs"],
-            flags["sample_avail"],
-            _setting(config, "random_seed", int),
-        )
-        buf._lanes.validate_state(lanes)
-        buf._lanes.load_state(lanes)
-        _check_columns(tree, buf._lanes.stored_ranges())
-        buf._storage.replace_tree(tree)
-        buf._restore_extra(config, extra)
-        if buf._avail is not None:
-            buf._mark_available(buf._lanes.stored_in_order())
-        buf._streams.load_arrays(rngs)
+        _whole.restore_into(buf, capacities, config, lanes, tree, rngs, extra)
         return buf
 
     def _restore_extra(self, config: dict[str, Any], extra: dict[str, np.ndarray]) -> None:
@@ -858,62 +811,9 @@ _ZERO_F.flags.writeable = False
 _ZERO_I.flags.writeable = False
 
 
-_FLAG_SETTINGS = ("ignore_obs_next", "save_only_last_obs", "sample_avail")
-_COLUMNS_OF_A_TRANSITION = ("obs", "act", "rew", "terminated", "truncated", "done")
-
-
-def _setting(config: dict[str, Any], key: str, kind: type) -> Any:
-    """A setting read from a file, of exactly the expected type (bool is no int here)."""
-    value = config[key]
-    if kind is int and isinstance(value, bool):
-        raise TypeError(f"setting '{key}' must be an int, got {value!r}")
-    if not isinstance(value, kind):
-        raise TypeError(f"setting '{key}' must be a {kind.__name__}, got {value!r}")
-    return value
-
-
-def _check_columns(tree: dict[str, Any], stored: list[tuple[int, int]]) -> None:
-    """A non-empty buffer's file must hold its transitions' columns, consistent with each other."""
-    if not stored:
-        return
-    for key in _COLUMNS_OF_A_TRANSITION:
-        if key not in tree:
-            raise KeyError(f"column '{key}' is missing")
-        if key != "obs" and not isinstance(tree[key], np.ndarray):
-            raise TypeError(f"column '{key}' must be an array")
-    flags = {k: tree[k] for k in ("terminated", "truncated", "done")}
-    for key, column in flags.items():
-        if column.dtype != np.bool_:
-            raise TypeError(f"column '{key}' must hold bools, got {column.dtype}")
-    done, term, trunc = flags["done"], flags["terminated"], flags["truncated"]
-    for lo, hi in stored:
-        if not np.array_equal(done[lo:hi], term[lo:hi] | trunc[lo:hi]):
-            raise ValueError("column 'done' contradicts terminated | truncated")
-
-
 def _first_row(batch: Batch) -> Batch:
     """Row 0 of every leaf as an array (0-d for scalar columns), not as NumPy scalars."""
     out = {
         k: _first_row(v) if isinstance(v, Batch) else v[0, ...] for k, v in batch.__dict__.items()
     }
     return Batch._from_dict(out)
-
-
-def _leading_dim(value: Any, key: str) -> int:
-    shape = np.shape(value) if not isinstance(value, Batch) else (len(value),)
-    if len(shape) == 0:
-        raise ValueError(f"key '{key}' needs a leading batch dimension when buffer_ids is given")
-    return int(shape[0])
-
-
-def _last_frame(value: Any, key: str, stacked: bool) -> Any:
-    if isinstance(value, Batch | dict):
-        items = value.__dict__ if isinstance(value, Batch) else value
-        return {k: _last_frame(v, f"{key}/{k}", stacked) for k, v in items.items()}
-    arr = as_leaf(value, key)
-    need = 2 if stacked else 1
-    if arr.ndim < need:
-        raise ValueError(
-            f"key '{key}': save_only_last_obs needs stacked frames, got shape {arr.shape}"
-        )
-    return arr[:, -1] if stacked else arr[-1]

@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 
 from replaybuf.batch import Batch
-from replaybuf.buffer.base import AddResult, ReplayBuffer, _positive_int
+from replaybuf.buffer._inputs import positive_int
+from replaybuf.buffer.base import AddResult, ReplayBuffer
 from replaybuf.buffer.manager import ReplayBufferManager
 
 
@@ -47,8 +48,8 @@ class CachedReplayBuffer(ReplayBufferManager):
     def __init__(
         self, main_buffer: ReplayBuffer, cached_buffer_num: int, max_episode_length: int
     ) -> None:
-        cached_buffer_num = _positive_int(cached_buffer_num, "cached_buffer_num")
-        max_episode_length = _positive_int(max_episode_length, "max_episode_length")
+        cached_buffer_num = positive_int(cached_buffer_num, "cached_buffer_num")
+        max_episode_length = positive_int(max_episode_length, "max_episode_length")
         if type(main_buffer) is not ReplayBuffer:
             raise TypeError(
                 f"main_buffer must be a plain ReplayBuffer, got {type(main_buffer).__name__}"

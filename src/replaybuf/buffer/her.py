@@ -24,7 +24,8 @@ import numpy as np
 
 from replaybuf._lazy import kernels
 from replaybuf.batch import Batch
-from replaybuf.buffer.base import ReplayBuffer, _positive_int
+from replaybuf.buffer._inputs import positive_int
+from replaybuf.buffer.base import ReplayBuffer
 from replaybuf.buffer.manager import ReplayBufferManager, _LaneViews, _vector_capacities
 
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -34,7 +35,7 @@ _GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 def _check_her_args(compute_reward_fn: Any, horizon: Any, future_k: Any) -> tuple[int, float]:
     if compute_reward_fn is not None and not callable(compute_reward_fn):
         raise TypeError("compute_reward_fn must be callable (achieved_goal, desired_goal) -> rew")
-    horizon = _positive_int(horizon, "horizon")
+    horizon = positive_int(horizon, "horizon")
     if isinstance(future_k, bool) or not isinstance(future_k, int | float | np.number):
         raise TypeError(f"future_k must be a number, got {type(future_k).__name__}")
     if not future_k >= 1:

@@ -10,7 +10,8 @@ import numpy as np
 
 from replaybuf._avail import StackAvailability
 from replaybuf._rng import Streams
-from replaybuf.buffer.base import ReplayBuffer, _positive_int
+from replaybuf.buffer._inputs import positive_int
+from replaybuf.buffer.base import ReplayBuffer
 from replaybuf.buffer.prio import PrioritizedReplayBuffer, _check_alpha_beta
 
 
@@ -56,8 +57,8 @@ class _LaneViews:
 
 
 def _vector_capacities(total_size: int, buffer_num: int) -> np.ndarray:
-    total_size = _positive_int(total_size, "total_size")
-    buffer_num = _positive_int(buffer_num, "buffer_num")
+    total_size = positive_int(total_size, "total_size")
+    buffer_num = positive_int(buffer_num, "buffer_num")
     return np.full(buffer_num, -(-total_size // buffer_num), dtype=np.int64)
 
 
