@@ -29,7 +29,7 @@ from replaybuf._lazy import kernels
 from replaybuf._rng import Streams
 from replaybuf._storage import ColumnStorage, as_leaf
 from replaybuf.batch import Batch
-from replaybuf.buffer import _whole
+from replaybuf.buffer import _indexing, _whole
 from replaybuf.buffer._inputs import (
     _NESTED_DEFAULTS,
     flag,
@@ -470,82 +470,13 @@ class ReplayBuffer:
         slots that hold no transition, or contains an episode end before its
         last slot (it is not one episode's range).
         """
-        lanes = self._lanes
-        for name, value in (("start", start), ("stop", stop)):
-            if isinstance(value, bool) or not isinstance(value, int | np.integer):
-                raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-        start, stop = int(start), int(stop)
-        if not 0 <= start < self.maxsize or not 0 < stop <= self.maxsize:
-            raise ValueError(f"start={start}, stop={stop} out of range for {self.maxsize} slots")
-        lane = int(lanes.lane_of(np.array([start]))[0])
-        lo, hi = int(lanes.edges[lane]), int(lanes.edges[lane + 1])
-        if not lo < stop <= hi:
-            raise ValueError(
-                f"start={start} and stop={stop} must lie in the same lane [{lo}, {hi})"
-            )
-        if stop > start:
-            indices = np.arange(start, stop, dtype=np.int64)
-        else:
-            indices = np.concatenate([np.arange(start, hi), np.arange(lo, stop)]).astype(np.int64)
-        stored = lo + int(lanes.lengths[lane])
-        if indices.max() >= stored:
-            raise ValueError(f"slots {start}..{stop} include slots that hold no transition")
-        done = self._storage.tree.get("done")
-        if isinstance(done, np.ndarray) and done[indices[:-1]].any():
-            raise ValueError(
-                f"slots {start}..{stop} span more than one episode (an episode ends inside)"
-            )
-        return indices
+        return _indexing.episode_range(self, start, stop)
 
     # -- reading ------------------------------------------------------------------------------
 
     def _resolve_index(self, index: Any) -> Any:
         """Validated slots for ``self[index]``/``get``: an int, or an int64 array."""
-        lanes = self._lanes
-        single = lanes.num == 1
-        bound = len(lanes) if single else self.maxsize
-        if isinstance(index, slice):
-            if index == slice(None):
-                return lanes.stored_in_order()
-            return self._stored_sorted()[index]
-        if isinstance(index, bool | np.bool_):
-            raise TypeError("a buffer cannot be indexed by a single bool")
-        if isinstance(index, int | np.integer):
-            i = int(index)
-            if i < 0:
-                i += bound
-            if not 0 <= i < bound or (not single and not self._is_stored(np.array([i]))[0]):
-                raise IndexError(f"index {index} holds no transition (buffer has {len(self)})")
-            return i
-        arr = np.asarray(index)
-        if arr.dtype.kind == "b":
-            if arr.shape != (bound,):
-                raise IndexError(f"boolean index must have shape ({bound},), got {arr.shape}")
-            return np.flatnonzero(arr)
-        if arr.size == 0:
-            return np.zeros(arr.shape, dtype=np.int64)
-        if arr.dtype.kind not in "iu":
-            raise IndexError(f"cannot index a buffer with dtype {arr.dtype}")
-        arr = arr.astype(np.int64)
-        arr[arr < 0] += bound
-        bad = (arr < 0) | (arr >= bound)
-        if not single:
-            bad |= ~self._is_stored(np.clip(arr, 0, self.maxsize - 1))
-        if bad.any():
-            first = np.asarray(index).reshape(-1)[np.flatnonzero(bad.reshape(-1))[0]]
-            raise IndexError(f"index {first} holds no transition (buffer has {len(self)})")
-        return arr
-
-    def _is_stored(self, slots: np.ndarray) -> np.ndarray:
-        lanes = self._lanes
-        lane = lanes.lane_of(slots)
-        return (slots - lanes.offset[lane]) < lanes.lengths[lane]
-
-    def _stored_sorted(self) -> np.ndarray:
-        ranges = self._lanes.stored_ranges()
-        if not ranges:
-            return np.zeros(0, dtype=np.int64)
-        return np.concatenate([np.arange(lo, hi, dtype=np.int64) for lo, hi in ranges])
+        return _indexing.resolve(self, index)
 
     def __getitem__(self, index: str | IndexLike) -> Any:
         """Transitions at ``index`` as a Batch (stacked obs when ``stack_num > 1``).
