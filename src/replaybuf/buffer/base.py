@@ -510,6 +510,10 @@ class ReplayBuffer:
             elif key in tree:
                 if matrix is not None and key in ("obs", "obs_next"):
                     out[key] = storage.gather(key, matrix)
+                elif key == "done" and "truncated" in out:
+                    # done == terminated | truncated for every stored slot: one random
+                    # gather fewer (the add path and file loading keep this invariant).
+                    out[key] = out["terminated"] | out["truncated"]
                 else:
                     out[key] = storage.gather(key, slots)
             elif key in ("obs_next", *_NESTED_DEFAULTS):
@@ -644,7 +648,8 @@ class ReplayBuffer:
     def set_batch(self, batch: Batch) -> None:
         """Make ``batch`` (``maxsize`` rows of reserved keys) the buffer's columns.
 
-        The lane state (pointers, lengths) is not changed.
+        The lane state (pointers, lengths) is not changed; ``done`` is recomputed
+        as ``terminated | truncated``.
         """
         _whole.adopt_columns(self, batch)
 
