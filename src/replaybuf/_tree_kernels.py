@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "sample_weighted",
     "get_many",
     "range_min",
     "range_sum",
@@ -237,6 +238,38 @@ def search(
         width <<= 1
     for k in range(n):
         out[k] -= bound
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def sample_weighted(
+    sums: np.ndarray,
+    bound: int,
+    us: np.ndarray,
+    beta: float,
+    p_min: float,
+    out: np.ndarray,
+    weights: np.ndarray,
+) -> int:
+    """Proportional sampling from uniforms ``us`` plus importance weights, in one pass.
+
+    ``weights[k] = (p_k / m) ** -beta`` with ``p_k`` the drawn leaf's priority
+    and ``m = p_min`` when positive, else the smallest ``p_k`` of the batch
+    (weights normalised to a maximum of 1). Returns as :func:`search`.
+    """
+    status = search(sums, bound, us, 1.0, sums[1], out)
+    if status != OK:
+        return status
+    n = us.shape[0]
+    m = p_min
+    for k in range(n):
+        weights[k] = sums[out[k] + bound]
+    if not m > 0.0:
+        m = np.inf
+        for k in range(n):
+            m = min(m, weights[k])
+    for k in range(n):
+        weights[k] = (weights[k] / m) ** -beta
     return OK
 
 

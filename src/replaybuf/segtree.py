@@ -450,6 +450,26 @@ class SegmentTree:
         """
         return self._search(np.asarray(uniform_u), 1.0, float(self._sum[1]), "uniform_u")
 
+    def _sample_weighted(
+        self, uniform_u: np.ndarray, beta: float, p_min: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`sample_proportional` plus importance weights ``(p / m) ** -beta``.
+
+        ``m`` is ``p_min`` when positive, else the batch's smallest priority.
+        For the prioritized buffer (private API): ``uniform_u`` is a 1-d float64
+        array of values in ``[0, 1)``.
+        """
+        n = uniform_u.shape[0]
+        out = np.empty(n, dtype=np.int64)
+        weights = np.empty(n, dtype=np.float64)
+        status = _kernels().sample_weighted(
+            self._sum, self._bound, uniform_u, beta, p_min, out, weights
+        )
+        if status != -1:
+            # The plain search raises the precise error.
+            self._search(uniform_u, 1.0, float(self._sum[1]), "uniform_u")
+        return out, weights
+
     def _search(self, x: np.ndarray, limit: float, scale: float, what: str) -> np.ndarray:
         """Run the batch search kernel on ``x * scale``, requiring ``0 <= x < limit``."""
         flat = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)

@@ -167,6 +167,24 @@ class PrioritizedReplayBuffer(ReplayBuffer):
             return slots
         return super().sample_indices(batch_size)
 
+    def sample(self, batch_size: int | None) -> tuple[Batch, np.ndarray]:
+        """``(batch, indices)`` drawn by priority; ``batch.weight`` holds the IS weights."""
+        if (
+            self._avail is None
+            and isinstance(batch_size, int | np.integer)
+            and not isinstance(batch_size, bool)
+            and batch_size > 0
+            and len(self) > 0
+        ):
+            # Draw, read the priorities and weigh them in one kernel pass.
+            u = self._streams.uniform(0, int(batch_size))
+            p_min = 0.0 if self._weight_norm else self.weight.min()
+            indices, weight = self.weight._sample_weighted(u, self._beta, p_min)
+            batch = ReplayBuffer._batch_at(self, indices)
+            batch.__dict__["weight"] = weight
+            return batch, indices
+        return super().sample(batch_size)
+
     def _redraw_incomplete_stacks(self, slots: np.ndarray) -> np.ndarray:
         """With ``sample_avail``, draw again (by priority) for slots without a full stack.
 
