@@ -27,10 +27,10 @@ import numpy as np
 from numba import njit
 
 __all__ = [
-    "sample_weighted",
     "get_many",
     "range_min",
     "range_sum",
+    "sample_weighted",
     "search",
     "search_one",
     "set_many",
