@@ -393,5 +393,7 @@ def test_untracked_min_agrees_with_tracked(size: int, writes: list[tuple[int, fl
     if tracked.reduce() > 0:
         u = np.linspace(0, tracked.reduce() * 0.999, 7)
         assert np.array_equal(untracked.get_prefix_sum_idx(u), tracked.get_prefix_sum_idx(u))
+    before = untracked.reduce()
     with pytest.raises(ValueError):
-        untracked._assign(np.array([0]), np.array([-1.0]))
+        untracked[np.array([0])] = np.array([-1.0])
+    assert untracked.reduce() == before

@@ -21,6 +21,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from replaybuf._tree_kernels import climb_both, climb_sum
+
 # Columns of the lane table (see replaybuf._lanes); numba freezes these as constants.
 CURSOR, LENGTH, LAST, EP_LEN, EP_START = 0, 1, 2, 3, 4
 
@@ -231,26 +233,31 @@ def check_lane_ids(lanes: np.ndarray, num: int) -> int:
 
 
 @njit(cache=True, nogil=True)
-def priorities_from_errors(
+def update_priorities(
+    sums: np.ndarray,
+    mins: np.ndarray,
+    bound: int,
     index: np.ndarray,
     error: np.ndarray,
     alpha: float,
     eps: float,
     edges: np.ndarray,
     table: np.ndarray,
-    out: np.ndarray,
 ) -> tuple[int, int, float, float]:
-    """``out[k] = (|error[k]| + eps) ** alpha`` after checking every entry.
+    """Set the priorities of ``index`` to ``(|error| + eps) ** alpha`` in the sum tree.
 
-    Returns ``(status, position, largest, smallest)`` of ``|error| + eps``;
-    status 0 is success, 1 an index that holds no transition, 2 a value that
-    is not finite; ``position`` is the first bad entry. Nothing is written
-    to ``out`` past a failure, and the caller changes nothing then.
+    Every entry is checked before the tree changes. ``mins`` is the min-tree,
+    or an empty array when the tree keeps none. Returns ``(status, position,
+    largest, smallest)`` of ``|error| + eps``: status 0 is success, 1 an index
+    that holds no transition, 2 a value that is not finite; ``position`` is the
+    first bad entry.
     """
     total = edges[-1]
+    n = index.shape[0]
+    prio = np.empty(n, dtype=np.float64)
     largest = 0.0
     smallest = np.inf
-    for k in range(index.shape[0]):
+    for k in range(n):
         i = index[k]
         if i < 0 or i >= total:
             return 1, k, largest, smallest
@@ -263,5 +270,11 @@ def priorities_from_errors(
         w += eps
         largest = max(largest, w)
         smallest = min(smallest, w)
-        out[k] = w**alpha
+        prio[k] = w**alpha
+    with_min = mins.shape[0] > 0
+    for k in range(n):
+        if with_min:
+            climb_both(sums, mins, bound, index[k], prio[k])
+        else:
+            climb_sum(sums, bound, index[k], prio[k])
     return 0, -1, largest, smallest

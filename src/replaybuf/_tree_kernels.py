@@ -27,6 +27,8 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "climb_both",
+    "climb_sum",
     "get_many",
     "range_min",
     "range_sum",
@@ -56,6 +58,35 @@ def set_one(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: f
     # path do not depend on each other, so the CPU can overlap their misses.
     # IEEE addition is commutative, so ``s + sibling`` gives the same bits as
     # ``left + right`` whichever side ``j`` is on.
+    while j > 1:
+        sib = j ^ 1
+        s = s + sums[sib]
+        m = min(m, mins[sib])
+        j >>= 1
+        sums[j] = s
+        mins[j] = m
+
+
+@njit(cache=True, nogil=True, inline="always")
+def climb_sum(sums: np.ndarray, bound: int, index: int, value: float) -> None:
+    """Set leaf ``index`` (checked) and carry the new sums to the root."""
+    s = value + 0.0  # turns -0.0 into +0.0
+    j = index + bound
+    sums[j] = s
+    while j > 1:
+        s = s + sums[j ^ 1]
+        j >>= 1
+        sums[j] = s
+
+
+@njit(cache=True, nogil=True, inline="always")
+def climb_both(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: float) -> None:
+    """:func:`climb_sum` that also keeps the min-tree (a zero leaf counts as +inf there)."""
+    s = value + 0.0
+    m = s if s > 0.0 else np.inf
+    j = index + bound
+    sums[j] = s
+    mins[j] = m
     while j > 1:
         sib = j ^ 1
         s = s + sums[sib]
@@ -109,18 +140,7 @@ def set_many(
     if bad >= 0:
         return bad
     for k in range(n):
-        s = values[k * step] + 0.0
-        m = s if s > 0.0 else np.inf
-        j = indices[k] + bound
-        sums[j] = s
-        mins[j] = m
-        while j > 1:
-            sib = j ^ 1
-            s = s + sums[sib]
-            m = min(m, mins[sib])
-            j >>= 1
-            sums[j] = s
-            mins[j] = m
+        climb_both(sums, mins, bound, indices[k], values[k * step])
     return OK
 
 
@@ -153,13 +173,7 @@ def set_many_sum(
     if bad >= 0:
         return bad
     for k in range(n):
-        s = values[k * step] + 0.0
-        j = indices[k] + bound
-        sums[j] = s
-        while j > 1:
-            s = s + sums[j ^ 1]
-            j >>= 1
-            sums[j] = s
+        climb_sum(sums, bound, indices[k], values[k * step])
     return OK
 
 

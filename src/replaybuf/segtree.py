@@ -250,20 +250,6 @@ class SegmentTree:
             v = float(flat_vals[0 if flat_vals.size == 1 else bad])
             raise ValueError(f"priorities must be finite and >= 0, got {v!r}")
 
-    def _assign(self, index: np.ndarray, value: np.ndarray) -> None:
-        """Set leaves from C-contiguous int64 ``index`` and float64 ``value`` of equal length.
-
-        For callers that already hold such arrays (the prioritized buffer);
-        the kernel still checks every entry and changes nothing on error.
-        """
-        kernels = _kernels()
-        if self._min is None:
-            bad = kernels.set_many_sum(self._sum, self._bound, self._size, index, value)
-        else:
-            bad = kernels.set_many(self._sum, self._min, self._bound, self._size, index, value)
-        if bad >= 0:
-            raise ValueError(f"entry {bad}: index {index[bad]} or value {value[bad]} is invalid")
-
     # -- range queries -----------------------------------------------------
 
     def _range(self, start: int, end: int | None) -> tuple[int, int]:

@@ -46,9 +46,10 @@ def adopt_columns(target: ReplayBuffer, batch: Any) -> None:
     if extra:
         raise ValueError(f"set_batch(): keys {sorted(extra)} are not reserved buffer keys")
     tree = _tree_of(batch, target.maxsize, "")
-    flags = [tree.get(k) for k in ("terminated", "truncated")]
-    if all(isinstance(f, np.ndarray) and f.dtype == np.bool_ for f in flags):
-        tree["done"] = flags[0] | flags[1]  # the buffer's invariant, whatever was passed
+    term, trunc = tree.get("terminated"), tree.get("truncated")
+    if isinstance(term, np.ndarray) and isinstance(trunc, np.ndarray):
+        if term.dtype == np.bool_ and trunc.dtype == np.bool_:
+            tree["done"] = term | trunc  # the buffer's invariant, whatever was passed
     target._storage.replace_tree(tree)
     if target._avail is not None:
         target._mark_available(target._lanes.stored_in_order())

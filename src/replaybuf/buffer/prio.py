@@ -23,6 +23,7 @@ from replaybuf.buffer.base import ReplayBuffer
 from replaybuf.segtree import SegmentTree
 
 _EPS = float(np.finfo(np.float32).eps)
+_NO_MINS = np.zeros(0)  # update_priorities' "this tree keeps no min-tree"
 
 
 def _check_alpha_beta(alpha: Any, beta: Any) -> tuple[float, float]:
@@ -126,15 +127,22 @@ class PrioritizedReplayBuffer(ReplayBuffer):
             raise ValueError(f"got {error.size} weights for {idx.size} indices")
         if idx.size == 0:
             return
-        prio = np.empty(idx.size, dtype=np.float64)
-        status, bad, largest, smallest = kernels().priorities_from_errors(
-            idx, error, self._alpha, _EPS, self._lanes.edges, self._lanes.table, prio
+        tree = self.weight
+        status, bad, largest, smallest = kernels().update_priorities(
+            tree._sum,
+            _NO_MINS if tree._min is None else tree._min,
+            tree._bound,
+            idx,
+            error,
+            self._alpha,
+            _EPS,
+            self._lanes.edges,
+            self._lanes.table,
         )
         if status == 1:
             raise IndexError(f"index {int(idx[bad])} holds no transition")
         if status == 2:
             raise ValueError(f"new_weight holds a NaN or infinite value at position {bad}")
-        self.weight._assign(idx, prio)
         self._max_prio = max(self._max_prio, largest)
         self._min_prio = min(self._min_prio, smallest)
 
