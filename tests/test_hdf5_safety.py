@@ -750,3 +750,12 @@ def test_copy_of_a_file_loads_the_same(tmp_path: Path) -> None:
     a = PrioritizedVectorReplayBuffer.load_hdf5(str(path))
     b = PrioritizedVectorReplayBuffer.load_hdf5(str(copy))
     _assert_same_buffer(a, b)
+
+
+def test_a_key_with_a_slash_is_refused_before_saving(tmp_path: Path) -> None:
+    buf = ReplayBuffer(3)
+    buf.add(dict(obs=1, act=0, rew=0.0, terminated=False, truncated=False, info={"a/b": 1}))
+    path = tmp_path / "slash.h5"
+    with pytest.raises(ValueError, match="a/b"):
+        buf.save_hdf5(str(path))
+    assert not path.exists()

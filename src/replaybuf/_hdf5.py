@@ -67,11 +67,9 @@ def save(buffer: ReplayBuffer, path: str | os.PathLike[str], compression: str | 
 
 def _columns_to_save(buffer: ReplayBuffer) -> list[tuple[str, np.ndarray, bool]]:
     """``(path, array, is_str)`` per column; refuses what HDF5 cannot hold without pickling."""
+    _check_names(buffer._storage.tree, "")
     out = []
     for path, arr in buffer._storage.leaves():
-        for part in path.split("/"):
-            if part in ("", ".") or part.startswith(" "):
-                raise ValueError(f"key '{path}' cannot be saved as an HDF5 name")
         if arr.dtype.kind == "O":
             flat = arr.reshape(-1)
             if not all(isinstance(v, str) or v is None for v in flat):
@@ -85,6 +83,15 @@ def _columns_to_save(buffer: ReplayBuffer) -> list[tuple[str, np.ndarray, bool]]
         else:
             raise TypeError(f"column '{path}' has dtype {arr.dtype}, which cannot be saved")
     return out
+
+
+def _check_names(node: dict[str, Any], prefix: str) -> None:
+    """Every key must be one HDF5 name: no '/' (it would nest on load), not '' or '.'."""
+    for key, child in node.items():
+        if "/" in key or key in ("", "."):
+            raise ValueError(f"key '{prefix}{key}' cannot be saved as an HDF5 name")
+        if isinstance(child, dict):
+            _check_names(child, f"{prefix}{key}/")
 
 
 def _write(
