@@ -122,3 +122,24 @@ def test_compiled_streams_equal_numpy_random_state(
         ]
         got = lanes.lanes_then_slots(lengths, offset, size)
         assert np.array_equal(got, np.concatenate(expected) if expected else np.zeros(0))
+
+
+def test_a_frame_stacked_buffer_stores_each_frame_once() -> None:
+    size, frame = 500, (84, 84)
+    buf = ReplayBuffer(size, stack_num=4, ignore_obs_next=True)
+    rng = np.random.default_rng(0)
+    for t in range(size):
+        buf.add(
+            dict(
+                obs=rng.integers(0, 255, frame, dtype=np.uint8),
+                act=0,
+                rew=1.0,
+                terminated=t % 50 == 49,
+                truncated=False,
+            )
+        )
+    scalars = 8 + 8 + 3  # act (int64), rew (float64), terminated/truncated/done (bool)
+    per_transition = buf.nbytes / size
+    assert per_transition <= 1.1 * (84 * 84 + scalars)
+    batch, _ = buf.sample(32)
+    assert batch.obs.shape == (32, 4, 84, 84) and batch.obs.dtype == np.uint8
