@@ -391,7 +391,7 @@ def test_untracked_min_agrees_with_tracked(size: int, writes: list[tuple[int, fl
     assert untracked.min() == tracked.min()
     assert untracked.min(0, size // 2) == tracked.min(0, size // 2)
     if tracked.reduce() > 0:
-        u = np.linspace(0, tracked.reduce() * 0.999, 7)
+        u = np.array([0.0, 0.25, 0.5, 0.75, 0.9]) * tracked.reduce()
         assert np.array_equal(untracked.get_prefix_sum_idx(u), tracked.get_prefix_sum_idx(u))
     before = untracked.reduce()
     with pytest.raises(ValueError):

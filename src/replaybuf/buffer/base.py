@@ -22,16 +22,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from replaybuf import _outpool
 from replaybuf._avail import StackAvailability
 from replaybuf._lanes import LaneState
 from replaybuf._lazy import kernels
 from replaybuf._rng import Streams
 from replaybuf._storage import ColumnStorage, as_leaf
 from replaybuf.batch import Batch
-from replaybuf.buffer import _indexing, _whole
+from replaybuf.buffer import _indexing, _reading, _whole
 from replaybuf.buffer._inputs import (
-    _NESTED_DEFAULTS,
     flag,
     flags,
     last_frame,
@@ -490,71 +488,12 @@ class ReplayBuffer:
         return self._batch_at(self._resolve_index(index))
 
     def _batch_at(self, slots: Any) -> Batch:
-        """The Batch of transitions at already-validated ``slots``."""
-        storage = self._storage
-        tree = storage.tree
-        out: dict[str, Any] = {}
-        if isinstance(slots, int):
-            # One transition reads as 0-d arrays (copies), as the spec prints it.
-            return _first_row(self._batch_at(np.array([slots])))
-        stacked = self.stack_num > 1
-        matrix = self._stack_slots(slots) if stacked and "obs" in tree else None
-        for key in self._reserved_keys:
-            if key == "obs_next" and not self._save_obs_next:
-                if "obs" not in tree:
-                    out[key] = Batch()
-                elif matrix is not None and np.ndim(slots) == 1 and type(out["obs"]) is np.ndarray:
-                    out[key] = self._shifted_obs_next(slots, out["obs"])
-                else:
-                    out[key] = self._rebuilt_obs_next(slots)
-            elif key in tree:
-                if matrix is not None and key in ("obs", "obs_next"):
-                    out[key] = storage.gather(key, matrix)
-                elif key == "done" and "truncated" in out:
-                    # done == terminated | truncated for every stored slot: one random
-                    # gather fewer (the add path and file loading keep this invariant).
-                    out[key] = out["terminated"] | out["truncated"]
-                else:
-                    out[key] = storage.gather(key, slots)
-            elif key in ("obs_next", *_NESTED_DEFAULTS):
-                out[key] = Batch()
-        for key in tree:
-            if key not in out:
-                out[key] = storage.gather(key, slots)
-        return Batch._from_dict(out)
+        """The Batch of transitions at already-validated ``slots`` (subclasses add keys)."""
+        return _reading.batch_at(self, slots)
 
     def _stack_slots(self, slots: Any, stack_num: int | None = None) -> np.ndarray:
         """Slots of the frames stacked at ``slots``: shape ``slots.shape + (stack_num,)``."""
-        n = self.stack_num if stack_num is None else stack_num
-        arr = np.asarray(slots, dtype=np.int64)
-        flat = kernels().stack_index(arr.reshape(-1), n, *self._nav_args())
-        return flat.reshape((*arr.shape, n))
-
-    def _shifted_obs_next(self, slots: np.ndarray, obs: np.ndarray) -> np.ndarray:
-        """Stacked obs_next from the stacked obs: the next stack is this one shifted by a frame.
-
-        (When ``next(i) != i``, ``prev(next(i)) == i``.) So only one new frame per
-        row is read from the buffer; rows at an episode end repeat their obs.
-        """
-        flat = np.asarray(slots, dtype=np.int64).reshape(-1)
-        nxt = kernels().next_index(flat, *self._nav_args())
-        column = self._storage.tree["obs"]
-        assert isinstance(column, np.ndarray)
-        out = _outpool.empty(obs.shape, obs.dtype)
-        out[:, :-1] = obs[:, 1:]
-        column.take(nxt, axis=0, out=out[:, -1], mode="clip")
-        same = nxt == flat
-        if same.any():
-            out[same] = obs[same]
-        return out
-
-    def _rebuilt_obs_next(self, slots: Any) -> Any:
-        arr = np.asarray(slots, dtype=np.int64)
-        if self.stack_num > 1:
-            flat = kernels().next_stack_index(arr.reshape(-1), self.stack_num, *self._nav_args())
-            return self._storage.gather("obs", flat.reshape((*arr.shape, self.stack_num)))
-        nxt = kernels().next_index(arr.reshape(-1), *self._nav_args()).reshape(arr.shape)
-        return self._storage.gather("obs", nxt if arr.ndim else int(nxt))
+        return _reading.stack_slots(self, slots, self.stack_num if stack_num is None else stack_num)
 
     def get(
         self,
@@ -745,11 +684,3 @@ _ZERO_F = np.zeros(1)
 _ZERO_I = np.zeros(1, dtype=np.int64)
 _ZERO_F.flags.writeable = False
 _ZERO_I.flags.writeable = False
-
-
-def _first_row(batch: Batch) -> Batch:
-    """Row 0 of every leaf as an array (0-d for scalar columns), not as NumPy scalars."""
-    out = {
-        k: _first_row(v) if isinstance(v, Batch) else v[0, ...] for k, v in batch.__dict__.items()
-    }
-    return Batch._from_dict(out)
