@@ -46,27 +46,6 @@ OK = -1
 BAD_TOTAL = -2
 
 
-@njit(cache=True)
-def set_one(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: float) -> None:
-    """Set leaf ``index`` to ``value`` (already validated) and fix its ancestors."""
-    s = value + 0.0  # turns -0.0 into +0.0
-    m = s if s > 0.0 else np.inf
-    j = index + bound
-    sums[j] = s
-    mins[j] = m
-    # Carry the new subtree values up in registers: the sibling loads of one
-    # path do not depend on each other, so the CPU can overlap their misses.
-    # IEEE addition is commutative, so ``s + sibling`` gives the same bits as
-    # ``left + right`` whichever side ``j`` is on.
-    while j > 1:
-        sib = j ^ 1
-        s = s + sums[sib]
-        m = min(m, mins[sib])
-        j >>= 1
-        sums[j] = s
-        mins[j] = m
-
-
 @njit(cache=True, nogil=True, inline="always")
 def climb_sum(sums: np.ndarray, bound: int, index: int, value: float) -> None:
     """Set leaf ``index`` (checked) and carry the new sums to the root."""
@@ -87,6 +66,10 @@ def climb_both(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value
     j = index + bound
     sums[j] = s
     mins[j] = m
+    # Carry the new subtree values up in registers: the sibling loads of one
+    # path do not depend on each other, so the CPU can overlap their misses.
+    # IEEE addition is commutative, so ``s + sibling`` gives the same bits as
+    # ``left + right`` whichever side ``j`` is on.
     while j > 1:
         sib = j ^ 1
         s = s + sums[sib]
@@ -94,6 +77,12 @@ def climb_both(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value
         j >>= 1
         sums[j] = s
         mins[j] = m
+
+
+@njit(cache=True)
+def set_one(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: float) -> None:
+    """Set leaf ``index`` to ``value`` (already validated) and fix its ancestors."""
+    climb_both(sums, mins, bound, index, value)
 
 
 @njit(cache=True, nogil=True, inline="always")
