@@ -185,3 +185,31 @@ def test_cached_main_lane_matches_model(main_size: int, episodes: list[tuple[int
     stored = main[:].obs[:, 0].tolist()
     assert stored == committed[-main_size:]
     assert len(main) == min(len(committed), main_size)
+
+
+def test_lane_views_read_but_refuse_writes() -> None:
+    from replaybuf import PrioritizedVectorReplayBuffer, VectorReplayBuffer
+
+    for buf in (
+        VectorReplayBuffer(8, 2, stack_num=2, sample_avail=True),
+        PrioritizedVectorReplayBuffer(8, 2, alpha=0.6, beta=0.4),
+    ):
+        for t in range(5):
+            buf.add(
+                dict(
+                    obs=np.array([[t], [10 + t]]),
+                    act=np.zeros(2, dtype=np.int64),
+                    rew=np.ones(2),
+                    terminated=np.array([t == 2, False]),
+                    truncated=np.zeros(2, dtype=bool),
+                )
+            )
+        lane = buf.buffers[1]
+        newest_frames = np.asarray(lane[:].obs).reshape(4, -1)[:, -1]  # stacked or not
+        assert len(lane) == 4 and newest_frames.tolist() == [11, 12, 13, 14]
+        assert lane.prev(np.array([0])).tolist() == [0]
+        with pytest.raises(TypeError, match="read-only"):
+            lane.add(dict(obs=[0], act=0, rew=0.0, terminated=False, truncated=False))
+        with pytest.raises(TypeError, match="read-only"):
+            lane.reset()
+        assert len(buf) == 8

@@ -15,6 +15,22 @@ from replaybuf.buffer.base import ReplayBuffer
 from replaybuf.buffer.prio import PrioritizedReplayBuffer, _check_alpha_beta
 
 
+class _LaneView(ReplayBuffer):
+    """One lane of a many-lane buffer, read as a plain buffer (see ``buffers``).
+
+    Writes must go through the owning buffer, which keeps what a view cannot:
+    priorities, availability flags, cache commits. So a view refuses them.
+    """
+
+    def _refuse(self, *args: Any, **kwargs: Any) -> Any:
+        raise TypeError("a lane view is read-only: add through the buffer that owns the lane")
+
+    add = _refuse
+    update = _refuse
+    set_batch = _refuse
+    reset = _refuse
+
+
 class _LaneViews:
     """Per-lane views and the operations that a many-lane buffer refuses."""
 
@@ -27,22 +43,21 @@ class _LaneViews:
 
     @property
     def buffers(self) -> tuple[ReplayBuffer, ...]:
-        """One plain ``ReplayBuffer`` per lane, viewing this buffer's memory and lane state.
+        """One ``ReplayBuffer`` per lane, viewing this buffer's memory and lane state.
 
-        Reading and sampling through a view work as on a plain buffer; adds
-        through a view write into this buffer, but cannot introduce new keys.
+        Reading, navigating and sampling through a view work as on a plain
+        buffer (with the lane's own generator); writing through it raises.
         """
         return tuple(self._lane_view(j) for j in range(self._lanes.num))
 
     def _lane_view(self, lane: int) -> ReplayBuffer:
-        view = ReplayBuffer.__new__(ReplayBuffer)
+        view = _LaneView.__new__(_LaneView)
         state = dict(self.__dict__)
         lo, hi = int(self._lanes.edges[lane]), int(self._lanes.edges[lane + 1])
         state["_lanes"] = self._lanes.view(lane)
         state["_storage"] = self._storage.rows(lo, hi)
         state["maxsize"] = hi - lo
         state["_streams"] = self._streams.view(lane + 1)
-        state["_hooks_after_write"] = self._avail is not None
         state["options"] = dict(self.options)
         view.__dict__.update(state)
         if self._avail is not None:
