@@ -207,7 +207,8 @@ def test_lane_views_read_but_refuse_writes() -> None:
         lane = buf.buffers[1]
         newest_frames = np.asarray(lane[:].obs).reshape(4, -1)[:, -1]  # stacked or not
         assert len(lane) == 4 and newest_frames.tolist() == [11, 12, 13, 14]
-        assert lane.prev(np.array([0])).tolist() == [0]
+        # slot 0 holds the newest (14), slot 1 the oldest (11): prev stops at the oldest
+        assert lane.prev(np.array([0, 1])).tolist() == [3, 1]
         with pytest.raises(TypeError, match="read-only"):
             lane.add(dict(obs=[0], act=0, rew=0.0, terminated=False, truncated=False))
         with pytest.raises(TypeError, match="read-only"):
