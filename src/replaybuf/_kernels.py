@@ -219,6 +219,45 @@ def walk_forward(
 
 
 @njit(cache=True, nogil=True)
+def vector_step(
+    lanes: np.ndarray,
+    term: np.ndarray,
+    trunc: np.ndarray,
+    rew: np.ndarray,
+    edges: np.ndarray,
+    table: np.ndarray,
+    ep_return: np.ndarray,
+    term_col: np.ndarray,
+    trunc_col: np.ndarray,
+    done_col: np.ndarray,
+    rew_col: np.ndarray,
+    out: np.ndarray,
+    out_ret: np.ndarray,
+) -> int:
+    """One row per lane: check the ids, book the steps, write the flag and reward columns.
+
+    The ids are checked first (status 1: out of range, 2: repeated) and
+    nothing changes then. Otherwise as :func:`advance_lanes`, and
+    ``terminated``/``truncated``/``done``/``rew`` are written at the slots.
+    """
+    num = edges.shape[0] - 1
+    status = check_lane_ids(lanes, num)
+    if status != 0:
+        return status
+    done = np.empty(lanes.shape[0], dtype=np.bool_)
+    for r in range(lanes.shape[0]):
+        done[r] = term[r] or trunc[r]
+    advance_lanes(lanes, rew, done, edges, table, ep_return, out, out_ret)
+    for r in range(lanes.shape[0]):
+        slot = out[0, r]
+        term_col[slot] = term[r]
+        trunc_col[slot] = trunc[r]
+        done_col[slot] = done[r]
+        rew_col[slot] = rew[r]
+    return 0
+
+
+@njit(cache=True, nogil=True)
 def check_lane_ids(lanes: np.ndarray, num: int) -> int:
     """0 if ``lanes`` are distinct ids in ``[0, num)``; 1 if one is out of range; 2 if repeated."""
     seen = np.zeros(num, dtype=np.bool_)

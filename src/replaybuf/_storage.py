@@ -132,7 +132,7 @@ class ColumnStorage:
         # key -> (column, row shape, dtype, scalar kinds) or nested dict: plan_row's lookup.
         self._schema: dict[str, Any] = {}
         # (key order, rows) -> per-key specs, so a repeated layout is checked in one pass.
-        self._fast: dict[tuple[tuple[str, ...], int | None], list[tuple[Any, ...]]] = {}
+        self._fast: dict[Any, list[tuple[Any, ...]]] = {}
 
     # -- reading ------------------------------------------------------------------------------
 
@@ -196,26 +196,32 @@ class ColumnStorage:
         return plan
 
     def plan_row(
-        self, data: Mapping[str, Any], rows: int | None = None
+        self,
+        data: Mapping[str, Any],
+        rows: int | None = None,
+        skip: frozenset[str] = frozenset(),
     ) -> list[tuple[np.ndarray, Any]] | None:
         """Fast check of one transition (or ``rows`` stacked ones) against existing columns.
 
         Returns the ``(column, value)`` pairs to assign, or None when the data
         needs the full :meth:`plan` (new keys, missing keys, conversions, or
         an error to report). Never accepts what :meth:`plan` would reject.
+        ``skip`` names top-level leaf columns the caller checks and writes itself.
         """
         keys = tuple(data)
-        specs = self._fast.get((keys, rows))
+        specs = self._fast.get((keys, rows, skip))
         if specs is None:
-            specs = self._fast_specs(keys, rows)
+            specs = self._fast_specs(keys, rows, skip)
             if specs is None:
                 return None
         assign: list[tuple[np.ndarray, Any]] = []
-        touched = 0
+        touched = len(skip)
         # specs has one entry per key of data (built from the same key tuple).
         for value, (column, shape, dtype, scalars, sub, bounds) in zip(  # noqa: B905
             data.values(), specs
         ):
+            if column is None and sub is None:
+                continue  # a skipped key
             kind = type(value)
             if kind is np.ndarray:
                 if sub is not None or value.shape != shape or dtype.hasobject:
@@ -248,10 +254,20 @@ class ColumnStorage:
             return None
         return assign
 
-    def _fast_specs(self, keys: tuple[str, ...], rows: int | None) -> list[tuple[Any, ...]] | None:
-        """Per key of ``keys``: (column, expected shape, dtype, scalar types, nested schema)."""
+    def _fast_specs(
+        self, keys: tuple[str, ...], rows: int | None, skip: frozenset[str]
+    ) -> list[tuple[Any, ...]] | None:
+        """Per key of ``keys``: (column, expected shape, dtype, scalar types, nested schema).
+
+        A skipped key gets ``(None, None, None, frozenset(), None, None)``.
+        """
         specs: list[tuple[Any, ...]] = []
+        if any(not isinstance(self._schema.get(key), tuple) for key in skip):
+            return None
         for key in keys:
+            if key in skip:
+                specs.append((None, None, None, frozenset(), None, None))
+                continue
             spec = self._schema.get(key)
             if spec is None:
                 return None
@@ -265,7 +281,7 @@ class ColumnStorage:
                 specs.append((column, (rows, *row_shape), dtype, frozenset(), None, bounds))
         if len(self._fast) > 64:
             self._fast.clear()
-        self._fast[(keys, rows)] = specs
+        self._fast[(keys, rows, skip)] = specs
         return specs
 
     def write(self, plan: WritePlan, slots: Any) -> None:

@@ -30,6 +30,7 @@ from replaybuf._storage import ColumnStorage, as_leaf
 from replaybuf.batch import Batch
 from replaybuf.buffer import _indexing, _reading, _whole
 from replaybuf.buffer._inputs import (
+    _BOOL,
     flag,
     flags,
     last_frame,
@@ -39,6 +40,12 @@ from replaybuf.buffer._inputs import (
 
 IndexLike = int | slice | np.ndarray | Sequence[int]
 AddResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+_INT64 = np.dtype(np.int64)
+_FLOAT64 = np.dtype(np.float64)
+# Written by the many-lane step kernel itself; "done" is derived there.
+_FLAG_AND_REWARD = ("terminated", "truncated", "done", "rew")
+_FLAG_AND_REWARD_DTYPES = [_BOOL] * 3 + [_FLOAT64]
+_FLAG_AND_REWARD_SET = frozenset(_FLAG_AND_REWARD)
 
 
 class ReplayBuffer:
@@ -159,6 +166,8 @@ class ReplayBuffer:
             StackAvailability(self.maxsize, stack_num) if sample_avail and stack_num > 1 else None
         )
         self._trims = self._save_only_last_obs or not self._save_obs_next
+        # (schema, [terminated, truncated, done, rew] columns) for the many-lane step kernel.
+        self._flag_columns: tuple[Any, list[Any]] | None = None
         self._all_lanes = np.arange(self._lanes.num, dtype=np.int64)
         self._all_lanes.flags.writeable = False
         # Whether _after_write does anything (saves a call per add on plain buffers).
@@ -247,6 +256,10 @@ class ReplayBuffer:
         data = self._input_mapping(batch)
         if buffer_ids is None and not self._rows_per_lane:
             return self._add_one(data)
+        if self._rows_per_lane:
+            fast = self._add_rows_fast(data, buffer_ids)
+            if fast is not None:
+                return fast
         lanes = self._check_buffer_ids(buffer_ids, data)
         rows = len(lanes)
         prepared, rew, done = self._prepare_rows(data, rows)
@@ -264,6 +277,75 @@ class ReplayBuffer:
         if self._hooks_after_write:
             self._after_write(slots)
         return slots, ep_rew, ep_len, ep_start
+
+    def _add_rows_fast(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult | None:
+        """The per-step path of a many-lane add, or None to take the general one.
+
+        Taken when flags and rewards arrive as bool/float64 arrays of one row
+        per lane and their columns have those dtypes: then the id check, the
+        bookkeeping and those four columns are one kernel call.
+        """
+        lanes = self._all_lanes if buffer_ids is None else buffer_ids
+        term, trunc, rew = data["terminated"], data["truncated"], data["rew"]
+        tree = self._storage.tree
+        if (
+            type(lanes) is not np.ndarray
+            or lanes.dtype is not _INT64
+            or lanes.ndim != 1
+            or self._trims
+            or self._lanes.ep_return.ndim != 1
+            or "done" in data
+            or type(term) is not np.ndarray
+            or type(trunc) is not np.ndarray
+            or type(rew) is not np.ndarray
+            or term.dtype is not _BOOL
+            or trunc.dtype is not _BOOL
+            or rew.dtype is not _FLOAT64
+        ):
+            return None
+        rows = lanes.shape[0]
+        if rows == 0 or term.shape != (rows,) or trunc.shape != (rows,) or rew.shape != (rows,):
+            return None
+        cached = self._flag_columns
+        if cached is None or cached[0] is not self._storage._schema:
+            columns = [tree.get(k) for k in _FLAG_AND_REWARD]
+            if (
+                any(type(c) is not np.ndarray or c.ndim != 1 for c in columns)
+                or [
+                    c.dtype  # type: ignore[union-attr]
+                    for c in columns
+                ]
+                != _FLAG_AND_REWARD_DTYPES
+            ):
+                return None
+            cached = self._flag_columns = (self._storage._schema, columns)
+        columns = cached[1]
+        assign = self._storage.plan_row(data, rows, skip=_FLAG_AND_REWARD_SET)
+        if assign is None:
+            return None
+        out = np.empty((3, rows), dtype=np.int64)
+        ret = np.empty(rows, dtype=np.float64)
+        lane_state = self._lanes
+        status = kernels().vector_step(
+            lanes,
+            term,
+            trunc,
+            rew,
+            lane_state.edges,
+            lane_state.table,
+            lane_state.ep_return,
+            *columns,
+            out,
+            ret,
+        )
+        if status != 0:
+            return None  # the general path raises the precise error
+        slots = out[0]
+        for column, value in assign:
+            column[slots] = value
+        if self._hooks_after_write:
+            self._after_write(slots)
+        return slots, ret, out[1], out[2]
 
     def _add_one(self, data: Mapping[str, Any]) -> AddResult:
         # The per-step path: one function, few calls. Anything unusual (first
