@@ -41,10 +41,9 @@ from replaybuf.buffer._inputs import (
 IndexLike = int | slice | np.ndarray | Sequence[int]
 AddResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 _INT64 = np.dtype(np.int64)
-_FLOAT64 = np.dtype(np.float64)
 # Written by the many-lane step kernel itself; "done" is derived there.
 _FLAG_AND_REWARD = ("terminated", "truncated", "done", "rew")
-_FLAG_AND_REWARD_DTYPES = [_BOOL] * 3 + [_FLOAT64]
+_FLAG_DTYPES = [_BOOL] * 3
 _FLAG_AND_REWARD_SET = frozenset(_FLAG_AND_REWARD)
 
 
@@ -281,9 +280,10 @@ class ReplayBuffer:
     def _add_rows_fast(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult | None:
         """The per-step path of a many-lane add, or None to take the general one.
 
-        Taken when flags and rewards arrive as bool/float64 arrays of one row
+        Taken when flags and rewards arrive as bool/float arrays of one row
         per lane and their columns have those dtypes: then the id check, the
-        bookkeeping and those four columns are one kernel call.
+        bookkeeping and those four columns are one kernel call (the reward
+        array's float dtype must be the reward column's).
         """
         lanes = self._all_lanes if buffer_ids is None else buffer_ids
         term, trunc, rew = data["terminated"], data["truncated"], data["rew"]
@@ -300,7 +300,7 @@ class ReplayBuffer:
             or type(rew) is not np.ndarray
             or term.dtype is not _BOOL
             or trunc.dtype is not _BOOL
-            or rew.dtype is not _FLOAT64
+            or rew.dtype.kind != "f"
         ):
             return None
         rows = lanes.shape[0]
@@ -311,15 +311,13 @@ class ReplayBuffer:
             columns = [tree.get(k) for k in _FLAG_AND_REWARD]
             if (
                 any(type(c) is not np.ndarray or c.ndim != 1 for c in columns)
-                or [
-                    c.dtype  # type: ignore[union-attr]
-                    for c in columns
-                ]
-                != _FLAG_AND_REWARD_DTYPES
+                or [c.dtype for c in columns[:3]] != _FLAG_DTYPES  # type: ignore[union-attr]
             ):
                 return None
             cached = self._flag_columns = (self._storage._schema, columns)
         columns = cached[1]
+        if columns[3].dtype is not rew.dtype:  # type: ignore[union-attr]
+            return None
         assign = self._storage.plan_row(data, rows, skip=_FLAG_AND_REWARD_SET)
         if assign is None:
             return None
