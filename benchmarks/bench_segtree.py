@@ -45,7 +45,7 @@ def main() -> None:
     from tianshou.data import SegmentTree as RefTree
 
     from replaybuf import _tree_kernels as kernels
-    from replaybuf.segtree import SegmentTree
+    from replaybuf.core.segtree import SegmentTree
 
     n, b, calls = opts.size, opts.batch, opts.calls
     rng = np.random.default_rng(opts.seed)

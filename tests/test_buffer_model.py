@@ -29,6 +29,7 @@ from hypothesis.stateful import (
 )
 
 from _model import BufferModel
+from _state import assert_states_equal
 from replaybuf import (
     Batch,
     PrioritizedReplayBuffer,
@@ -242,8 +243,7 @@ class BufferMachine(RuleBasedStateMachine):
         """``copy`` equals the buffer (contents, lane state, future samples); carry on with it."""
         assert type(copy) is type(self.buf)
         assert len(copy) == len(self.buf)
-        for key, value in self.buf._lanes.state_dict().items():
-            np.testing.assert_array_equal(copy._lanes.state_dict()[key], value)
+        assert_states_equal(copy.state_dict(), self.buf.state_dict())
         stored = np.array(self.model.stored() if self.model else [], dtype=np.int64)
         if stored.size:
             _assert_batches_equal(copy[stored], self.buf[stored])

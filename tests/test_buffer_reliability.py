@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from _state import assert_states_equal
 from replaybuf import (
     Batch,
     PrioritizedReplayBuffer,
@@ -85,30 +86,12 @@ def make(kind: str) -> Any:
 
 
 def snapshot(buf: Any) -> dict[str, Any]:
-    """Columns (every row), lane state and priorities; the generators are compared by sampling."""
-    snap: dict[str, Any] = {
-        "len": len(buf),
-        "columns": {path: arr.copy() for path, arr in buf._storage.leaves()},
-        "nodes": sorted(buf._storage.inner_nodes()),
-        "lanes": buf._lanes.state_dict(),
-    }
-    if isinstance(buf, PrioritizedReplayBuffer):
-        snap["priorities"] = buf.weight[np.arange(buf.maxsize)].copy()
-    return snap
+    """The whole state: every column and row, lane state, generators, priorities."""
+    return {"len": len(buf), **buf.state_dict()}
 
 
 def assert_snapshots_equal(a: dict[str, Any], b: dict[str, Any]) -> None:
-    assert a["len"] == b["len"]
-    assert sorted(a["columns"]) == sorted(b["columns"])
-    assert a["nodes"] == b["nodes"]
-    for path, arr in a["columns"].items():
-        assert arr.dtype == b["columns"][path].dtype, path
-        np.testing.assert_array_equal(arr, b["columns"][path], err_msg=path)
-    assert sorted(a["lanes"]) == sorted(b["lanes"])
-    for key, arr in a["lanes"].items():
-        np.testing.assert_array_equal(arr, b["lanes"][key], err_msg=key)
-    if "priorities" in a:
-        np.testing.assert_array_equal(a["priorities"], b["priorities"])
+    assert_states_equal(a, b)
 
 
 def assert_batches_equal(a: Batch, b: Batch) -> None:
@@ -314,7 +297,7 @@ def test_spec_length_mismatch_is_an_index_error() -> None:
     with pytest.raises(IndexError):
         buf.add(wrong, buffer_ids=[0, 1, 2, 3])
     assert len(buf) == 0
-    assert buf._lanes.state_dict()["cursor"].tolist() == [0, 0, 0, 0]
+    assert buf.state_dict()["lanes"]["cursor"].tolist() == [0, 0, 0, 0]
 
 
 @pytest.mark.parametrize("kind", ["plain", "prio"])
@@ -395,7 +378,7 @@ def test_failed_add_into_an_empty_buffer_allocates_nothing() -> None:
     with pytest.raises(TypeError):
         buf.add(dict(obs=np.zeros(2), act=0, rew="x", terminated=False, truncated=False))
     assert len(buf) == 0
-    assert list(buf._storage.leaves()) == []
+    assert buf.columns() == []
     # A later good add allocates from its own dtypes, not from the refused one.
     buf.add(dict(obs=np.zeros(2, np.uint8), act=1, rew=1.0, terminated=False, truncated=False))
     assert buf.obs.dtype == np.uint8 and buf.rew.dtype.kind == "f"
@@ -947,7 +930,7 @@ def test_update_into_a_prioritized_buffer_gives_max_priority() -> None:
 
 def test_set_batch_replaces_columns_but_not_lane_state() -> None:
     buf = make("plain")
-    state = buf._lanes.state_dict()
+    state = buf.state_dict()["lanes"]
     new = Batch(
         obs=np.arange(12, dtype=np.float32).reshape(6, 2),
         act=np.arange(6),
@@ -959,8 +942,10 @@ def test_set_batch_replaces_columns_but_not_lane_state() -> None:
     buf.set_batch(new)
     np.testing.assert_array_equal(buf.obs, new.obs)
     assert buf.act.tolist() == list(range(6))
-    for key, value in state.items():
-        np.testing.assert_array_equal(buf._lanes.state_dict()[key], value)
+    after = buf.state_dict()["lanes"]
+    # Every stored slot holds new data: its generation moved on; the pointers did not.
+    np.testing.assert_array_equal(after.pop("generation"), state.pop("generation") + 1)
+    assert_states_equal(after, state)
 
 
 @pytest.mark.parametrize(

@@ -30,7 +30,7 @@ def _load(kind: str) -> Any:
 
 
 def _lane_state(buf: Any) -> dict[str, list[Any]]:
-    state = buf._lanes.state_dict()
+    state = buf.state_dict()["lanes"]
     return {key: state[key].tolist() for key in ("cursor", "lengths", "ep_len", "ep_start")}
 
 
@@ -45,7 +45,7 @@ def test_format_1_file_loads_with_its_contents(kind: str) -> None:
     got_obs = obs.observation if isinstance(obs, Batch) else obs
     assert got_obs.tolist() == want["obs"]
     assert _lane_state(buf) == {k: want[k] for k in ("cursor", "lengths", "ep_len", "ep_start")}
-    assert buf._lanes.state_dict()["ep_return"].tolist() == want["ep_return"]
+    assert buf.state_dict()["lanes"]["ep_return"].tolist() == want["ep_return"]
     assert {k: buf.options[k] for k in want["options"]} == want["options"]
     if "prio" in want:
         assert buf.weight[np.arange(buf.maxsize)].tolist() == pytest.approx(want["prio"])

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 import replaybuf
+from _state import assert_states_equal
 from replaybuf import (
     Batch,
     BufferFileError,
@@ -98,13 +99,10 @@ def _assert_same_buffer(loaded: Any, original: Any) -> None:
     assert len(loaded) == len(original) and loaded.maxsize == original.maxsize
     assert loaded.options == original.options
     np.testing.assert_array_equal(loaded.subbuffer_edges, original.subbuffer_edges)
-    for key, value in original._lanes.state_dict().items():
-        np.testing.assert_array_equal(loaded._lanes.state_dict()[key], value, err_msg=key)
+    assert loaded.config == original.config
+    # The whole state: every column and row, lanes, generators, sampler.
+    assert_states_equal(loaded.state_dict(), original.state_dict())
     _assert_batches_equal(loaded[:], original[:])
-    for path, column in original._storage.leaves():
-        other = dict(loaded._storage.leaves())[path]
-        assert other.dtype == column.dtype, path
-        np.testing.assert_array_equal(other, column, err_msg=path)
     stored = original.sample_indices(0)
     np.testing.assert_array_equal(loaded.prev(stored), original.prev(stored))
     np.testing.assert_array_equal(loaded.next(stored), original.next(stored))
@@ -218,7 +216,7 @@ def test_ignore_obs_next_buffer_round_trip_rebuilds_obs_next(tmp_path: Path) -> 
     path = tmp_path / "ion.hdf5"
     buf.save_hdf5(str(path))
     loaded = VectorReplayBuffer.load_hdf5(str(path))
-    assert "obs_next" not in loaded._storage
+    assert "obs_next" not in loaded.state_dict()["data"]
     _assert_batches_equal(loaded[:], buf[:])
 
 
@@ -433,17 +431,26 @@ OTHER_EDITS = {
     "config attribute missing": lambda f: f["config"].attrs.__delitem__("stack_num"),
     "stack_num zero": lambda f: f["config"].attrs.__setitem__("stack_num", 0),
     "random_seed negative": lambda f: f["config"].attrs.__setitem__("random_seed", -5),
-    "alpha negative": lambda f: f["config"].attrs.__setitem__("alpha", -1.0),
-    "alpha text": lambda f: f["config"].attrs.__setitem__("alpha", "high"),
-    "beta nan": lambda f: f["config"].attrs.__setitem__("beta", float("nan")),
+    "alpha negative": lambda f: f["config"].attrs.__setitem__("sampler.alpha", -1.0),
+    "alpha text": lambda f: f["config"].attrs.__setitem__("sampler.alpha", "high"),
+    "initial beta nan": lambda f: f["config"].attrs.__setitem__("sampler.beta", float("nan")),
+    "beta nan": lambda f: f["sampler"].attrs.__setitem__("beta", float("nan")),
+    "beta text": lambda f: f["sampler"].attrs.__setitem__("beta", "low"),
+    "unknown sampler": lambda f: f["config"].attrs.__setitem__("sampler", "clairvoyant"),
+    "unknown setting": lambda f: f["config"].attrs.__setitem__("turbo", True),
+    "unknown sampler setting": lambda f: f["config"].attrs.__setitem__("sampler.gamma", 0.9),
+    "unknown transform": lambda f: f["config"].attrs.__setitem__("transforms", "magic"),
     "rng group missing": lambda f: f.__delitem__("rng"),
     "rng emptied": lambda f: _replace_rng(f, None),
     "rng malformed": lambda f: _replace_rng(f, np.zeros(3, dtype=np.uint32)),
     "rng as text": lambda f: _replace_rng(f, np.array([b"seed"])),
-    "priorities wrong shape": _set_dataset("extra/priorities", np.ones(5)),
-    "priorities negative": _set_dataset("extra/priorities", -np.ones(12)),
-    "priorities nan": _set_dataset("extra/priorities", np.full(12, np.nan)),
-    "priorities missing": lambda f: f["extra"].__delitem__("priorities"),
+    "priorities wrong shape": _set_dataset("sampler/priorities", np.ones(5)),
+    "priorities negative": _set_dataset("sampler/priorities", -np.ones(12)),
+    "priorities nan": _set_dataset("sampler/priorities", np.full(12, np.nan)),
+    "priorities missing": lambda f: f["sampler"].__delitem__("priorities"),
+    "sampler group missing": lambda f: f.__delitem__("sampler"),
+    "generation negative": _set_dataset("lanes/generation", -np.ones(12, dtype=np.int64)),
+    "generation wrong shape": _set_dataset("lanes/generation", np.zeros(3, dtype=np.int64)),
     "data group missing": lambda f: f.__delitem__("data"),
     "config is a dataset": lambda f: (f.__delitem__("config"), f.create_dataset("config", data=1)),
     "column is a group": lambda f: (f["data"].__delitem__("act"), f["data"].create_group("act")),
@@ -465,7 +472,7 @@ def test_priority_on_a_slot_that_holds_nothing_is_refused(tmp_path: Path) -> Non
     buf.save_hdf5(str(path))
 
     def poison(f: h5py.File) -> None:
-        f["extra/priorities"][5] = 3.0
+        f["sampler/priorities"][5] = 3.0
 
     _edit(path, poison)
     _assert_refused(path, None, cls=PrioritizedReplayBuffer)
@@ -474,11 +481,11 @@ def test_priority_on_a_slot_that_holds_nothing_is_refused(tmp_path: Path) -> Non
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), -1.0, 0.0])
 def test_invalid_maximum_priority_is_refused(tmp_path: Path, value: float) -> None:
     """A loaded buffer whose first add would fail (NaN priority) must not load."""
-    path = _edit(_saved(tmp_path), lambda f: f["config"].attrs.__setitem__("max_prio", value))
+    path = _edit(_saved(tmp_path), lambda f: f["sampler"].attrs.__setitem__("max_prio", value))
     _assert_refused(path, None, cls=PrioritizedVectorReplayBuffer)
 
 
-@pytest.mark.parametrize("flag", ["ignore_obs_next", "sample_avail", "weight_norm"])
+@pytest.mark.parametrize("flag", ["ignore_obs_next", "sample_avail", "sampler.weight_norm"])
 def test_flags_that_are_not_bools_are_refused(tmp_path: Path, flag: str) -> None:
     path = _edit(_saved(tmp_path), lambda f: f["config"].attrs.__setitem__(flag, "maybe"))
     _assert_refused(path)

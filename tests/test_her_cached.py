@@ -65,7 +65,7 @@ def check_relabelled(buf: HERReplayBuffer, batch: Batch, indices: np.ndarray) ->
         # achieved later (after this step) in the same episode; without stored
         # obs_next the step after an episode's last one is that last obs itself
         assert episode == stored_episode
-        if buf._save_obs_next or not batch.done[row]:
+        if not buf.options["ignore_obs_next"] or not batch.done[row]:
             assert t >= stored_t + 1
         else:
             assert t == stored_t

@@ -4,37 +4,50 @@ from __future__ import annotations
 
 import numpy as np
 
-from replaybuf import ReplayBuffer, _outpool
+from replaybuf import ReplayBuffer
+from replaybuf.core import outpool
+
+SHAPE, DTYPE = (64, 4, 84, 84), np.dtype(np.uint8)
 
 
 def test_live_arrays_are_never_reused() -> None:
-    shape, dtype = (64, 4, 84, 84), np.dtype(np.uint8)
-    first = _outpool.empty(shape, dtype)
+    first = outpool.empty(SHAPE, DTYPE)
     first[...] = 1
-    second = _outpool.empty(shape, dtype)
+    second = outpool.empty(SHAPE, DTYPE)
     second[...] = 2
     assert (first == 1).all()
     view = first[3]
     del first
-    third = _outpool.empty(shape, dtype)  # first's block is still held by the view
+    third = outpool.empty(SHAPE, DTYPE)  # first's block is still held by the view
     third[...] = 3
     assert (view == 1).all() and (second == 2).all()
 
 
+def test_views_of_views_and_dtype_views_keep_the_block() -> None:
+    first = outpool.empty(SHAPE, DTYPE)
+    first[...] = 7
+    narrow = first.reshape(-1).view(np.uint16)[10:20:2]
+    del first
+    for fill in (8, 9, 10):
+        other = outpool.empty(SHAPE, DTYPE)
+        other[...] = fill
+    assert (narrow == 7 * 257).all()
+
+
 def test_released_blocks_are_reused() -> None:
-    shape, dtype = (64, 4, 84, 84), np.dtype(np.uint8)
-    _outpool.empty(shape, dtype)
-    block_ids = {id(block) for block in _outpool._blocks}  # ids: holding blocks would pin them
+    outpool.empty(SHAPE, DTYPE)
+    blocks = {id(entry.block) for entry in outpool._entries}  # ids: holding them would pin them
     for _ in range(20):
-        a = _outpool.empty(shape, dtype)
-        assert id(a.base) in block_ids
+        a = outpool.empty(SHAPE, DTYPE)
+        assert id(outpool.block_of(a)) in blocks
         del a
-    assert {id(block) for block in _outpool._blocks} == block_ids
+    assert {id(entry.block) for entry in outpool._entries} == blocks
 
 
 def test_small_requests_bypass_the_pool() -> None:
-    assert not _outpool.pooled((256, 4), np.dtype(np.float32))
-    assert _outpool.empty((256, 4), np.dtype(np.float32)).base is None
+    assert not outpool.pooled((256, 4), np.dtype(np.float32))
+    small = outpool.empty((256, 4), np.dtype(np.float32))
+    assert small.base is None and outpool.block_of(small) is None
 
 
 def test_stacked_samples_stay_independent() -> None:

@@ -1,4 +1,4 @@
-"""Tests of replaybuf.segtree.SegmentTree against a plain-numpy model."""
+"""Tests of replaybuf.core.segtree.SegmentTree against a plain-numpy model."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import replaybuf.segtree as segtree_module
-from replaybuf.segtree import SegmentTree
+import replaybuf.core.segtree as segtree_module
+from replaybuf.core.segtree import SegmentTree
 
 SETTINGS = settings(
     max_examples=150,
@@ -367,7 +367,7 @@ def test_import_does_not_import_numba() -> None:
     # The directory holding the package under test (not resolved: it may be a link farm).
     src = str(Path(segtree_module.__file__).parent.parent)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([src, os.environ.get("PYTHONPATH", "")]))
-    code = "import replaybuf.segtree, sys; assert 'numba' not in sys.modules, 'numba imported'"
+    code = "import replaybuf.core.segtree, sys; assert 'numba' not in sys.modules, 'numba imported'"
     proc = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60
     )
@@ -392,6 +392,7 @@ def test_untracked_min_agrees_with_tracked(size: int, writes: list[tuple[int, fl
     assert untracked.min(0, size // 2) == tracked.min(0, size // 2)
     if tracked.reduce() > 0:
         u = np.array([0.0, 0.25, 0.5, 0.75, 0.9]) * tracked.reduce()
+        u = u[u < tracked.reduce()]  # u * total can round up to total when it is subnormal
         assert np.array_equal(untracked.get_prefix_sum_idx(u), tracked.get_prefix_sum_idx(u))
     before = untracked.reduce()
     with pytest.raises(ValueError):

@@ -353,7 +353,7 @@ def test_ignore_obs_next_prints() -> None:
     sample, _ = memory_buf.sample(batch_size=1)
     assert str(sample.obs) == "[[3 4]]"
     assert str(sample.obs_next) == "[[4 5]]"
-    assert "obs_next" not in memory_buf._storage
+    assert "obs_next" not in memory_buf.state_dict()["data"]
 
 
 # -- 11 ----------------------------------------------------------------------------------------

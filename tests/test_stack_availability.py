@@ -7,7 +7,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from replaybuf import ReplayBuffer, VectorReplayBuffer
-from replaybuf._lazy import kernels
+from replaybuf.core.backing import RamBacking
+from replaybuf.core.generators import Streams
+
+
+def _stack_by_prev(buf: ReplayBuffer, slot: int, stack_num: int) -> list[int]:
+    """The stack at ``slot`` by the definition: ``stack_num - 1`` steps of ``prev``."""
+    stack = [slot]
+    for _ in range(stack_num - 1):
+        stack.insert(0, int(buf.prev(stack[0])))
+    return stack
 
 
 @settings(max_examples=150, deadline=None)
@@ -45,18 +54,20 @@ def test_available_matches_definition(
             buf.add({key: value[0] for key, value in rows.items()})
         else:
             buf.add(rows, buffer_ids=ids)
-    order = buf._lanes.stored_in_order()
-    expected = kernels().stack_available(order, stack_num, *buf._nav_args())
+    # available: the stack_num - 1 predecessors (by prev) are distinct slots
+    expected = np.array(
+        [
+            slot
+            for slot in buf.stored_indices()
+            if len(set(_stack_by_prev(buf, int(slot), stack_num))) == stack_num
+        ],
+        dtype=np.int64,
+    )
     assert np.array_equal(buf.sample_indices(0), expected)
-    # every available slot really has stack_num distinct frames
-    for slot in expected:
-        stack = buf._stack_slots(np.array([slot]))[0]
-        assert len(set(stack.tolist())) == stack_num
-    state = buf._streams.state_arrays()
+    # nothing was drawn yet: the buffer's generator is a fresh RandomState(seed)
     drawn = buf.sample_indices(25)
-    buf._streams.load_arrays(state)
-    with buf._streams.borrowed(0) as rng:
-        reference = rng.choice(expected, 25) if expected.size else np.zeros(0, dtype=np.int64)
+    rng = np.random.RandomState(42)
+    reference = rng.choice(expected, 25) if expected.size else np.zeros(0, dtype=np.int64)
     assert np.array_equal(drawn, reference)
     assert sorted(buf.sample_indices(None).tolist()) == sorted(expected.tolist())
 
@@ -102,17 +113,16 @@ def test_obs_next_stack_is_the_stack_at_next(
 def test_compiled_streams_equal_numpy_random_state(
     seed: int, fills: list[int], sizes: list[int]
 ) -> None:
-    from replaybuf._rng import Streams
-
-    streams = Streams(seed, 2)
+    streams = Streams(seed, 2, RamBacking())
     reference = [np.random.RandomState(seed), np.random.RandomState(seed)]
     for n, size in zip(fills, sizes, strict=False):
         if n >= 1:
-            assert np.array_equal(streams.integers(1, n, size), reference[1].randint(0, n, size))
-        assert np.array_equal(streams.uniform(0, size), reference[0].random_sample(size))
+            drawn = streams.integers(n, size, stream=1)
+            assert np.array_equal(drawn, reference[1].randint(0, n, size))
+        assert np.array_equal(streams.uniform(size, stream=0), reference[0].random_sample(size))
     lengths = np.array([fills[0] % 50 + 1, 7, 0, 30])
     offset = np.array([0, 100, 200, 300])
-    lanes = Streams(seed, 5)
+    lanes = Streams(seed, 5, RamBacking())
     main, per_lane = np.random.RandomState(seed), [np.random.RandomState(seed) for _ in range(4)]
     for size in sizes:
         picked = main.choice(4, size, p=lengths / lengths.sum())

@@ -4,22 +4,31 @@ The public names follow Tianshou's buffer system, so code written for it
 switches by changing an import::
 
     from replaybuf import Batch, ReplayBuffer, VectorReplayBuffer
+
+Every buffer class is a preset of :class:`ComposedReplayBuffer`, which can
+also be composed directly from lanes, a sampler spec (:mod:`replaybuf.sampling`)
+and transforms.
 """
 
 from replaybuf.batch import Batch
-from replaybuf.buffer.base import ReplayBuffer
-from replaybuf.buffer.cached import CachedReplayBuffer
-from replaybuf.buffer.her import HERReplayBuffer, HERVectorReplayBuffer
-from replaybuf.buffer.manager import (
+from replaybuf.buffer.composed import ComposedReplayBuffer
+from replaybuf.buffer.config import BufferConfig
+from replaybuf.buffer.presets import (
+    CachedReplayBuffer,
+    HERReplayBuffer,
+    HERReplayBufferManager,
+    HERVectorReplayBuffer,
+    PrioritizedReplayBuffer,
+    PrioritizedReplayBufferManager,
     PrioritizedVectorReplayBuffer,
+    ReplayBuffer,
     ReplayBufferManager,
     VectorReplayBuffer,
 )
-from replaybuf.buffer.prio import PrioritizedReplayBuffer
+from replaybuf.core.segtree import SegmentTree
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError, ReplayBufError
-from replaybuf.segtree import SegmentTree
 
-__version__ = "0.1.0"
+__version__ = "0.2.0.dev0"
 
 
 def __getattr__(name: str) -> object:
@@ -33,14 +42,18 @@ def __getattr__(name: str) -> object:
 
 __all__ = [
     "Batch",
+    "BufferConfig",
     "BufferFileError",
     "BufferFileNotFoundError",
     "CachedReplayBuffer",
     "CollectStats",
     "Collector",
+    "ComposedReplayBuffer",
     "HERReplayBuffer",
+    "HERReplayBufferManager",
     "HERVectorReplayBuffer",
     "PrioritizedReplayBuffer",
+    "PrioritizedReplayBufferManager",
     "PrioritizedVectorReplayBuffer",
     "ReplayBufError",
     "ReplayBuffer",

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from replaybuf.buffer.base import ReplayBuffer
+    from replaybuf.buffer.composed import ComposedReplayBuffer as ReplayBuffer
 
 
 @dataclass(frozen=True)
@@ -37,11 +37,7 @@ class Episodes:
 
 def lane_orders(buf: ReplayBuffer) -> list[np.ndarray]:
     """The stored slots of each lane, oldest first."""
-    if buf.stack_num > 1 and buf.options.get("sample_avail"):
-        # sample_indices(0) keeps only complete frame stacks for such a buffer.
-        order = buf._lanes.stored_in_order()
-    else:
-        order = buf.sample_indices(0)
+    order = buf.stored_indices()
     edges = buf.subbuffer_edges
     lane = np.searchsorted(edges, order, side="right") - 1
     return [order[lane == j] for j in range(len(edges) - 1)]
@@ -129,7 +125,7 @@ def describe(buf: ReplayBuffer, path: str, episodes: Episodes) -> list[str]:
     if options:
         lines.append("options      " + ", ".join(f"{k}={v:g}" for k, v in options.items()))
     lines.append("keys")
-    leaves = list(buf._storage.leaves())
+    leaves = buf.columns()
     width = max((len(p) for p, _ in leaves), default=0)
     for key, arr in leaves:
         lines.append(f"  {key:<{width}}  {arr.dtype!s:<8} {tuple(arr.shape[1:])}")
@@ -175,6 +171,6 @@ def plot(episodes: Episodes, out: str, title: str) -> None:
 
 def load(path: str) -> Any:
     """Load any buffer file (raises :class:`~replaybuf.errors.BufferFileError`)."""
-    from replaybuf.buffer.base import ReplayBuffer
+    from replaybuf.buffer.composed import ComposedReplayBuffer as ReplayBuffer
 
     return ReplayBuffer.load_hdf5(path)

@@ -88,7 +88,7 @@ import numpy as np
 if TYPE_CHECKING:
     import gymnasium as gym
 
-    from replaybuf.buffer.base import ReplayBuffer
+    from replaybuf.buffer.composed import ComposedReplayBuffer as ReplayBuffer
 
 __all__ = ["CollectStats", "Collector", "Policy"]
 
@@ -231,7 +231,7 @@ class Collector:
         self.env_num = int(self._env.num_envs)
         self._mode = _autoreset_mode(self._env)
         if buffer is None:
-            from replaybuf.buffer.manager import VectorReplayBuffer
+            from replaybuf.buffer.presets import VectorReplayBuffer
 
             buffer = VectorReplayBuffer(max(DEFAULT_BUFFER_SIZE, self.env_num), self.env_num)
         if buffer.buffer_num < self.env_num:

@@ -1,1 +1,1 @@
-"""The buffer faces: thin configurations of storage, lanes and samplers."""
+"""Buffers: the generic composed buffer and the spec's faces, which are presets of it."""

@@ -1,11 +1,11 @@
-"""Numba kernels behind :class:`replaybuf.segtree.SegmentTree`.
+"""Numba kernels behind :class:`replaybuf.core.segtree.SegmentTree`.
 
-This module imports numba, so only :mod:`replaybuf.segtree` should import it,
+This module imports numba, so only :mod:`replaybuf.core.segtree` should import it,
 and only lazily (the first time a tree is used), which keeps ``import
 replaybuf`` fast.
 
 Every kernel works on the tree's plain numpy state, described in
-:class:`~replaybuf.segtree.SegmentTree`:
+:class:`~replaybuf.core.segtree.SegmentTree`:
 
 * ``sums``: float64 array of length ``2 * bound``; node ``j`` has children
   ``2 * j`` and ``2 * j + 1``, the root is node 1, leaf ``i`` is node

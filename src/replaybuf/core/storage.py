@@ -4,12 +4,15 @@ A storage is a tree of named columns: each leaf is an array of ``capacity``
 rows, each inner node a dict (nested data such as ``info`` or dict
 observations). Columns are allocated from the first row that carries them,
 with its shape and dtype, and a key that first appears later is allocated
-then. Only this module allocates buffer memory, through :func:`_allocate`,
-so that other backings (memory-mapped files) can slot in behind it.
+then, always through the buffer's backing (as ``columns/<path>``).
 
 Writing is two-phase: :meth:`ColumnStorage.plan` checks a whole input
-against the columns and raises before anything changes;
-:meth:`ColumnStorage.write` then cannot fail on shapes or dtypes.
+against the columns and raises before anything changes (a new column is
+only described there); :meth:`ColumnStorage.write` allocates what the plan
+described and assigns, and cannot fail on shapes or dtypes.
+:meth:`ColumnStorage.plan_row` is the fast path of ``plan`` for a layout
+seen before: it returns the same assignments or None, never accepting what
+``plan`` refuses.
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ from typing import Any, TypeAlias
 
 import numpy as np
 
-from replaybuf import _outpool
 from replaybuf.batch import Batch
+from replaybuf.core import outpool as _outpool
+from replaybuf.core.backing import Backing
 
 Node: TypeAlias = "np.ndarray | dict[str, Node]"
 
@@ -30,12 +34,6 @@ _BOOL_KEYS = frozenset({"terminated", "truncated", "done"})
 _SCALARS = (bool, int, float, complex, np.generic, str, bytes, np.ndarray)
 
 _cast_ok: dict[tuple[np.dtype, np.dtype], bool] = {}
-
-
-def _allocate(capacity: int, row_shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
-    if dtype.kind == "O":
-        return np.full((capacity, *row_shape), None, dtype=object)
-    return np.zeros((capacity, *row_shape), dtype=dtype)
 
 
 def _castable(src: np.dtype, dst: np.dtype) -> bool:
@@ -102,15 +100,25 @@ def _children(value: Any) -> Mapping[str, Any] | None:
     return None
 
 
+class NewColumn:
+    """A column a plan will allocate when it is written (``array`` is set then)."""
+
+    __slots__ = ("array", "dtype", "path", "row_shape")
+
+    def __init__(self, path: str, row_shape: tuple[int, ...], dtype: np.dtype) -> None:
+        self.path, self.row_shape, self.dtype = path, row_shape, dtype
+        self.array: np.ndarray | None = None
+
+
 class WritePlan:
     """What one validated write will do; built by :meth:`ColumnStorage.plan`."""
 
     __slots__ = ("assign", "new_columns", "untouched")
 
     def __init__(self) -> None:
-        self.assign: list[tuple[np.ndarray, np.ndarray]] = []
-        # (parent node, key, column) for columns created by this write, children first.
-        self.new_columns: list[tuple[dict[str, Node], str, Node]] = []
+        self.assign: list[tuple[np.ndarray | NewColumn, Any]] = []
+        # (parent node, key, new node) for nodes created by this write, children first.
+        self.new_columns: list[tuple[dict[str, Node], str, dict[str, Node] | NewColumn]] = []
         self.untouched: list[np.ndarray] | None = None
 
 
@@ -121,14 +129,17 @@ class ColumnStorage:
     ----------
     capacity:
         Rows of every column.
+    backing:
+        Where columns are allocated.
     """
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, backing: Backing) -> None:
         self.capacity = int(capacity)
+        self.backing = backing
         self.tree: dict[str, Node] = {}
         self._leaf_count = 0
-        # A view over another storage's rows must not grow columns of its own.
-        self.fixed_schema = False
+        # Bumped whenever columns appear or are replaced (row views rebuild on it).
+        self.version = 0
         # key -> (column, row shape, dtype, scalar kinds) or nested dict: plan_row's lookup.
         self._schema: dict[str, Any] = {}
         # (key order, rows) -> per-key specs, so a repeated layout is checked in one pass.
@@ -166,12 +177,9 @@ class ColumnStorage:
                     yield path
                     stack.append((path + "/", child))
 
-    def rows(self, start: int, stop: int) -> ColumnStorage:
-        """A storage over rows ``[start, stop)`` whose columns are views of these."""
-        view = ColumnStorage(stop - start)
-        view.replace_tree(_slice_tree(self.tree, slice(start, stop)))
-        view.fixed_schema = True
-        return view
+    def rows(self, start: int, stop: int) -> RowsView:
+        """A read-only storage over rows ``[start, stop)``; it follows new columns here."""
+        return RowsView(self, start, stop)
 
     @property
     def nbytes(self) -> int:
@@ -188,9 +196,6 @@ class ColumnStorage:
         """
         plan = WritePlan()
         touched = self._plan_node(self.tree, data, rows, "", plan)
-        if plan.new_columns and self.fixed_schema:
-            new = [key for _, key, _ in plan.new_columns]
-            raise ValueError(f"keys {new} are new; add them through the buffer that owns the lane")
         if touched < self._leaf_count:
             plan.untouched = self._untouched(plan)
         return plan
@@ -286,25 +291,59 @@ class ColumnStorage:
 
     def write(self, plan: WritePlan, slots: Any) -> None:
         """Carry out a plan at ``slots`` (an int, or an index array of ``rows`` slots)."""
-        for parent, key, column in plan.new_columns:
-            parent[key] = column
-            if not isinstance(column, dict):
-                self._leaf_count += 1
         if plan.new_columns:
-            self._schema = _schema_of(self.tree)
-            self._fast.clear()
-        for column, value in plan.assign:
-            column[slots] = value
+            for parent, key, node in plan.new_columns:
+                if isinstance(node, NewColumn):
+                    node.array = self.backing.allocate(
+                        "columns/" + node.path, (self.capacity, *node.row_shape), node.dtype
+                    )
+                    parent[key] = node.array
+                    self._leaf_count += 1
+                else:
+                    parent[key] = node
+            self._schema_changed()
+        for target, value in plan.assign:
+            column = target.array if type(target) is NewColumn else target
+            column[slots] = value  # type: ignore[index]
         if plan.untouched:
             for column in plan.untouched:
                 column[slots] = None if column.dtype.kind == "O" else 0
 
-    def replace_tree(self, tree: dict[str, Node]) -> None:
-        """Adopt a ready column tree (loading, ``set_batch``); every leaf has ``capacity`` rows."""
-        self.tree = tree
-        self._leaf_count = sum(1 for _ in _walk(tree, ""))
-        self._schema = _schema_of(tree)
+    def load_columns(self, tree: Mapping[str, Any]) -> None:
+        """Replace every column by a copy of ``tree``'s (checked arrays of ``capacity`` rows).
+
+        The copies are allocated through the backing; the old columns are released.
+        """
+        for path, _ in list(self.leaves()):
+            self.backing.release("columns/" + path)
+        self.tree = self._copy_node(tree, "")
+        self._leaf_count = sum(1 for _ in _walk(self.tree, ""))
+        self._schema_changed()
+
+    def _copy_node(self, node: Mapping[str, Any], prefix: str) -> dict[str, Node]:
+        out: dict[str, Node] = {}
+        for key, value in node.items():
+            path = prefix + key
+            if isinstance(value, Mapping):
+                out[key] = self._copy_node(value, path + "/")
+                continue
+            arr = self.backing.allocate("columns/" + path, value.shape, value.dtype)
+            arr[...] = value
+            out[key] = arr
+        return out
+
+    def clear_columns(self) -> None:
+        """Drop every column (the buffer is empty and forgets its keys)."""
+        self.load_columns({})
+
+    def state_dict(self, copy: bool = True) -> dict[str, Any]:
+        """The column tree as nested dicts of arrays (copies unless ``copy=False``)."""
+        return _copy_tree(self.tree) if copy else _nested(self.tree)
+
+    def _schema_changed(self) -> None:
+        self._schema = _schema_of(self.tree)
         self._fast.clear()
+        self.version += 1
 
     def _plan_node(
         self,
@@ -333,9 +372,10 @@ class ColumnStorage:
             if isinstance(column, dict):
                 raise TypeError(f"key '{path}': stored as nested data, got an array")
             if column is None:
-                column = self._new_column(leaf, rows, path)
-                plan.new_columns.append((node, key, column))
-                plan.assign.append((column, _for_column(leaf, column)))
+                new = self._new_column(leaf, rows, path)
+                plan.new_columns.append((node, key, new))
+                value = leaf[()] if new.dtype.kind == "O" and leaf.ndim == 0 else leaf
+                plan.assign.append((new, value))
                 continue
             expected = column.shape[1:]
             shape = leaf.shape if rows is None else leaf.shape[1:]
@@ -353,7 +393,7 @@ class ColumnStorage:
             touched += 1
         return touched
 
-    def _new_column(self, leaf: np.ndarray, rows: int | None, path: str) -> np.ndarray:
+    def _new_column(self, leaf: np.ndarray, rows: int | None, path: str) -> NewColumn:
         if rows is not None and leaf.shape[:1] != (rows,):
             raise ValueError(f"key '{path}': shape {leaf.shape} lacks the leading dimension {rows}")
         row_shape = leaf.shape if rows is None else leaf.shape[1:]
@@ -365,8 +405,7 @@ class ColumnStorage:
             dtype = np.dtype(bool)
         elif path == "rew" and dtype.kind not in "fc":
             dtype = np.dtype(np.float64)
-        column = _allocate(self.capacity, row_shape, dtype)
-        return column
+        return NewColumn(path, row_shape, dtype)
 
     def _untouched(self, plan: WritePlan) -> list[np.ndarray]:
         written = {id(column) for column, _ in plan.assign}
@@ -499,3 +538,32 @@ def _gather(node: Node, index: Any) -> np.ndarray | Batch:
 
 def _slice_tree(node: dict[str, Node], rows: slice) -> dict[str, Node]:
     return {k: _slice_tree(v, rows) if isinstance(v, dict) else v[rows] for k, v in node.items()}
+
+
+def _copy_tree(node: dict[str, Node]) -> dict[str, Any]:
+    return {k: _copy_tree(v) if isinstance(v, dict) else v.copy() for k, v in node.items()}
+
+
+def _nested(node: dict[str, Node]) -> dict[str, Any]:
+    return {k: _nested(v) if isinstance(v, dict) else v for k, v in node.items()}
+
+
+class RowsView(ColumnStorage):
+    """Rows ``[start, stop)`` of another storage, read-only; it follows that storage's columns."""
+
+    def __init__(self, owner: ColumnStorage, start: int, stop: int) -> None:
+        self._owner = owner
+        self._rows = slice(start, stop)
+        self.capacity = stop - start
+        self._seen = -1
+        self._tree: dict[str, Node] = {}
+
+    @property
+    def tree(self) -> dict[str, Node]:  # type: ignore[override]
+        if self._seen != self._owner.version:
+            self._tree = _slice_tree(self._owner.tree, self._rows)
+            self._seen = self._owner.version
+        return self._tree
+
+    def plan(self, data: Mapping[str, Any], rows: int | None) -> WritePlan:
+        raise TypeError("a lane view is read-only: add through the buffer that owns the lane")

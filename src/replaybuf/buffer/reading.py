@@ -1,38 +1,54 @@
-"""Reading transitions out of a buffer: gathers, frame stacks, rebuilt obs_next."""
+"""Reading transitions out of a buffer: gathers, frame stacks, rebuilt obs_next.
+
+The functions read through a :class:`~replaybuf.sampling.SamplerContext`, the
+same view of a buffer's parts that samplers get.
+"""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from replaybuf import _outpool
-from replaybuf._lazy import kernels
 from replaybuf.batch import Batch
-from replaybuf.buffer._inputs import _NESTED_DEFAULTS
+from replaybuf.core import outpool as _outpool
+from replaybuf.core.lazy import kernels
+from replaybuf.sampling import SamplerContext
 
-if TYPE_CHECKING:
-    from replaybuf.buffer.base import ReplayBuffer
+# The keys of a transition, in the order a sampled batch shows them.
+RESERVED_KEYS = (
+    "obs",
+    "act",
+    "rew",
+    "terminated",
+    "truncated",
+    "done",
+    "obs_next",
+    "info",
+    "policy",
+)
+# Keys a batch always has (empty when nothing was stored under them).
+NESTED_DEFAULTS = ("info", "policy")
 
 
-def batch_at(buf: ReplayBuffer, slots: Any) -> Batch:
-    """The Batch of transitions at already-validated ``slots``."""
-    storage = buf._storage
+def batch_at(ctx: SamplerContext, slots: Any) -> Batch:
+    """The Batch of transitions at already-validated ``slots`` (an int or an int array)."""
+    storage = ctx.storage
     tree = storage.tree
     out: dict[str, Any] = {}
     if isinstance(slots, int):
         # One transition reads as 0-d arrays (copies), as the spec prints it.
-        return _first_row(buf._batch_at(np.array([slots])))
-    stacked = buf.stack_num > 1
-    matrix = stack_slots(buf, slots, buf.stack_num) if stacked and "obs" in tree else None
-    for key in buf._reserved_keys:
-        if key == "obs_next" and not buf._save_obs_next:
+        return _first_row(batch_at(ctx, np.array([slots])))
+    stacked = ctx.stack_num > 1
+    matrix = stack_slots(ctx, slots, ctx.stack_num) if stacked and "obs" in tree else None
+    for key in RESERVED_KEYS:
+        if key == "obs_next" and not ctx.save_obs_next:
             if "obs" not in tree:
                 out[key] = Batch()
             elif matrix is not None and np.ndim(slots) == 1 and type(out["obs"]) is np.ndarray:
-                out[key] = shifted_obs_next(buf, slots, out["obs"])
+                out[key] = shifted_obs_next(ctx, slots, out["obs"])
             else:
-                out[key] = rebuilt_obs_next(buf, slots)
+                out[key] = rebuilt_obs_next(ctx, slots)
         elif key in tree:
             if matrix is not None and key in ("obs", "obs_next"):
                 out[key] = storage.gather(key, matrix)
@@ -42,7 +58,7 @@ def batch_at(buf: ReplayBuffer, slots: Any) -> Batch:
                 out[key] = out["terminated"] | out["truncated"]
             else:
                 out[key] = storage.gather(key, slots)
-        elif key in ("obs_next", *_NESTED_DEFAULTS):
+        elif key in ("obs_next", *NESTED_DEFAULTS):
             out[key] = Batch()
     for key in tree:
         if key not in out:
@@ -50,23 +66,23 @@ def batch_at(buf: ReplayBuffer, slots: Any) -> Batch:
     return Batch._from_dict(out)
 
 
-def stack_slots(buf: ReplayBuffer, slots: Any, stack_num: int) -> np.ndarray:
+def stack_slots(ctx: SamplerContext, slots: Any, stack_num: int) -> np.ndarray:
     """Slots of the frames stacked at ``slots``: shape ``slots.shape + (stack_num,)``."""
     n = stack_num
     arr = np.asarray(slots, dtype=np.int64)
-    flat = kernels().stack_index(arr.reshape(-1), n, *buf._nav_args())
+    flat = kernels().stack_index(arr.reshape(-1), n, *ctx.nav())
     return flat.reshape((*arr.shape, n))
 
 
-def shifted_obs_next(buf: ReplayBuffer, slots: np.ndarray, obs: np.ndarray) -> np.ndarray:
+def shifted_obs_next(ctx: SamplerContext, slots: np.ndarray, obs: np.ndarray) -> np.ndarray:
     """Stacked obs_next from the stacked obs: the next stack is this one shifted by a frame.
 
     (When ``next(i) != i``, ``prev(next(i)) == i``.) So only one new frame per
     row is read from the buffer; rows at an episode end repeat their obs.
     """
     flat = np.asarray(slots, dtype=np.int64).reshape(-1)
-    nxt = kernels().next_index(flat, *buf._nav_args())
-    column = buf._storage.tree["obs"]
+    nxt = kernels().next_index(flat, *ctx.nav())
+    column = ctx.storage.tree["obs"]
     assert isinstance(column, np.ndarray)
     out = _outpool.empty(obs.shape, obs.dtype)
     out[:, :-1] = obs[:, 1:]
@@ -77,13 +93,15 @@ def shifted_obs_next(buf: ReplayBuffer, slots: np.ndarray, obs: np.ndarray) -> n
     return out
 
 
-def rebuilt_obs_next(buf: ReplayBuffer, slots: Any) -> Any:
+def rebuilt_obs_next(ctx: SamplerContext, slots: Any) -> Any:
+    """obs_next of ``slots`` read from the next transitions' obs (``ignore_obs_next``)."""
     arr = np.asarray(slots, dtype=np.int64)
-    if buf.stack_num > 1:
-        flat = kernels().next_stack_index(arr.reshape(-1), buf.stack_num, *buf._nav_args())
-        return buf._storage.gather("obs", flat.reshape((*arr.shape, buf.stack_num)))
-    nxt = kernels().next_index(arr.reshape(-1), *buf._nav_args()).reshape(arr.shape)
-    return buf._storage.gather("obs", nxt if arr.ndim else int(nxt))
+    n = ctx.stack_num
+    if n > 1:
+        flat = kernels().next_stack_index(arr.reshape(-1), n, *ctx.nav())
+        return ctx.storage.gather("obs", flat.reshape((*arr.shape, n)))
+    nxt = kernels().next_index(arr.reshape(-1), *ctx.nav()).reshape(arr.shape)
+    return ctx.storage.gather("obs", nxt if arr.ndim else int(nxt))
 
 
 def _first_row(batch: Batch) -> Batch:

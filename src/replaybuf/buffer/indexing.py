@@ -2,21 +2,23 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from replaybuf._lanes import LaneState
-
-if TYPE_CHECKING:
-    from replaybuf.buffer.base import ReplayBuffer
+from replaybuf.core.lanes import LaneState
 
 
-def resolve(buf: ReplayBuffer, index: Any) -> Any:
-    """Validated slots for ``buf[index]``/``get``: an int, or an int64 array."""
-    lanes = buf._lanes
+def resolve(lanes: LaneState, index: Any) -> Any:
+    """Validated slots for ``buf[index]``/``get``: an int, or an int64 array.
+
+    A one-lane buffer reads like a Batch of its stored rows (negative indices
+    count from its length); a many-lane buffer is indexed by slot and refuses
+    empty slots.
+    """
     single = lanes.num == 1
-    bound = len(lanes) if single else buf.maxsize
+    maxsize = lanes.total
+    bound = len(lanes) if single else maxsize
     if isinstance(index, slice):
         if index == slice(None):
             return lanes.stored_in_order()
@@ -27,8 +29,8 @@ def resolve(buf: ReplayBuffer, index: Any) -> Any:
         i = int(index)
         if i < 0:
             i += bound
-        if not 0 <= i < bound or (not single and not is_stored(lanes, np.array([i]))[0]):
-            raise IndexError(f"index {index} holds no transition (buffer has {len(buf)})")
+        if not 0 <= i < bound or (not single and not lanes.is_stored(np.array([i]))[0]):
+            raise IndexError(f"index {index} holds no transition (buffer has {len(lanes)})")
         return i
     arr = np.asarray(index)
     if arr.dtype.kind == "b":
@@ -43,17 +45,11 @@ def resolve(buf: ReplayBuffer, index: Any) -> Any:
     arr[arr < 0] += bound
     bad = (arr < 0) | (arr >= bound)
     if not single:
-        bad |= ~is_stored(lanes, np.clip(arr, 0, buf.maxsize - 1))
+        bad |= ~lanes.is_stored(np.clip(arr, 0, maxsize - 1))
     if bad.any():
         first = np.asarray(index).reshape(-1)[np.flatnonzero(bad.reshape(-1))[0]]
-        raise IndexError(f"index {first} holds no transition (buffer has {len(buf)})")
+        raise IndexError(f"index {first} holds no transition (buffer has {len(lanes)})")
     return arr
-
-
-def is_stored(lanes: LaneState, slots: np.ndarray) -> np.ndarray:
-    """Whether each global slot holds a transition."""
-    lane = lanes.lane_of(slots)
-    return (slots - lanes.offset[lane]) < lanes.lengths[lane]
 
 
 def stored_sorted(lanes: LaneState) -> np.ndarray:
@@ -64,15 +60,15 @@ def stored_sorted(lanes: LaneState) -> np.ndarray:
     return np.concatenate([np.arange(lo, hi, dtype=np.int64) for lo, hi in ranges])
 
 
-def episode_range(buf: ReplayBuffer, start: int, stop: int) -> np.ndarray:
-    """The slots of ``buf.get_buffer_indices(start, stop)``, checked."""
-    lanes = buf._lanes
+def episode_range(lanes: LaneState, done: Any, start: int, stop: int) -> np.ndarray:
+    """The slots of ``get_buffer_indices(start, stop)``, checked (``done``: the column or None)."""
+    maxsize = lanes.total
     for name, value in (("start", start), ("stop", stop)):
         if isinstance(value, bool) or not isinstance(value, int | np.integer):
             raise TypeError(f"{name} must be an int, got {type(value).__name__}")
     start, stop = int(start), int(stop)
-    if not 0 <= start < buf.maxsize or not 0 < stop <= buf.maxsize:
-        raise ValueError(f"start={start}, stop={stop} out of range for {buf.maxsize} slots")
+    if not 0 <= start < maxsize or not 0 < stop <= maxsize:
+        raise ValueError(f"start={start}, stop={stop} out of range for {maxsize} slots")
     lane = int(lanes.lane_of(np.array([start]))[0])
     lo, hi = int(lanes.edges[lane]), int(lanes.edges[lane + 1])
     if not lo < stop <= hi:
@@ -84,7 +80,6 @@ def episode_range(buf: ReplayBuffer, start: int, stop: int) -> np.ndarray:
     stored = lo + int(lanes.lengths[lane])
     if indices.max() >= stored:
         raise ValueError(f"slots {start}..{stop} include slots that hold no transition")
-    done = buf._storage.tree.get("done")
     if isinstance(done, np.ndarray) and done[indices[:-1]].any():
         raise ValueError(
             f"slots {start}..{stop} span more than one episode (an episode ends inside)"

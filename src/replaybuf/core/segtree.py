@@ -4,31 +4,21 @@
 tree (``tianshou.data.SegmentTree``) and adds a min-tree over the positive
 priorities, needed to normalise importance-sampling weights.
 
-The numba kernels live in :mod:`replaybuf._tree_kernels` and are imported on
-first use, so importing this module does not import numba.
+The numba kernels live in :mod:`replaybuf.core.tree_kernels` and are imported
+on first use, so importing this module does not import numba.
 """
 
 from __future__ import annotations
 
 import math
-from types import ModuleType
 from typing import overload
 
 import numpy as np
 
+from replaybuf.core.backing import Backing
+from replaybuf.core.lazy import tree_kernels as _kernels
+
 __all__ = ["SegmentTree"]
-
-_kernels_module: ModuleType | None = None
-
-
-def _kernels() -> ModuleType:
-    """Return :mod:`replaybuf._tree_kernels`, importing it (and numba) on first call."""
-    global _kernels_module
-    if _kernels_module is None:
-        from replaybuf import _tree_kernels
-
-        _kernels_module = _tree_kernels
-    return _kernels_module
 
 
 def _is_int_scalar(x: object) -> bool:
@@ -85,6 +75,11 @@ class SegmentTree:
         Keep the min-tree. Without it every write touches half the memory
         and :meth:`min` scans the leaves (O(size)); prioritized buffers with
         ``weight_norm=True`` never need the minimum.
+    backing : Backing, optional
+        Allocate the tree arrays there (as ``name/sum`` and ``name/min``); a
+        buffer passes its own, so its priorities live with its other state.
+    name : str, default "tree"
+        Name prefix of the arrays in ``backing``.
 
     Raises
     ------
@@ -128,16 +123,36 @@ class SegmentTree:
 
     __slots__ = ("_bound", "_min", "_size", "_sum")
 
-    def __init__(self, size: int, track_min: bool = True) -> None:
+    def __init__(
+        self,
+        size: int,
+        track_min: bool = True,
+        *,
+        backing: Backing | None = None,
+        name: str = "tree",
+    ) -> None:
         size = _as_int(size, "size")
         if size < 1:
             raise ValueError(f"size must be >= 1, got {size}")
         self._size = size
         self._bound = 1 << (size - 1).bit_length()
-        self._sum = np.zeros(2 * self._bound, dtype=np.float64)
-        self._min: np.ndarray | None = (
-            np.full(2 * self._bound, np.inf, dtype=np.float64) if track_min else None
-        )
+        nodes = 2 * self._bound
+        if backing is None:
+            self._sum = np.zeros(nodes, dtype=np.float64)
+            self._min = np.full(nodes, np.inf, dtype=np.float64) if track_min else None
+        else:
+            self._sum = backing.allocate(f"{name}/sum", (nodes,), np.float64)
+            self._min = (
+                backing.allocate(f"{name}/min", (nodes,), np.float64, fill=np.inf)
+                if track_min
+                else None
+            )
+
+    def clear(self) -> None:
+        """Set every priority to 0, in place."""
+        self._sum[...] = 0.0
+        if self._min is not None:
+            self._min[...] = np.inf
 
     def __len__(self) -> int:
         return self._size

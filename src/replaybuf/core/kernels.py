@@ -1,8 +1,8 @@
 """Compiled loops over lanes that numpy cannot express without temporaries.
 
-Everything here is imported lazily (through :func:`kernels`), so that
+Everything here is imported lazily (through :func:`replaybuf.core.lazy.kernels`), so that
 ``import replaybuf`` does not pay numba's import time. The kernels use the
-lane layout of :mod:`replaybuf._lanes`: lane ``j`` owns the global slots
+lane layout of :mod:`replaybuf.core.lanes`: lane ``j`` owns the global slots
 ``[edges[j], edges[j + 1])``, holds ``lengths[j]`` transitions and its newest
 transition sits at ``edges[j] + last[j]`` (lane state is lane-relative).
 
@@ -21,9 +21,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from replaybuf._tree_kernels import climb_both, climb_sum
-
-# Columns of the lane table (see replaybuf._lanes); numba freezes these as constants.
+# Columns of the lane table (see replaybuf.core.lanes); numba freezes these as constants.
 CURSOR, LENGTH, LAST, EP_LEN, EP_START = 0, 1, 2, 3, 4
 
 
@@ -142,50 +140,143 @@ def stack_available(
     return order[keep]
 
 
-@njit(cache=True, nogil=True)
-def advance_lanes(
-    lanes: np.ndarray,
+@njit(cache=True, nogil=True, inline="always")
+def _claim(j: int, edges: np.ndarray, table: np.ndarray, generation: np.ndarray) -> int:
+    """Take the next slot of lane ``j`` (the ring step); return it (global)."""
+    offset = edges[j]
+    cap = edges[j + 1] - offset
+    cur = table[j, CURSOR]
+    slot = offset + cur
+    table[j, LAST] = cur
+    cur += 1
+    if cur == cap:
+        cur = 0
+    table[j, CURSOR] = cur
+    if table[j, LENGTH] < cap:
+        table[j, LENGTH] += 1
+    generation[slot] += 1
+    return slot
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _book(
+    j: int,
+    r: int,
+    done: bool,
     rew: np.ndarray,
-    done: np.ndarray,
     edges: np.ndarray,
     table: np.ndarray,
-    ep_return: np.ndarray,
+    returns: np.ndarray,
     out: np.ndarray,
     out_ret: np.ndarray,
 ) -> None:
-    """Claim one slot in each of ``lanes`` (distinct) and book one step of scalar reward.
+    """Add row ``r``'s step (``k`` reward components at ``rew[r*k:]``) to lane ``j``'s episode.
 
-    Writes slots, episode lengths and episode starts to ``out[0:3]`` and
-    episode returns to ``out_ret`` (zeros while an episode goes on); outputs
-    are passed in because boxing returned arrays costs more than the loop.
+    Called right after :func:`_claim`, so a finished episode's successor
+    starts at the (advanced) cursor. Writes the episode length and start to
+    ``out[1:3, r]`` and its return to ``out_ret[r*k:]`` when ``done`` (zeros
+    while the episode goes on).
     """
-    for r in range(lanes.shape[0]):
+    k = returns.shape[1]
+    out[2, r] = edges[j] + table[j, EP_START]
+    if done:
+        for c in range(k):
+            out_ret[r * k + c] = returns[j, c] + rew[r * k + c]
+            returns[j, c] = 0.0
+        out[1, r] = table[j, EP_LEN] + 1
+        table[j, EP_LEN] = 0
+        table[j, EP_START] = table[j, CURSOR]
+    else:
+        for c in range(k):
+            returns[j, c] += rew[r * k + c]
+            out_ret[r * k + c] = 0.0
+        out[1, r] = 0
+        table[j, EP_LEN] += 1
+
+
+@njit(cache=True, nogil=True)
+def commit_rows(
+    lanes: np.ndarray,
+    term: np.ndarray,
+    trunc: np.ndarray,
+    rew: np.ndarray,
+    check: bool,
+    book: bool,
+    edges: np.ndarray,
+    table: np.ndarray,
+    returns: np.ndarray,
+    generation: np.ndarray,
+    term_col: np.ndarray,
+    trunc_col: np.ndarray,
+    done_col: np.ndarray,
+    rew_col: np.ndarray,
+    out: np.ndarray,
+    out_ret: np.ndarray,
+) -> int:
+    """The one commit step of every write: claim a slot for each row, in order.
+
+    Row ``r`` goes to lane ``lanes[r]``. With ``check`` the ids are checked
+    first (status 1: out of range, 2: repeated) and nothing changes then.
+    With ``book`` each row is a step of its lane's running episode
+    (``terminated | truncated`` ends it; ``rew`` is flat, ``k`` components a
+    row); without, the slots are only claimed (copies between lanes).
+    ``out[0]`` receives the slots, ``out[1:3]`` and ``out_ret`` the episode
+    lengths, starts and returns as ``add`` reports them. When ``term_col``
+    is not empty the flag and reward columns are written at the slots too
+    (scalar rewards). Returns 0 on success.
+    """
+    rows = lanes.shape[0]
+    if check:
+        status = check_lane_ids(lanes, edges.shape[0] - 1)
+        if status != 0:
+            return status
+    write_flags = term_col.shape[0] > 0
+    for r in range(rows):
         j = lanes[r]
-        offset = edges[j]
-        cap = edges[j + 1] - offset
-        cur = table[j, CURSOR]
-        out[0, r] = offset + cur
-        table[j, LAST] = cur
-        cur += 1
-        if cur == cap:
-            cur = 0
-        table[j, CURSOR] = cur
-        if table[j, LENGTH] < cap:
-            table[j, LENGTH] += 1
-        total = ep_return[j] + rew[r]
-        count = table[j, EP_LEN] + 1
-        out[2, r] = offset + table[j, EP_START]
-        if done[r]:
-            out_ret[r] = total
-            out[1, r] = count
-            ep_return[j] = 0.0
-            table[j, EP_LEN] = 0
-            table[j, EP_START] = cur
-        else:
-            out_ret[r] = 0.0
-            out[1, r] = 0
-            ep_return[j] = total
-            table[j, EP_LEN] = count
+        slot = _claim(j, edges, table, generation)
+        out[0, r] = slot
+        if book:
+            _book(j, r, term[r] or trunc[r], rew, edges, table, returns, out, out_ret)
+            if write_flags:
+                term_col[slot] = term[r]
+                trunc_col[slot] = trunc[r]
+                done_col[slot] = term[r] or trunc[r]
+                rew_col[slot] = rew[r]
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def commit_one(
+    lane: int,
+    term: bool,
+    trunc: bool,
+    rew: float,
+    edges: np.ndarray,
+    table: np.ndarray,
+    returns: np.ndarray,
+    generation: np.ndarray,
+    term_col: np.ndarray,
+    trunc_col: np.ndarray,
+    done_col: np.ndarray,
+    rew_col: np.ndarray,
+    out: np.ndarray,
+    out_ret: np.ndarray,
+) -> None:
+    """:func:`commit_rows` for one booked row with a scalar reward, taking scalars.
+
+    The single-transition add calls this, saving the boxing of one-element
+    arrays; it writes the flag and reward columns.
+    """
+    done = term or trunc
+    step = np.empty(1, dtype=np.float64)
+    step[0] = rew
+    slot = _claim(lane, edges, table, generation)
+    out[0, 0] = slot
+    _book(lane, 0, done, step, edges, table, returns, out, out_ret)
+    term_col[slot] = term
+    trunc_col[slot] = trunc
+    done_col[slot] = done
+    rew_col[slot] = rew
 
 
 @njit(cache=True, nogil=True)
@@ -219,45 +310,6 @@ def walk_forward(
 
 
 @njit(cache=True, nogil=True)
-def vector_step(
-    lanes: np.ndarray,
-    term: np.ndarray,
-    trunc: np.ndarray,
-    rew: np.ndarray,
-    edges: np.ndarray,
-    table: np.ndarray,
-    ep_return: np.ndarray,
-    term_col: np.ndarray,
-    trunc_col: np.ndarray,
-    done_col: np.ndarray,
-    rew_col: np.ndarray,
-    out: np.ndarray,
-    out_ret: np.ndarray,
-) -> int:
-    """One row per lane: check the ids, book the steps, write the flag and reward columns.
-
-    The ids are checked first (status 1: out of range, 2: repeated) and
-    nothing changes then. Otherwise as :func:`advance_lanes`, and
-    ``terminated``/``truncated``/``done``/``rew`` are written at the slots.
-    """
-    num = edges.shape[0] - 1
-    status = check_lane_ids(lanes, num)
-    if status != 0:
-        return status
-    done = np.empty(lanes.shape[0], dtype=np.bool_)
-    for r in range(lanes.shape[0]):
-        done[r] = term[r] or trunc[r]
-    advance_lanes(lanes, rew, done, edges, table, ep_return, out, out_ret)
-    for r in range(lanes.shape[0]):
-        slot = out[0, r]
-        term_col[slot] = term[r]
-        trunc_col[slot] = trunc[r]
-        done_col[slot] = done[r]
-        rew_col[slot] = rew[r]
-    return 0
-
-
-@njit(cache=True, nogil=True)
 def check_lane_ids(lanes: np.ndarray, num: int) -> int:
     """0 if ``lanes`` are distinct ids in ``[0, num)``; 1 if one is out of range; 2 if repeated."""
     seen = np.zeros(num, dtype=np.bool_)
@@ -269,51 +321,3 @@ def check_lane_ids(lanes: np.ndarray, num: int) -> int:
             return 2
         seen[j] = True
     return 0
-
-
-@njit(cache=True, nogil=True)
-def update_priorities(
-    sums: np.ndarray,
-    mins: np.ndarray,
-    bound: int,
-    index: np.ndarray,
-    error: np.ndarray,
-    alpha: float,
-    eps: float,
-    edges: np.ndarray,
-    table: np.ndarray,
-) -> tuple[int, int, float, float]:
-    """Set the priorities of ``index`` to ``(|error| + eps) ** alpha`` in the sum tree.
-
-    Every entry is checked before the tree changes. ``mins`` is the min-tree,
-    or an empty array when the tree keeps none. Returns ``(status, position,
-    largest, smallest)`` of ``|error| + eps``: status 0 is success, 1 an index
-    that holds no transition, 2 a value that is not finite; ``position`` is the
-    first bad entry.
-    """
-    total = edges[-1]
-    n = index.shape[0]
-    prio = np.empty(n, dtype=np.float64)
-    largest = 0.0
-    smallest = np.inf
-    for k in range(n):
-        i = index[k]
-        if i < 0 or i >= total:
-            return 1, k, largest, smallest
-        j = _lane_of(i, edges)
-        if i - edges[j] >= table[j, LENGTH]:
-            return 1, k, largest, smallest
-        w = abs(error[k])
-        if not w < np.inf:
-            return 2, k, largest, smallest
-        w += eps
-        largest = max(largest, w)
-        smallest = min(smallest, w)
-        prio[k] = w**alpha
-    with_min = mins.shape[0] > 0
-    for k in range(n):
-        if with_min:
-            climb_both(sums, mins, bound, index[k], prio[k])
-        else:
-            climb_sum(sums, bound, index[k], prio[k])
-    return 0, -1, largest, smallest

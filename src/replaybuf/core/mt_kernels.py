@@ -8,7 +8,7 @@ microseconds of Python per call and per lane; these kernels do the same
 draws on the generators' plain state arrays (``keys``: ``(G, 624)`` uint32,
 ``pos``: ``(G,)``), in one call, producing the same numbers.
 
-Imported lazily, like :mod:`replaybuf._kernels`.
+Imported lazily, through :mod:`replaybuf.core.lazy`.
 """
 
 from __future__ import annotations

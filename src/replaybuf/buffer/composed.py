@@ -1,0 +1,737 @@
+"""``ComposedReplayBuffer``: a buffer built from parts you choose; every face is one of these.
+
+A buffer is a :class:`~replaybuf.buffer.config.BufferConfig` made real:
+
+- one backing (:mod:`replaybuf.core.backing`) that allocates every array;
+- a :class:`~replaybuf.core.lanes.LaneState` (one or more circular lanes)
+  over one :class:`~replaybuf.core.storage.ColumnStorage` of columns;
+- the sampling generators (:class:`~replaybuf.core.generators.Streams`);
+- a sampler built from the configured spec (wrapped in the complete-stack
+  filter for ``sample_avail``), and the configured transforms;
+- a writer (:mod:`replaybuf.buffer.writing`): the one add path.
+
+The spec's classes (:mod:`replaybuf.buffer.presets`) only choose these
+parts in their constructors.
+
+Invariants (besides those of the lanes and the storage):
+
+- the storage has ``maxsize`` rows; a slot holds a transition iff its lane
+  says it is stored; ``done[s] == terminated[s] | truncated[s]`` for every
+  stored slot ``s``.
+- every public mutating method validates its whole input first; if it
+  raises, the buffer is exactly as before.
+
+Concurrency contract: every public method (and every method a sampler or
+transform adds, such as ``update_weight``) holds the buffer's re-entrant
+lock for its whole duration, so calls from several threads are serialised:
+no row is lost or torn, no tree is seen half-updated, and a sample sees the
+buffer as it was between two writes. Column attributes (``buf.obs``) and
+``buf.weight`` are the live arrays and tree: reading them while another
+thread writes is not synchronised. Lane views share their owner's lock.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+
+from replaybuf.batch import Batch
+from replaybuf.buffer import indexing, reading, whole
+from replaybuf.buffer.config import BufferConfig, positive_int
+from replaybuf.buffer.writing import AddResult, EpisodeCacheWriter, LaneWriter
+from replaybuf.core.backing import make_backing
+from replaybuf.core.generators import Streams
+from replaybuf.core.lanes import LaneState
+from replaybuf.core.lazy import kernels
+from replaybuf.core.storage import ColumnStorage
+from replaybuf.sampling import (
+    Sampler,
+    SamplerContext,
+    SamplerSpec,
+    StackAvailable,
+    Transform,
+    TransformSpec,
+    Uniform,
+)
+
+__all__ = ["ComposedReplayBuffer", "LaneView"]
+
+IndexLike = int | slice | np.ndarray | Sequence[int]
+_B = TypeVar("_B", bound="ComposedReplayBuffer")
+_REQUIRED = frozenset({"obs", "act", "rew", "terminated", "truncated"})
+# Set on the instance; __getattr__ must never look these up as columns.
+_OWN = frozenset({"config", "sampler", "maxsize", "stack_num"})
+
+
+class ComposedReplayBuffer:
+    """A replay buffer composed of lanes, a storage, a sampler and transforms.
+
+    Parameters
+    ----------
+    capacities:
+        Capacity of each lane (an int: one lane of that capacity).
+    sampler:
+        A sampler spec: :class:`~replaybuf.sampling.Uniform` (default) or
+        :class:`~replaybuf.sampling.Prioritized`.
+    transforms:
+        Transform specs applied to sampled batches (:class:`~replaybuf.sampling.Hindsight`).
+    stack_num, ignore_obs_next, save_only_last_obs, sample_avail, random_seed:
+        As for :class:`~replaybuf.ReplayBuffer`.
+    rows_per_lane:
+        ``add`` takes one row per lane; default: when there are several lanes.
+    cached:
+        Lane 0 is the main lane, the others cache episodes until they end.
+    storage:
+        Where the arrays live (``"ram"``).
+
+    Examples
+    --------
+    >>> from replaybuf.sampling import Prioritized
+    >>> buf = ComposedReplayBuffer([50, 50], sampler=Prioritized(alpha=0.6, beta=0.4))
+    >>> _ = buf.add(Batch(obs=np.zeros((2, 3)), act=[0, 1], rew=[1.0, 0.0],
+    ...                   terminated=[False, True], truncated=[False, False]))
+    >>> batch, indices = buf.sample(4)
+    >>> batch.weight.shape, buf.subbuffer_edges.tolist()
+    ((4,), [0, 50, 100])
+    """
+
+    # Keys that are stored data: assigning them as attributes is refused.
+    _reserved_keys: ClassVar[tuple[str, ...]] = reading.RESERVED_KEYS
+    _required_keys_for_add: ClassVar[set[str]] = {
+        "obs",
+        "act",
+        "rew",
+        "terminated",
+        "truncated",
+        "done",
+    }
+
+    config: BufferConfig
+    sampler: Sampler
+    maxsize: int
+    stack_num: int
+
+    def __init__(
+        self,
+        capacities: int | Sequence[int],
+        sampler: SamplerSpec | None = None,
+        *,
+        transforms: Sequence[TransformSpec] = (),
+        stack_num: int = 1,
+        ignore_obs_next: bool = False,
+        save_only_last_obs: bool = False,
+        sample_avail: bool = False,
+        random_seed: int = 42,
+        rows_per_lane: bool | None = None,
+        cached: bool = False,
+        storage: str = "ram",
+    ) -> None:
+        lanes: tuple[int, ...] = (
+            (positive_int(capacities, "capacity"),)
+            if isinstance(capacities, int | np.integer)
+            else tuple(capacities)
+        )
+        if rows_per_lane is None:
+            rows_per_lane = len(lanes) > 1
+        self._build(
+            BufferConfig(
+                capacities=lanes,
+                stack_num=stack_num,
+                ignore_obs_next=ignore_obs_next,
+                save_only_last_obs=save_only_last_obs,
+                sample_avail=sample_avail,
+                random_seed=random_seed,
+                sampler=Uniform() if sampler is None else sampler,
+                transforms=tuple(transforms),
+                rows_per_lane=rows_per_lane,
+                cached=cached,
+                storage=storage,
+            )
+        )
+
+    @classmethod
+    def from_config(cls: type[_B], config: BufferConfig) -> _B:
+        """An empty buffer of this class built from ``config``."""
+        buf = cls.__new__(cls)
+        buf._build(config)
+        return buf
+
+    def _build(self, config: BufferConfig) -> None:
+        """Make every part of the buffer from ``config`` (the only place that does)."""
+        backing = make_backing(config.storage)
+        lanes = LaneState(np.array(config.capacities, dtype=np.int64), backing)
+        storage = ColumnStorage(lanes.total, backing)
+        streams = Streams(config.random_seed, 1 if lanes.num == 1 else lanes.num + 1, backing)
+        lock = threading.RLock()
+        ctx = SamplerContext(
+            backing, lanes, storage, streams, config.stack_num, not config.ignore_obs_next, lock
+        )
+        self._assemble(config, ctx)
+
+    def _assemble(self, config: BufferConfig, ctx: SamplerContext) -> None:
+        sampler = config.sampler.build(ctx)
+        if config.sample_avail and config.stack_num > 1:
+            sampler = StackAvailable(sampler, ctx)
+        transforms = [spec.build(ctx) for spec in config.transforms]
+        checks: list[Callable[[Mapping[str, Any]], None]] = [
+            t.check_add for t in transforms if type(t).check_add is not Transform.check_add
+        ]
+        writer = (
+            EpisodeCacheWriter(
+                config, ctx.storage, ctx.lanes, sampler.on_write, checks, remove=sampler.on_remove
+            )
+            if config.cached
+            else LaneWriter(config, ctx.storage, ctx.lanes, sampler.on_write, checks)
+        )
+        api: dict[str, Sampler | Transform] = {name: sampler for name in sampler.api}
+        for transform in transforms:
+            api.update((name, transform) for name in transform.api)
+        state = self.__dict__
+        state.update(
+            config=config,
+            sampler=sampler,
+            maxsize=ctx.lanes.total,
+            stack_num=config.stack_num,
+            _ctx=ctx,
+            _lanes=ctx.lanes,
+            _storage=ctx.storage,
+            _streams=ctx.streams,
+            _lock=ctx.lock,
+            _transforms=transforms,
+            _writer=writer,
+            _api=api,
+            _settable={n: t for t in transforms for n in t.settable},
+        )
+
+    # -- plain facts --------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._lanes)
+
+    @property
+    def buffer_num(self) -> int:
+        """Number of lanes (sub-buffers)."""
+        return self._lanes.num
+
+    @property
+    def subbuffer_edges(self) -> np.ndarray:
+        """Lane boundaries: lane ``j`` owns slots ``[edges[j], edges[j + 1])``."""
+        return self._lanes.edges.copy()
+
+    @property
+    def last_index(self) -> np.ndarray:
+        """Slot of the newest transition of each lane."""
+        with self._lock:
+            return self._lanes.newest()
+
+    @property
+    def options(self) -> dict[str, Any]:
+        """The settings, as the reference shows them (a fresh dict)."""
+        config = self.config
+        options: dict[str, Any] = {
+            "stack_num": config.stack_num,
+            "ignore_obs_next": config.ignore_obs_next,
+            "save_only_last_obs": config.save_only_last_obs,
+            "sample_avail": config.sample_avail,
+        }
+        options.update(self.sampler.options())
+        for transform in self._transforms:
+            options.update(transform.options())
+        return options
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored columns (the buffer's data memory)."""
+        return self._storage.nbytes
+
+    def __repr__(self) -> str:
+        with self._lock:
+            storage = self._storage
+            if not storage.tree:
+                return f"{type(self).__name__}()"
+            body = repr(Batch._from_dict({k: storage.column(k) for k in storage.keys()}))
+        return type(self).__name__ + body[len("Batch") :]
+
+    def __getattr__(self, key: str) -> Any:
+        # Only reached when normal lookup fails: the sampler's and transforms' API
+        # (update_weight, ...), then stored columns, read as attributes.
+        if key.startswith("_") or key in _OWN:
+            raise AttributeError(key)
+        state = self.__dict__
+        owner = state.get("_api", {}).get(key)
+        if owner is not None:
+            return getattr(owner, key)
+        storage = state.get("_storage")
+        if storage is not None and key in storage:
+            return storage.column(key)
+        raise AttributeError(f"{type(self).__name__} has no attribute or stored key '{key}'")
+
+    def __setattr__(self, key: str, value: Any) -> None:
+        if key in self._reserved_keys:
+            raise AttributeError(f"'{key}' is stored data; write it with add()")
+        settable = self.__dict__.get("_settable", {})
+        if key in settable:
+            with self._lock:
+                setattr(settable[key], key, value)
+            return
+        object.__setattr__(self, key, value)
+
+    # -- adding -------------------------------------------------------------------------------
+
+    def add(self, batch: Batch | Mapping[str, Any], buffer_ids: Any = None) -> AddResult:
+        """Add one transition, or one per lane with ``buffer_ids``.
+
+        Parameters
+        ----------
+        batch:
+            A Batch or dict with ``obs``, ``act``, ``rew``, ``terminated`` and
+            ``truncated`` (``done`` is computed as their OR), optionally
+            ``obs_next``, ``info``, ``policy``.
+        buffer_ids:
+            For a one-transition buffer, None (one transition) or ``[0]`` (a
+            batch with a leading dimension of 1). For a many-lane buffer, the
+            lane of each row (default: every lane in order).
+
+        Returns
+        -------
+        (index, ep_rew, ep_len, ep_start):
+            Arrays with one entry per added transition: where it was stored,
+            and the return, length and start slot of the episode it ends
+            (return and length are 0 while the episode goes on).
+        """
+        if type(batch) is Batch:
+            data: Mapping[str, Any] = batch.__dict__
+        elif isinstance(batch, Mapping):
+            data = batch
+        elif isinstance(batch, Batch):
+            data = batch.__dict__
+        else:
+            raise TypeError(f"add() takes a Batch or a dict, got {type(batch).__name__}")
+        if not _REQUIRED <= data.keys():
+            missing = sorted(_REQUIRED.difference(data.keys()))
+            raise ValueError(
+                f"add() input lacks the required keys {missing} "
+                f"(needs {sorted(_REQUIRED)}; 'done' is computed)"
+            )
+        with self._lock:
+            return self._writer.add(data, buffer_ids)
+
+    # -- navigating ---------------------------------------------------------------------------
+
+    def prev(self, index: int | np.ndarray | Sequence[int]) -> Any:
+        """Index of the previous transition in the same episode (itself at an episode start).
+
+        Also stops at the oldest stored transition and never leaves a lane.
+        """
+        return self._navigate(index, kernels().prev_index)
+
+    def next(self, index: int | np.ndarray | Sequence[int]) -> Any:
+        """Index of the next transition in the same episode (itself at an episode end).
+
+        Also stops at the newest stored transition and never leaves a lane.
+        """
+        return self._navigate(index, kernels().next_index)
+
+    def _navigate(self, index: Any, kernel: Any) -> Any:
+        arr = np.asarray(index)
+        if arr.dtype.kind not in "iu":
+            raise TypeError(f"indices must be integers, got dtype {arr.dtype}")
+        flat = np.ascontiguousarray(arr, dtype=np.int64).reshape(-1)
+        with self._lock:
+            out = kernel(flat, *self._ctx.nav())
+        if arr.ndim == 0:
+            return out[0]
+        return out.reshape(arr.shape)
+
+    def unfinished_index(self) -> np.ndarray:
+        """Slots of the newest transition of every lane whose episode has not ended."""
+        with self._lock:
+            lanes = self._lanes
+            done = self._storage.tree.get("done")
+            if not isinstance(done, np.ndarray):
+                return np.zeros(0, dtype=np.int64)
+            last = lanes.newest()[lanes.lengths > 0]
+            return last[~done[last]]
+
+    def get_buffer_indices(self, start: int, stop: int) -> np.ndarray:
+        """Slots from ``start`` up to ``stop`` (exclusive) within one lane, wrapping around.
+
+        ``stop`` may be smaller than ``start`` when the range wraps past the
+        lane's end. Raises ValueError when the range leaves its lane, touches
+        slots that hold no transition, or contains an episode end before its
+        last slot (it is not one episode's range).
+        """
+        with self._lock:
+            done = self._storage.tree.get("done")
+            return indexing.episode_range(self._lanes, done, start, stop)
+
+    # -- reading ------------------------------------------------------------------------------
+
+    def __getitem__(self, index: str | IndexLike) -> Any:
+        """Transitions at ``index`` as a Batch (stacked obs when ``stack_num > 1``).
+
+        A one-lane buffer reads like a Batch of its ``len(buf)`` rows in storage
+        order; a multi-lane buffer is indexed by slot. ``buf[:]`` is every
+        stored transition in insertion order; a string gives that column.
+        """
+        if isinstance(index, str):
+            return self._storage.column(index)
+        with self._lock:
+            slots = indexing.resolve(self._lanes, index)
+            batch = reading.batch_at(self._ctx, slots)
+            extras = self.sampler.extras(np.asarray(slots, dtype=np.int64))
+            if extras:
+                batch.__dict__.update(extras)
+            return batch
+
+    def get(
+        self,
+        index: int | np.ndarray | Sequence[int],
+        key: str,
+        default_value: Any = None,
+        stack_num: int | None = None,
+    ) -> Any:
+        """Column ``key`` at ``index``, stacked over ``stack_num`` frames (default: the buffer's).
+
+        ``get(t, "obs")`` with ``stack_num=4`` is ``[obs[t-3], obs[t-2], obs[t-1], obs[t]]``,
+        where the stack repeats the first frame instead of crossing an episode start.
+        A key that is not stored gives ``default_value`` when one is given, else KeyError.
+        """
+        storage = self._storage
+        with self._lock:
+            if key not in storage:
+                if default_value is not None:
+                    return default_value
+                raise KeyError(f"'{key}' is not stored in this buffer")
+            n = self.stack_num if stack_num is None else positive_int(stack_num, "stack_num")
+            target = np.asarray(index) if isinstance(index, list) else index
+            slots = indexing.resolve(self._lanes, target)
+            if n == 1:
+                return storage.gather(key, slots)
+            return storage.gather(key, reading.stack_slots(self._ctx, slots, n))
+
+    def stored_indices(self) -> np.ndarray:
+        """Slots of every stored transition, lane by lane, oldest first."""
+        with self._lock:
+            return self._lanes.stored_in_order()
+
+    def columns(self) -> list[tuple[str, np.ndarray]]:
+        """Every stored column (the live arrays) with its ``/``-joined key path."""
+        with self._lock:
+            return list(self._storage.leaves())
+
+    def generations(self, index: int | np.ndarray | Sequence[int]) -> np.ndarray:
+        """How many times each slot of ``index`` was written: a slot whose count changed
+        holds a different transition (pass them to ``update_weight(..., generation=)``)."""
+        slots = np.asarray(index, dtype=np.int64)
+        if slots.size and (slots.min() < 0 or slots.max() >= self.maxsize):
+            raise IndexError(f"indices out of range [0, {self.maxsize})")
+        with self._lock:
+            return self._lanes.generation[slots]
+
+    # -- sampling -----------------------------------------------------------------------------
+
+    def sample_indices(self, batch_size: int | None) -> np.ndarray:
+        """Slots to sample.
+
+        ``batch_size > 0``: that many, with replacement (uniformly, or as the
+        sampler weighs them); ``None``: every sampleable transition exactly
+        once, in random order; ``0``: all of them in insertion order; ``< 0``:
+        none. Empty when nothing can be sampled.
+        """
+        size = _batch_size(batch_size)
+        with self._lock:
+            return self._indices(size)
+
+    def _indices(self, size: int | None) -> np.ndarray:
+        if size is not None and size < 0:
+            return np.zeros(0, dtype=np.int64)
+        sampler = self.sampler
+        if size == 0:
+            return sampler.candidates()
+        if size is None:
+            with self._streams.borrowed(stream=0) as rs:
+                return rs.permutation(sampler.candidates())
+        if len(self._lanes) == 0:
+            return np.zeros(0, dtype=np.int64)
+        return sampler.draw_slots(size)
+
+    def sample(self, batch_size: int | None) -> tuple[Batch, np.ndarray]:
+        """``(batch, indices)``: a sample of transitions and the slots they came from.
+
+        A prioritized buffer adds the importance weights as ``batch.weight``;
+        transforms (hindsight relabelling) act on the batch, never on the storage.
+        """
+        size = _batch_size(batch_size)
+        with self._lock:
+            if size is not None and size > 0 and len(self._lanes):
+                indices, extras = self.sampler.draw(size)
+            else:
+                indices = self._indices(size)
+                extras = self.sampler.extras(indices)
+            batch = reading.batch_at(self._ctx, indices)
+            if extras:
+                batch.__dict__.update(extras)
+            for transform in self._transforms:
+                transform.apply(batch, indices)
+            return batch, indices
+
+    # -- whole-buffer operations ----------------------------------------------------------------
+
+    def reset(self, keep_statistics: bool = False) -> None:
+        """Forget every transition (the columns stay allocated).
+
+        With ``keep_statistics`` the running episode return and length carry on.
+        Everything is cleared in place: lane views stay true.
+        """
+        with self._lock:
+            self._lanes.reset(keep_statistics)
+            self.sampler.on_reset()
+
+    def update(self, buffer: ComposedReplayBuffer) -> np.ndarray:
+        """Append every transition of ``buffer`` (in insertion order); return their slots.
+
+        Episode statistics are left as they are. When ``buffer`` holds more
+        than ``maxsize`` transitions only the newest ``maxsize`` are kept.
+        """
+        if not isinstance(buffer, ComposedReplayBuffer):
+            raise TypeError(f"update() takes a replay buffer, got {type(buffer).__name__}")
+        if self._lanes.num > 1:
+            raise NotImplementedError(
+                f"{type(self).__name__} cannot be updated from another buffer "
+                "(which lane would the data go to?): add it lane by lane instead"
+            )
+        with buffer._lock:  # read the source consistently, then write here
+            order = buffer._lanes.stored_in_order()[-self.maxsize :]
+            rows = {k: buffer._storage.gather(k, order) for k in buffer._storage.keys()}
+        if order.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        if self.config.ignore_obs_next:
+            rows.pop("obs_next", None)
+        with self._lock:
+            return self._writer.append(0, rows, order.size)
+
+    def set_batch(self, batch: Batch) -> None:
+        """Make ``batch`` (``maxsize`` rows of reserved keys) the buffer's columns.
+
+        The lane state (pointers, lengths) is not changed; ``done`` is recomputed
+        as ``terminated | truncated``. The columns are copied into the buffer's
+        storage.
+        """
+        tree = whole.batch_columns(batch, self.maxsize, self._reserved_keys)
+        with self._lock:
+            self._storage.load_columns(tree)
+            stored = self._lanes.stored_in_order()
+            self._lanes.generation[stored] += 1
+            self.sampler.refresh()
+
+    @classmethod
+    def from_data(
+        cls,
+        obs: Any,
+        act: Any,
+        rew: Any,
+        terminated: Any,
+        truncated: Any,
+        done: Any = None,
+        obs_next: Any = None,
+        **buffer_kwargs: Any,
+    ) -> Any:
+        """A full buffer of exactly these transitions (numpy arrays or h5py datasets).
+
+        ``done`` is accepted for compatibility and recomputed as
+        ``terminated | truncated``. ``buffer_kwargs`` go to the constructor
+        (e.g. ``alpha``/``beta`` for a prioritized buffer).
+        """
+        n, columns = whole.columns_from_data(
+            obs=obs, act=act, rew=rew, terminated=terminated, truncated=truncated, obs_next=obs_next
+        )
+        buf = cls(n, **buffer_kwargs)
+        if buf.buffer_num != 1:
+            raise TypeError(f"from_data() builds one-lane buffers, not {cls.__name__}")
+        lane_state = whole.lane_state_of_data(n, columns["done"], columns["rew"])
+        with buf._lock:
+            buf._lanes.load_state_dict(lane_state)
+            buf._lanes.generation[:] = 1
+            buf._storage.load_columns(columns)
+            buf.sampler.on_write(np.arange(n, dtype=np.int64))
+        return buf
+
+    # -- state and persistence ------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """The buffer's whole state (copies): lanes, columns, generators and sampler.
+
+        With :attr:`config` it is everything a file or a pickle holds;
+        :meth:`load_state_dict` takes it back.
+        """
+        with self._lock:
+            return self._state(copy=True)
+
+    def _state(self, copy: bool) -> dict[str, Any]:
+        return {
+            "lanes": self._lanes.state_dict(),
+            "data": self._storage.state_dict(copy=copy),
+            "rng": self._streams.state_dict(),
+            "sampler": self.sampler.state_dict(),
+        }
+
+    @contextmanager
+    def locked_state(self) -> Iterator[dict[str, Any]]:
+        """The live state (columns not copied) while the buffer's lock is held.
+
+        For writers of files and snapshots: nothing changes the buffer until
+        the ``with`` block ends, and nothing may be written through it.
+        """
+        with self._lock:
+            yield self._state(copy=False)
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Replace the buffer's state by ``state`` (as :meth:`state_dict` gives it).
+
+        Everything is checked first, on a fresh buffer of the same
+        configuration; if anything is refused (ValueError/TypeError/KeyError
+        naming the field) this buffer is unchanged.
+        """
+        staged = type(self).from_state(self.config, state)
+        with self._lock:
+            self._lanes.load_state_dict(staged._lanes.state_dict())
+            self._storage.load_columns(staged._storage.state_dict(copy=False))
+            self._streams.load_state_dict(staged._streams.state_dict())
+            self.sampler.load_state_dict(staged.sampler.state_dict())
+
+    @classmethod
+    def from_state(cls: type[_B], config: BufferConfig, state: Mapping[str, Any]) -> _B:
+        """A buffer of ``config`` holding ``state``; raises (naming the field) if they disagree."""
+        buf = cls.from_config(config)
+        for part in ("lanes", "data", "rng", "sampler"):
+            if part not in state:
+                raise KeyError(f"state lacks '{part}'")
+        data = state["data"]
+        if not isinstance(data, Mapping):
+            raise TypeError("state 'data' must be a tree of columns")
+        whole.check_tree_rows(data, buf.maxsize)
+        buf._lanes.load_state_dict(state["lanes"])
+        whole.check_columns(data, buf._lanes)
+        buf._storage.load_columns(data)
+        buf._streams.load_state_dict(state["rng"])
+        buf.sampler.load_state_dict(state["sampler"])
+        buf.sampler.check_loaded()
+        return buf
+
+    def __getstate__(self) -> dict[str, Any]:
+        with self._lock:
+            return {"config": self.config, "state": self._state(copy=True)}
+
+    def __setstate__(self, saved: dict[str, Any]) -> None:
+        staged = type(self).from_state(saved["config"], saved["state"])
+        self.__dict__.update(staged.__dict__)
+
+    def save_hdf5(self, path: str, compression: str | None = None) -> None:
+        """Save the configuration and whole state to an HDF5 file.
+
+        The file is replaced atomically and contains no pickled objects.
+        ``compression`` is None, ``"gzip"`` or ``"lzf"``.
+        """
+        from replaybuf.io import hdf5  # h5py is imported on first use
+
+        hdf5.save(self, path, compression)
+
+    @classmethod
+    def load_hdf5(cls, path: str, device: str | None = None, compute_reward_fn: Any = None) -> Any:
+        """Load a buffer saved by :meth:`save_hdf5`; adding continues where it stopped.
+
+        Raises :class:`~replaybuf.BufferFileError` for a missing, damaged or
+        foreign file. ``device`` is accepted for compatibility and ignored
+        (buffers hold numpy arrays). A hindsight buffer's reward function is
+        code, so the file does not hold it: pass it as ``compute_reward_fn``.
+        """
+        from replaybuf.io import hdf5
+
+        return hdf5.load(cls, path, compute_reward_fn=compute_reward_fn)
+
+    # -- lanes as buffers -----------------------------------------------------------------------
+
+    @property
+    def buffers(self) -> tuple[LaneView, ...]:
+        """One read-only buffer per lane, viewing this buffer's memory and lane state.
+
+        Reading, navigating and sampling through a view work as on a plain
+        buffer (uniformly, with the lane's own generator); writing raises.
+        """
+        return tuple(LaneView(self, j) for j in range(self._lanes.num))
+
+    @property
+    def main_buffer(self) -> LaneView:
+        """A view of the main lane (cached buffers only)."""
+        if not self.config.cached:
+            raise AttributeError(f"{type(self).__name__} has no main_buffer (it caches nothing)")
+        return LaneView(self, 0)
+
+    @property
+    def cached_buffers(self) -> tuple[LaneView, ...]:
+        """Views of the cache lanes (cached buffers only)."""
+        if not self.config.cached:
+            raise AttributeError(f"{type(self).__name__} has no cached_buffers")
+        return self.buffers[1:]
+
+    @property
+    def cached_buffer_num(self) -> int:
+        """Number of cache lanes (cached buffers only)."""
+        if not self.config.cached:
+            raise AttributeError(f"{type(self).__name__} has no cached_buffer_num")
+        return self._lanes.num - 1
+
+
+def _batch_size(batch_size: Any) -> int | None:
+    if batch_size is not None and (
+        isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer)
+    ):
+        raise TypeError(f"batch_size must be an int or None, got {type(batch_size).__name__}")
+    return None if batch_size is None else int(batch_size)
+
+
+class LaneView(ComposedReplayBuffer):
+    """One lane of a buffer, read as a plain one-lane buffer (see ``buffers``).
+
+    It shares the owner's arrays and lock, and samples uniformly with the
+    lane's own generator. Writes must go through the owner, which keeps what
+    a view cannot (priorities, availability, cache commits), so a view
+    refuses them.
+    """
+
+    def __init__(self, owner: ComposedReplayBuffer, lane: int) -> None:
+        octx = owner._ctx
+        lo, hi = int(octx.lanes.edges[lane]), int(octx.lanes.edges[lane + 1])
+        ctx = SamplerContext(
+            octx.backing,
+            octx.lanes.view(lane),
+            octx.storage.rows(lo, hi),
+            octx.streams.view(stream=lane + 1 if octx.lanes.num > 1 else 0),
+            octx.stack_num,
+            octx.save_obs_next,
+            octx.lock,
+            live=True,
+        )
+        config = owner.config.replace(
+            capacities=(hi - lo,),
+            sampler=Uniform(),
+            transforms=(),
+            rows_per_lane=False,
+            cached=False,
+        )
+        self._assemble(config, ctx)
+
+    def _refuse(self, *args: Any, **kwargs: Any) -> Any:
+        raise TypeError("a lane view is read-only: add through the buffer that owns the lane")
+
+    add = _refuse
+    update = _refuse
+    set_batch = _refuse
+    reset = _refuse
+    load_state_dict = _refuse

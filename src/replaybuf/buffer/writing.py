@@ -1,0 +1,428 @@
+"""The add path: check the input, plan the column writes, commit, tell the sampler.
+
+Every write of a buffer goes through one compiled commit step
+(:func:`replaybuf.core.kernels.commit_rows`, or its one-row entry
+``commit_one``): it claims the slots, books the episode statistics, moves
+the slots' generations on and, on the per-step paths, writes the flag and
+reward columns. Before it, the whole input is checked (``plan``), so a
+refused add changes nothing; after it, the planned column assignments run
+and the sampler hears about the new slots.
+
+The *fast path* is ``ColumnStorage.plan_row``: for an input layout seen
+before it returns the same assignments as the full plan, or None, never
+accepting what the plan refuses (a property test holds it to that, with
+:attr:`LaneWriter.fast` switched off as the reference). The benchmarks show
+it pays on every environment step.
+
+:class:`EpisodeCacheWriter` adds the cached buffer's rule: rows go to cache
+lanes, and an episode that ends is copied whole into lane 0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from replaybuf.batch import Batch
+from replaybuf.buffer.config import BufferConfig
+from replaybuf.core.lanes import LaneState
+from replaybuf.core.lazy import kernels
+from replaybuf.core.storage import ColumnStorage, as_leaf
+
+AddResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+_INT64 = np.dtype(np.int64)
+_F64 = np.dtype(np.float64)
+_BOOL = np.dtype(bool)
+_FLAG_KINDS = frozenset("biu")
+# Written by the commit step itself; "done" is derived there.
+_STEP_COLUMNS = ("terminated", "truncated", "done", "rew")
+_STEP_SET = frozenset(_STEP_COLUMNS)
+_NO_BOOL = np.zeros(0, dtype=bool)
+_NO_FLOAT = np.zeros(0, dtype=np.float64)
+_LANE_0 = np.zeros(1, dtype=np.int64)
+_LANE_0.flags.writeable = False
+_ZERO_F = np.zeros(1)
+_ZERO_I = np.zeros(1, dtype=np.int64)
+_ZERO_F.flags.writeable = False
+_ZERO_I.flags.writeable = False
+
+Notify = Callable[[np.ndarray], None]
+
+
+def flag(value: Any, key: str) -> bool:
+    """One transition's flag as a bool, or a TypeError/ValueError naming ``key``."""
+    kind = type(value)
+    if kind is bool:
+        return bool(value)
+    if kind is np.ndarray and value.dtype is _BOOL and value.shape == ():
+        return bool(value)
+    arr = as_leaf(value, key)
+    if arr.shape != ():
+        raise ValueError(f"key '{key}' must be one flag per transition, got shape {arr.shape}")
+    if arr.dtype.kind not in _FLAG_KINDS:
+        raise TypeError(f"key '{key}' must be a bool, got dtype {arr.dtype}")
+    return bool(arr)
+
+
+def flags(value: Any, key: str, rows: int) -> np.ndarray:
+    """``rows`` flags as a bool array, or a TypeError/ValueError naming ``key``."""
+    if type(value) is np.ndarray and value.dtype is _BOOL and value.shape == (rows,):
+        return value
+    arr = as_leaf(value, key)
+    if arr.shape != (rows,):
+        raise ValueError(f"key '{key}' must have shape ({rows},), got {arr.shape}")
+    if arr.dtype.kind not in _FLAG_KINDS:
+        raise TypeError(f"key '{key}' must hold bools, got dtype {arr.dtype}")
+    return arr.astype(bool, copy=False)
+
+
+def last_frame(value: Any, key: str, stacked: bool) -> Any:
+    """The newest frame of stacked observations (``save_only_last_obs``)."""
+    if isinstance(value, Batch | dict):
+        items = value.__dict__ if isinstance(value, Batch) else value
+        return {k: last_frame(v, f"{key}/{k}", stacked) for k, v in items.items()}
+    arr = as_leaf(value, key)
+    need = 2 if stacked else 1
+    if arr.ndim < need:
+        raise ValueError(
+            f"key '{key}': save_only_last_obs needs stacked frames, got shape {arr.shape}"
+        )
+    return arr[:, -1] if stacked else arr[-1]
+
+
+def _leading_dim(value: Any, key: str) -> int:
+    shape = np.shape(value) if not isinstance(value, Batch) else (len(value),)
+    if len(shape) == 0:
+        raise ValueError(f"key '{key}' needs a leading batch dimension when buffer_ids is given")
+    return int(shape[0])
+
+
+def _numeric_reward(value: Any) -> np.ndarray:
+    rew = as_leaf(value, "rew")
+    if rew.dtype.kind not in "biuf":
+        raise TypeError(f"key 'rew' must be numeric, got dtype {rew.dtype}")
+    return rew
+
+
+class LaneWriter:
+    """Adds transitions to the lanes of one buffer (see the module docstring).
+
+    Parameters
+    ----------
+    config:
+        The buffer's configuration.
+    storage, lanes:
+        Its columns and lane state.
+    notify:
+        Called with the slots of every committed write (the sampler's ``on_write``).
+    checks:
+        Called with every add's input before anything else (transforms' ``check_add``).
+    """
+
+    def __init__(
+        self,
+        config: BufferConfig,
+        storage: ColumnStorage,
+        lanes: LaneState,
+        notify: Notify,
+        checks: list[Callable[[Mapping[str, Any]], None]],
+    ) -> None:
+        self.storage = storage
+        self.lanes = lanes
+        self.notify = notify
+        self.checks = checks
+        self.rows_per_lane = config.rows_per_lane
+        self.save_obs_next = not config.ignore_obs_next
+        self.save_only_last_obs = config.save_only_last_obs
+        self.trims = config.save_only_last_obs or config.ignore_obs_next
+        self.all_lanes = np.arange(lanes.num, dtype=np.int64)
+        self.all_lanes.flags.writeable = False
+        # The fast path (plan_row, step columns written by the commit kernel); the
+        # property tests switch it off to compare against the general plan.
+        self.fast = True
+        # (schema version, [terminated, truncated, done, rew] columns, rew dtype) or None.
+        self._step_columns: tuple[int, list[np.ndarray]] | None = None
+
+    # -- entry --------------------------------------------------------------------------------
+
+    def add(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult:
+        """Add one transition (``buffer_ids`` None, one-transition layout) or one row per lane."""
+        for check in self.checks:
+            check(data)
+        if buffer_ids is None and not self.rows_per_lane:
+            return self.add_one(data)
+        if self.fast:
+            result = self._add_rows_fast(data, buffer_ids)
+            if result is not None:
+                return result
+        return self._add_rows(data, self.check_ids(buffer_ids, data))
+
+    # -- one transition -----------------------------------------------------------------------
+
+    def add_one(self, data: Mapping[str, Any]) -> AddResult:
+        """One unstacked transition into lane 0."""
+        term = flag(data["terminated"], "terminated")
+        trunc = flag(data["truncated"], "truncated")
+        rew = data["rew"]
+        kind = type(rew)
+        if (
+            self.fast
+            and not self.trims
+            and (
+                kind is float or (kind is np.ndarray and rew.shape == () and rew.dtype.kind == "f")
+            )
+        ):
+            step = self._step_cols()
+            assign = self.storage.plan_row(data, None, _STEP_SET) if step is not None else None
+            if assign is not None:
+                assert step is not None
+                out = np.empty((3, 1), dtype=np.int64)
+                ret = np.empty(1, dtype=np.float64)
+                lanes = self.lanes
+                kernels().commit_one(
+                    0, term, trunc, float(rew), lanes.edges, lanes.table, lanes.returns,
+                    lanes.generation, *step, out, ret,
+                )  # fmt: skip
+                slots = out[0]
+                slot = slots[0]
+                for column, value in assign:
+                    column[slot] = value
+                self.notify(slots)
+                if term or trunc:
+                    return slots, ret, out[1], out[2]
+                return slots, _ZERO_F, _ZERO_I, out[2]
+        prepared = dict(data)
+        prepared["terminated"], prepared["truncated"] = term, trunc
+        prepared["done"] = done = term or trunc
+        if self.trims:
+            self._trim(prepared, stacked=False)
+        rew_arr = prepared["rew"] = _numeric_reward(prepared["rew"])
+        plan = self.storage.plan(prepared, None)
+        self.lanes.set_reward_shape(rew_arr.shape)
+        slots, ret, ep_len, ep_start = self.commit(
+            _LANE_0,
+            np.array([term]),
+            np.array([trunc]),
+            np.ascontiguousarray(rew_arr, dtype=np.float64).reshape(-1),
+            book=True,
+        )
+        self.storage.write(plan, int(slots[0]))
+        self.notify(slots)
+        if not done and not self.lanes.rew_shape:
+            return slots, _ZERO_F, _ZERO_I, ep_start
+        return slots, ret, ep_len, ep_start
+
+    # -- rows ---------------------------------------------------------------------------------
+
+    def check_ids(self, buffer_ids: Any, data: Mapping[str, Any]) -> np.ndarray:
+        """``buffer_ids`` as distinct lane ids in range, one per row of ``data``."""
+        num = self.lanes.num
+        if buffer_ids is None:
+            lanes = self.all_lanes
+        else:
+            lanes = buffer_ids if type(buffer_ids) is np.ndarray else np.asarray(buffer_ids)
+            if lanes.ndim != 1 or (lanes.size and lanes.dtype.kind not in "iu"):
+                raise ValueError(f"buffer_ids must be a 1-d sequence of ints, got {buffer_ids!r}")
+            if lanes.dtype != np.int64:
+                lanes = lanes.astype(np.int64)
+            if lanes.size == 0:
+                raise ValueError("buffer_ids is empty: nothing to add")
+            if num == 1 and not (lanes.size == 1 and lanes[0] == 0):
+                raise ValueError(
+                    f"a buffer with one lane takes buffer_ids None or [0], got {buffer_ids!r}"
+                )
+            status = kernels().check_lane_ids(lanes, num)
+            if status == 1:
+                raise ValueError(f"buffer_ids {lanes.tolist()} out of range [0, {num})")
+            if status == 2:
+                raise ValueError(f"buffer_ids {lanes.tolist()} name a lane more than once")
+        rew = data["rew"]
+        rows = rew.shape[0] if type(rew) is np.ndarray and rew.ndim else _leading_dim(rew, "rew")
+        if rows != lanes.size:
+            raise IndexError(
+                f"batch has {rows} rows but buffer_ids names {lanes.size} lanes; "
+                "they must match one to one"
+            )
+        return lanes
+
+    def _add_rows_fast(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult | None:
+        """The per-step path of a many-row add, or None to take the general one.
+
+        Taken when flags and rewards arrive as bool/float arrays of one row per
+        lane in the step columns' dtypes: the id check, the bookkeeping and those
+        columns are then one kernel call.
+        """
+        lanes = self.all_lanes if buffer_ids is None else buffer_ids
+        term, trunc, rew = data["terminated"], data["truncated"], data["rew"]
+        if (
+            type(lanes) is not np.ndarray
+            or lanes.dtype is not _INT64
+            or lanes.ndim != 1
+            or self.trims
+            or type(term) is not np.ndarray
+            or type(trunc) is not np.ndarray
+            or type(rew) is not np.ndarray
+            or term.dtype is not _BOOL
+            or trunc.dtype is not _BOOL
+        ):
+            return None
+        rows = lanes.shape[0]
+        if rows == 0 or term.shape != (rows,) or trunc.shape != (rows,) or rew.shape != (rows,):
+            return None
+        step = self._step_cols()
+        if step is None or step[3].dtype is not rew.dtype:
+            return None
+        assign = self.storage.plan_row(data, rows, _STEP_SET)
+        if assign is None:
+            return None
+        state = self.lanes
+        out = np.empty((3, rows), dtype=np.int64)
+        ret = np.empty(rows, dtype=np.float64)
+        status = kernels().commit_rows(
+            lanes, term, trunc, rew, True, True, state.edges, state.table, state.returns,
+            state.generation, *step, out, ret,
+        )  # fmt: skip
+        if status != 0:
+            return None  # the general path raises the precise error
+        slots = out[0]
+        for column, value in assign:
+            column[slots] = value
+        self.notify(slots)
+        return slots, ret, out[1], out[2]
+
+    def _add_rows(self, data: Mapping[str, Any], lanes: np.ndarray) -> AddResult:
+        rows = lanes.shape[0]
+        prepared = dict(data)
+        term = flags(prepared["terminated"], "terminated", rows)
+        trunc = flags(prepared["truncated"], "truncated", rows)
+        prepared["terminated"], prepared["truncated"] = term, trunc
+        prepared["done"] = term | trunc
+        if self.trims:
+            self._trim(prepared, stacked=True)
+        rew = prepared["rew"] = _numeric_reward(prepared["rew"])
+        if rew.shape[:1] != (rows,):
+            raise ValueError(f"key 'rew' must have {rows} rows, got shape {rew.shape}")
+        plan = self.storage.plan(prepared, rows)
+        self.lanes.set_reward_shape(rew.shape[1:])
+        slots, ret, ep_len, ep_start = self.commit(
+            lanes, term, trunc, np.ascontiguousarray(rew, dtype=np.float64).reshape(-1), True
+        )
+        self.storage.write(plan, slots)
+        self.notify(slots)
+        return slots, ret, ep_len, ep_start
+
+    # -- the commit step ------------------------------------------------------------------------
+
+    def commit(
+        self,
+        lanes: np.ndarray,
+        term: np.ndarray,
+        trunc: np.ndarray,
+        rew: np.ndarray,
+        book: bool,
+    ) -> AddResult:
+        """Claim a slot in ``lanes[r]`` for each row (ids already checked); see commit_rows."""
+        state = self.lanes
+        rows = lanes.shape[0]
+        out = np.empty((3, rows), dtype=np.int64)
+        k = state.returns.shape[1]
+        ret = np.empty(rows * k, dtype=np.float64)
+        kernels().commit_rows(
+            lanes, term, trunc, rew, False, book, state.edges, state.table, state.returns,
+            state.generation, _NO_BOOL, _NO_BOOL, _NO_BOOL, _NO_FLOAT, out, ret,
+        )  # fmt: skip
+        shape = state.rew_shape
+        return out[0], ret.reshape((rows, *shape)) if shape else ret, out[1], out[2]
+
+    def append(self, lane: int, prepared: Mapping[str, Any], count: int) -> np.ndarray:
+        """Write ``count`` stacked rows (all of ``prepared``) to the end of ``lane``, in order,
+        without booking episode statistics (``update``, cache commits); return their slots."""
+        plan = self.storage.plan(prepared, count)
+        lanes = np.full(count, lane, dtype=np.int64)
+        slots = self.commit(lanes, _NO_BOOL, _NO_BOOL, _NO_FLOAT, book=False)[0]
+        self.storage.write(plan, slots)
+        self.notify(slots)
+        return slots
+
+    def _step_cols(self) -> list[np.ndarray] | None:
+        """The step columns the commit kernel writes, when they have the layout it needs."""
+        cached = self._step_columns
+        storage = self.storage
+        if cached is not None and cached[0] == storage.version:
+            return cached[1]
+        tree = storage.tree
+        columns = [tree.get(k) for k in _STEP_COLUMNS]
+        ok = (
+            all(type(c) is np.ndarray and c.ndim == 1 for c in columns)
+            and all(c.dtype is _BOOL for c in columns[:3])  # type: ignore[union-attr]
+            and columns[3].dtype.kind == "f"  # type: ignore[union-attr]
+        )
+        self._step_columns = (storage.version, columns if ok else None)  # type: ignore[assignment]
+        return columns if ok else None  # type: ignore[return-value]
+
+    def _trim(self, prepared: dict[str, Any], stacked: bool) -> None:
+        if self.save_only_last_obs:
+            for key in ("obs", "obs_next"):
+                if key in prepared and (key == "obs" or self.save_obs_next):
+                    prepared[key] = last_frame(prepared[key], key, stacked)
+        if not self.save_obs_next:
+            prepared.pop("obs_next", None)
+
+
+class EpisodeCacheWriter(LaneWriter):
+    """Rows go to cache lanes ``1 ..``; an ended episode is copied whole into lane 0.
+
+    ``add`` takes cache ids ``0 .. n-1``. For a row that ends an episode the
+    returned slot and start are those of the committed copy in lane 0 (``-1``
+    if nothing was committed).
+    """
+
+    def __init__(
+        self,
+        config: BufferConfig,
+        storage: ColumnStorage,
+        lanes: LaneState,
+        notify: Notify,
+        checks: list[Callable[[Mapping[str, Any]], None]],
+        remove: Notify,
+    ) -> None:
+        super().__init__(config, storage, lanes, notify, checks)
+        self.remove = remove
+        self.caches = self.lanes.num - 1
+
+    def add(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult:
+        num = self.caches
+        if buffer_ids is None:
+            caches = np.arange(num, dtype=np.int64)
+        else:
+            caches = np.asarray(buffer_ids)
+            if caches.ndim != 1 or caches.size == 0 or caches.dtype.kind not in "iu":
+                raise ValueError(
+                    f"buffer_ids must be a non-empty 1-d sequence of ints: {buffer_ids!r}"
+                )
+            if caches.min() < 0 or caches.max() >= num:
+                raise ValueError(f"buffer_ids {caches.tolist()} out of range [0, {num})")
+        idx, ep_rew, ep_len, ep_start = super().add(data, caches.astype(np.int64) + 1)
+        done = self.storage.tree["done"]
+        assert isinstance(done, np.ndarray)
+        for row in np.flatnonzero(done[idx]):
+            moved = self._commit_episode(int(caches[row]) + 1)
+            idx[row] = moved[-1] if moved.size else -1
+            ep_start[row] = moved[0] if moved.size else -1
+        return idx, ep_rew, ep_len, ep_start
+
+    def _commit_episode(self, lane: int) -> np.ndarray:
+        """Copy cache ``lane``'s transitions to the end of lane 0; empty the cache."""
+        lanes = self.lanes
+        order = lanes.lane_order(lane)[-int(lanes.capacity[0]) :]
+        rows = {key: self.storage.gather(key, order) for key in self.storage.keys()}
+        dest = self.append(0, rows, order.size)
+        cache = lanes.lane_order(lane)
+        lanes.table[lane] = 0
+        lanes.returns[lane] = 0.0
+        lanes.generation[cache] += 1
+        self.remove(cache)
+        return dest

@@ -1,0 +1,1 @@
+"""The layer under the buffers: backing, column storage, lanes, generators, trees, kernels."""

@@ -1,0 +1,312 @@
+"""Prioritized experience replay (Schaul et al., 2015), proportional variant, over any lanes.
+
+Priorities live in a :class:`SegmentTree` indexed by global slot. A slot that
+holds no transition has priority 0, so proportional sampling over the whole
+tree is sampling over every stored transition of every lane: "prioritized"
+and "vector" combine as configuration.
+
+Invariants: ``tree[s] > 0`` iff slot ``s`` holds a transition;
+``tree[s] == (|td_s| + eps) ** alpha`` after an applied update, and
+``max_prio ** alpha`` for a transition added since.
+
+Stale updates: ``sample`` stamps its indices with the generations of their
+slots (:mod:`replaybuf.sampling.stamps`); an update through those indices
+(or with explicit generations) for a slot whose generation moved on since
+is skipped and counted in ``stale_updates``, never applied to the newer
+transition. Indices without generations (built by hand) are applied.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+from replaybuf.core.segtree import SegmentTree
+from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec
+from replaybuf.sampling.stamps import generations_of, stamped
+
+__all__ = ["Prioritized", "PrioritizedSampler"]
+
+_EPS = float(np.finfo(np.float32).eps)
+_NO_MINS = np.zeros(0)  # "this tree keeps no min-tree"
+_NO_GENERATIONS = np.zeros(0, dtype=np.int64)
+_kernels: ModuleType | None = None
+
+
+def _prio() -> ModuleType:
+    global _kernels
+    if _kernels is None:
+        _kernels = importlib.import_module("replaybuf.sampling.prio_kernels")
+    return _kernels
+
+
+def check_number(name: str, value: Any) -> float:
+    """``value`` as a finite float, or TypeError/ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return float(value)
+
+
+def check_beta(beta: Any) -> float:
+    """A valid importance-sampling exponent (a finite number >= 0)."""
+    beta = check_number("beta", beta)
+    if beta < 0:
+        raise ValueError(f"beta must be >= 0, got {beta}")
+    return beta
+
+
+@dataclass(frozen=True)
+class Prioritized(SamplerSpec):
+    """Sampling in proportion to ``priority ** alpha``, with importance weights.
+
+    Parameters
+    ----------
+    alpha:
+        Prioritization exponent (> 0; small values approach uniform sampling).
+    beta:
+        Initial importance-sampling exponent (>= 0); ``set_beta`` changes it.
+    weight_norm:
+        Divide the importance weights of a batch by their maximum.
+
+    Examples
+    --------
+    >>> from replaybuf import ComposedReplayBuffer
+    >>> buf = ComposedReplayBuffer([4, 4], sampler=Prioritized(alpha=0.6, beta=0.4))
+    >>> hasattr(buf, "update_weight"), buf.options["alpha"]
+    (True, 0.6)
+    """
+
+    kind = "prioritized"
+    alpha: float
+    beta: float
+    weight_norm: bool = True
+
+    def __post_init__(self) -> None:
+        alpha = check_number("alpha", self.alpha)
+        if alpha <= 0:
+            raise ValueError(f"alpha must be > 0, got {alpha}")
+        object.__setattr__(self, "alpha", alpha)
+        object.__setattr__(self, "beta", check_beta(self.beta))
+        if not isinstance(self.weight_norm, bool | np.bool_):
+            raise TypeError(f"weight_norm must be a bool, got {type(self.weight_norm).__name__}")
+        object.__setattr__(self, "weight_norm", bool(self.weight_norm))
+
+    def build(self, ctx: SamplerContext) -> PrioritizedSampler:
+        """The sampler for the buffer of ``ctx``."""
+        return PrioritizedSampler(self, ctx)
+
+
+class PrioritizedSampler(Sampler):
+    """Proportional sampler over a sum tree; serves the buffer's priority methods."""
+
+    api = ("update_weight", "set_beta", "init_weight", "get_weight", "weight", "stale_updates")
+
+    def __init__(self, spec: Prioritized, ctx: SamplerContext) -> None:
+        super().__init__(ctx)
+        self.alpha = spec.alpha
+        self.beta = spec.beta
+        self.weight_norm = spec.weight_norm
+        self.max_prio = self.min_prio = 1.0
+        self.stale_updates = 0
+        # Only weight_norm=False needs the minimum priority on every sample.
+        self.weight = SegmentTree(
+            ctx.maxsize,
+            track_min=not spec.weight_norm,
+            backing=ctx.backing,
+            name="sampler/priority",
+        )
+
+    # -- drawing ------------------------------------------------------------------------------
+
+    def draw(self, batch_size: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        u = self.ctx.streams.uniform(batch_size, stream=0)
+        tree = self.weight
+        p_min = 0.0 if self.weight_norm else tree.min()
+        indices, generations = stamped(batch_size)
+        weight = np.empty(batch_size, dtype=np.float64)
+        status = _prio().draw_stamped(
+            tree._sum,
+            tree._bound,
+            u,
+            self.beta,
+            p_min,
+            self.ctx.lanes.generation,
+            indices,
+            generations,
+            weight,
+        )
+        if status != -1:
+            tree.sample_proportional(u)  # raises the precise error
+        return indices, {"weight": weight}
+
+    def draw_slots(self, batch_size: int) -> np.ndarray:
+        slots = self.weight.sample_proportional(self.ctx.streams.uniform(batch_size, stream=0))
+        return self._stamp(slots)
+
+    def _stamp(self, slots: np.ndarray) -> np.ndarray:
+        indices, generations = stamped(slots.shape[0])
+        _prio().stamp(slots, self.ctx.lanes.generation, indices, generations)
+        return indices
+
+    def extras(self, slots: np.ndarray) -> dict[str, np.ndarray]:
+        p = self.weight[np.asarray(slots, dtype=np.int64)]
+        if not self.weight_norm:
+            return {"weight": self._weights(p)}
+        if np.size(p) == 0:
+            return {"weight": np.asarray(p, dtype=np.float64)}
+        # (p / p_min) ** -beta normalised by its batch maximum: p_min cancels.
+        return {"weight": (p / np.min(p)) ** (-self.beta)}
+
+    def weights_of(self, slots: np.ndarray) -> np.ndarray:
+        return self.weight[slots]
+
+    def _weights(self, p: Any) -> Any:
+        p_min = self.weight.min()
+        if not np.isfinite(p_min) or p_min <= 0:
+            return np.ones_like(p)
+        return (p / p_min) ** (-self.beta)
+
+    # -- the buffer's priority methods ----------------------------------------------------------
+
+    def update_weight(self, index: Any, new_weight: Any, generation: Any = None) -> None:
+        """Set the priorities of ``index`` from new TD errors: ``(|new_weight| + eps) ** alpha``.
+
+        ``new_weight`` may be a numpy array, a list or a torch tensor with one
+        value per index. An entry whose slot was rewritten since it was sampled
+        is skipped (and counted in ``stale_updates``); the generations come
+        from ``generation`` when given (as the buffer's ``generations`` gave
+        them), else from the very indices array ``sample`` returned. Other
+        indices are applied as they are. Indices must hold transitions and the
+        values must be finite; nothing changes if either check fails.
+        """
+        idx = index if type(index) is np.ndarray else np.asarray(index)
+        if idx.dtype.kind not in "iu":
+            raise TypeError(f"index must hold integers, got dtype {idx.dtype}")
+        known = generations_of(index) if generation is None else generation
+        idx = np.ascontiguousarray(idx, dtype=np.int64).reshape(-1)
+        torch = sys.modules.get("torch")
+        if torch is not None and isinstance(new_weight, torch.Tensor):
+            new_weight = new_weight.detach().cpu().numpy()
+        error = np.ascontiguousarray(new_weight, dtype=np.float64).reshape(-1)
+        if error.shape != idx.shape:
+            raise ValueError(f"got {error.size} weights for {idx.size} indices")
+        if known is None:
+            known = _NO_GENERATIONS
+        else:
+            known = np.ascontiguousarray(known, dtype=np.int64).reshape(-1)
+            if known.shape != idx.shape:
+                raise ValueError(f"got {known.size} generations for {idx.size} indices")
+        if idx.size == 0:
+            return
+        with self.ctx.lock:
+            lanes, tree = self.ctx.lanes, self.weight
+            status, bad, largest, smallest, stale = _prio().update_priorities(
+                tree._sum,
+                _NO_MINS if tree._min is None else tree._min,
+                tree._bound,
+                idx,
+                error,
+                known,
+                self.alpha,
+                _EPS,
+                lanes.edges,
+                lanes.table,
+                lanes.generation,
+            )
+            if status == 1:
+                raise IndexError(f"index {int(idx[bad])} holds no transition")
+            if status == 2:
+                raise ValueError(f"new_weight holds a NaN or infinite value at position {bad}")
+            self.stale_updates += stale
+            if largest > 0:
+                self.max_prio = max(self.max_prio, largest)
+                self.min_prio = min(self.min_prio, smallest)
+
+    def set_beta(self, beta: float) -> None:
+        """Set the importance-sampling exponent (also shown in ``options['beta']``)."""
+        beta = check_beta(beta)
+        with self.ctx.lock:
+            self.beta = beta
+
+    def init_weight(self, index: int | np.ndarray) -> None:
+        """Give ``index`` the current maximum priority (what new transitions get)."""
+        with self.ctx.lock:
+            slots = np.atleast_1d(np.asarray(index, dtype=np.int64))
+            self.weight[slots] = self.max_prio**self.alpha
+
+    def get_weight(self, index: int | np.ndarray) -> Any:
+        """Importance-sampling weights ``(p / p_min) ** -beta``, ``p = priority ** alpha``.
+
+        ``p_min`` is the smallest priority of a stored transition, so the
+        weights lie in (0, 1].
+        """
+        with self.ctx.lock:
+            return self._weights(self.weight[np.asarray(index, dtype=np.int64)])
+
+    # -- notifications and state ----------------------------------------------------------------
+
+    def on_write(self, slots: np.ndarray) -> None:
+        self.weight[slots] = self.max_prio**self.alpha
+
+    def on_remove(self, slots: np.ndarray) -> None:
+        self.weight[slots] = 0.0
+
+    def on_reset(self) -> None:
+        self.weight.clear()
+
+    def options(self) -> dict[str, Any]:
+        return {"alpha": self.alpha, "beta": self.beta, "weight_norm": self.weight_norm}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "priorities": self.weight[np.arange(self.ctx.maxsize)],
+            "beta": self.beta,
+            "max_prio": self.max_prio,
+            "min_prio": self.min_prio,
+            "stale_updates": self.stale_updates,
+        }
+
+    def check_state(self, state: Mapping[str, Any]) -> None:
+        for key in ("priorities", "beta", "max_prio", "min_prio"):
+            if key not in state:
+                raise ValueError(f"prioritized sampler state lacks '{key}'")
+        check_beta(state["beta"])
+        for key in ("max_prio", "min_prio"):
+            value = state[key]
+            if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+                raise TypeError(f"sampler '{key}' must be a number, got {value!r}")
+            if not 0 < value < math.inf:
+                raise ValueError(f"sampler '{key}' must be finite and positive, got {value!r}")
+        prio = np.asarray(state["priorities"])
+        if prio.shape != (self.ctx.maxsize,) or prio.dtype.kind not in "fiu":
+            raise ValueError(f"sampler 'priorities' must be {self.ctx.maxsize} numbers")
+        if not np.isfinite(prio).all() or (prio < 0).any():
+            raise ValueError("sampler 'priorities' must be finite and non-negative")
+        stale = state.get("stale_updates", 0)
+        if isinstance(stale, bool) or not isinstance(stale, int | np.integer) or stale < 0:
+            raise ValueError(f"sampler 'stale_updates' must be a count, got {stale!r}")
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.check_state(state)
+        self.beta = float(state["beta"])
+        self.max_prio = float(state["max_prio"])
+        self.min_prio = float(state["min_prio"])
+        self.weight.clear()
+        self.weight[np.arange(self.ctx.maxsize)] = np.asarray(state["priorities"], np.float64)
+        self.stale_updates = int(state.get("stale_updates", 0))
+
+    def check_loaded(self) -> None:
+        """Raise ValueError unless priorities are positive exactly on the stored slots."""
+        stored = self.ctx.lanes.stored_mask()
+        prio = self.weight[np.arange(self.ctx.maxsize)]
+        if (prio[~stored] != 0).any() or (prio[stored] <= 0).any():
+            raise ValueError("sampler 'priorities' must be positive exactly on the stored slots")
