@@ -1,20 +1,25 @@
 """Structural ``Batch`` operations: stack, cat and row assignment.
 
-Kept apart from :mod:`replaybuf.batch` so that module stays about the hot
-paths (construction, attribute access, indexing).  Everything here works on
-the data dicts (``batch.__dict__``) directly.
+Kept apart from the ``Batch`` class so its module stays about the hot paths
+(construction, attribute access, indexing).  Everything here works on the data
+dicts (``batch.__dict__``) directly.  The module sits below the one that
+defines ``Batch``: the functions that build Batches take the class as their
+``batch_cls`` argument (always ``Batch``).
 """
 
 from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from replaybuf import _batch_convert as _conv
-from replaybuf.batch import Batch, _min_len, _torch_tensor_type
+from replaybuf.batch import _convert as _conv
+from replaybuf.batch._core import BatchBase, _min_len, _torch_tensor_type
+
+if TYPE_CHECKING:
+    from replaybuf.batch._batch import Batch
 
 _MISSING: Any = object()
 
@@ -22,16 +27,16 @@ _MISSING: Any = object()
 # --------------------------------------------------------------------------- stack / cat
 
 
-def _as_data(items: Any, where: str) -> list[dict[str, Any]]:
-    """The data dicts of the non-empty Batches/dicts in ``items``."""
-    if isinstance(items, Mapping | Batch):
+def _as_data(batch_cls: type[Batch], items: Any, where: str) -> list[dict[str, Any]]:
+    """The data dicts of the non-empty Batches/dicts in ``items`` (dicts are converted)."""
+    if isinstance(items, Mapping | BatchBase):
         raise ValueError(f"Batch.{where} expects a sequence of Batches or dicts")
     out = []
     for i, x in enumerate(items):
-        if isinstance(x, Batch):
+        if isinstance(x, BatchBase):
             d = x.__dict__
         elif isinstance(x, Mapping):
-            d = Batch(x).__dict__
+            d = batch_cls(x).__dict__
         else:
             raise ValueError(
                 f"Batch.{where} expects Batches or dicts, got {type(x).__name__} at position {i}"
@@ -41,17 +46,17 @@ def _as_data(items: Any, where: str) -> list[dict[str, Any]]:
     return out
 
 
-def _alloc(path: str, proto: Any, n: int, stack: bool) -> Any:
+def _alloc(batch_cls: type[Batch], path: str, proto: Any, n: int, stack: bool) -> Any:
     """Zeros (None for object dtype) for ``n`` rows shaped like ``proto``.
 
     ``stack``: ``proto`` is one row; else ``proto`` has a row axis to drop.
     """
-    if isinstance(proto, Batch):
-        return Batch._from_dict(
+    if isinstance(proto, BatchBase):
+        return batch_cls._from_dict(
             {
-                k: Batch()
+                k: batch_cls()
                 if _conv.is_blank(v) and v is not None
-                else _alloc(f"{path}.{k}", v, n, stack)
+                else _alloc(batch_cls, f"{path}.{k}", v, n, stack)
                 for k, v in proto.__dict__.items()
             }
         )
@@ -70,9 +75,15 @@ def _alloc(path: str, proto: Any, n: int, stack: bool) -> Any:
 
 
 def _fill_partial(
-    where: str, path: str, vals: list[Any], rows: list[Any], n: int, stack: bool
+    batch_cls: type[Batch],
+    where: str,
+    path: str,
+    vals: list[Any],
+    rows: list[Any],
+    n: int,
+    stack: bool,
 ) -> Any:
-    buf = _alloc(path, vals[0], n, stack)
+    buf = _alloc(batch_cls, path, vals[0], n, stack)
     for row, v in zip(rows, vals, strict=True):
         try:
             buf[row] = v
@@ -90,12 +101,17 @@ def _keys_in_order(ds: list[dict[str, Any]]) -> list[str]:
     return list(seen)
 
 
-def stack_dicts(items: Sequence[Any], axis: int) -> dict[str, Any]:
-    """Data dict of the Batches/dicts ``items`` stacked along a new ``axis``."""
-    return _stack(_as_data(items, "stack"), axis, "")
+def stack_dicts(batch_cls: type[Batch], items: Sequence[Any], axis: int) -> dict[str, Any]:
+    """Data dict of the Batches/dicts ``items`` stacked along a new ``axis``.
+
+    Nested results are ``batch_cls`` Batches.
+    """
+    return _stack(batch_cls, _as_data(batch_cls, items, "stack"), axis, "")
 
 
-def _stack(ds: list[dict[str, Any]], axis: int, path: str) -> dict[str, Any]:
+def _stack(
+    batch_cls: type[Batch], ds: list[dict[str, Any]], axis: int, path: str
+) -> dict[str, Any]:
     n = len(ds)
     out: dict[str, Any] = {}
     for k in _keys_in_order(ds):
@@ -103,30 +119,30 @@ def _stack(ds: list[dict[str, Any]], axis: int, path: str) -> dict[str, Any]:
         vals, rows = [], []
         for i, d in enumerate(ds):
             v = d.get(k, _MISSING)
-            if v is _MISSING or (isinstance(v, Batch) and not v.__dict__):
+            if v is _MISSING or (isinstance(v, BatchBase) and not v.__dict__):
                 continue
             vals.append(v)
             rows.append(i)
         if not vals:
-            out[k] = Batch()
+            out[k] = batch_cls()
         elif len(vals) == n:
-            out[k] = _stack_values(p, vals, axis)
+            out[k] = _stack_values(batch_cls, p, vals, axis)
         elif axis != 0:
             raise ValueError(
                 f"Batch.stack: key {p!r} is missing from some batches; filling it in "
                 f"needs axis=0, got axis={axis}"
             )
         else:
-            out[k] = _fill_partial("stack", p, vals, rows, n, stack=True)
+            out[k] = _fill_partial(batch_cls, "stack", p, vals, rows, n, stack=True)
     return out
 
 
-def _stack_values(path: str, vals: list[Any], axis: int) -> Any:
-    n_batches = sum(isinstance(v, Batch) for v in vals)
+def _stack_values(batch_cls: type[Batch], path: str, vals: list[Any], axis: int) -> Any:
+    n_batches = sum(isinstance(v, BatchBase) for v in vals)
     if n_batches:
         if n_batches != len(vals):
             raise ValueError(f"Batch.stack: key {path!r} mixes nested Batches and other values")
-        return Batch._from_dict(_stack([v.__dict__ for v in vals], axis, path + "."))
+        return batch_cls._from_dict(_stack(batch_cls, [v.__dict__ for v in vals], axis, path + "."))
     tensor = _torch_tensor_type()
     if tensor is not None and all(isinstance(v, tensor) for v in vals):
         return _conv.import_torch().stack(vals, axis)
@@ -144,7 +160,7 @@ def _stack_values(path: str, vals: list[Any], axis: int) -> Any:
 def _signature(d: dict[str, Any]) -> dict[str, Any]:
     """Key structure; an empty nested Batch or a leaf both map to None."""
     return {
-        k: _signature(v.__dict__) if isinstance(v, Batch) and v.__dict__ else None
+        k: _signature(v.__dict__) if isinstance(v, BatchBase) and v.__dict__ else None
         for k, v in d.items()
     }
 
@@ -164,9 +180,12 @@ def _signature_diff(a: dict[str, Any], b: dict[str, Any], path: str = "") -> lis
     return sorted(diffs)
 
 
-def cat_dicts(items: Sequence[Any]) -> dict[str, Any]:
-    """Data dict of the Batches/dicts ``items`` concatenated along the row axis."""
-    ds = _as_data(items, "cat")
+def cat_dicts(batch_cls: type[Batch], items: Sequence[Any]) -> dict[str, Any]:
+    """Data dict of the Batches/dicts ``items`` concatenated along the row axis.
+
+    Nested results are ``batch_cls`` Batches.
+    """
+    ds = _as_data(batch_cls, items, "cat")
     if not ds:
         return {}
     first = _signature(ds[0])
@@ -184,10 +203,12 @@ def cat_dicts(items: Sequence[Any]) -> dict[str, Any]:
         except TypeError as exc:
             raise ValueError(f"Batch.cat cannot concatenate 0-d values: {exc}") from exc
         lens.append(n or 0)
-    return _cat(ds, lens, "")
+    return _cat(batch_cls, ds, lens, "")
 
 
-def _cat(ds: list[dict[str, Any]], lens: list[int], path: str) -> dict[str, Any]:
+def _cat(
+    batch_cls: type[Batch], ds: list[dict[str, Any]], lens: list[int], path: str
+) -> dict[str, Any]:
     bounds = [0]
     for n in lens:
         bounds.append(bounds[-1] + n)
@@ -197,21 +218,21 @@ def _cat(ds: list[dict[str, Any]], lens: list[int], path: str) -> dict[str, Any]
         vals, rows = [], []
         for i, d in enumerate(ds):
             v = d[k]
-            if not (isinstance(v, Batch) and not v.__dict__):
+            if not (isinstance(v, BatchBase) and not v.__dict__):
                 vals.append(v)
                 rows.append(slice(bounds[i], bounds[i + 1]))
         if not vals:
-            out[k] = Batch()
+            out[k] = batch_cls()
         elif len(vals) == len(ds):
-            out[k] = _cat_values(p, vals, lens)
+            out[k] = _cat_values(batch_cls, p, vals, lens)
         else:
-            out[k] = _fill_partial("cat", p, vals, rows, bounds[-1], stack=False)
+            out[k] = _fill_partial(batch_cls, "cat", p, vals, rows, bounds[-1], stack=False)
     return out
 
 
-def _cat_values(path: str, vals: list[Any], lens: list[int]) -> Any:
-    if isinstance(vals[0], Batch):
-        return Batch._from_dict(_cat([v.__dict__ for v in vals], lens, path + "."))
+def _cat_values(batch_cls: type[Batch], path: str, vals: list[Any], lens: list[int]) -> Any:
+    if isinstance(vals[0], BatchBase):
+        return batch_cls._from_dict(_cat(batch_cls, [v.__dict__ for v in vals], lens, path + "."))
     tensor = _torch_tensor_type()
     if tensor is not None and all(isinstance(v, tensor) for v in vals):
         return _conv.import_torch().cat(vals)
@@ -295,12 +316,15 @@ class _Level:
         return result
 
 
-def assign_rows(target: Batch, index: Any, value: Batch) -> None:
-    """``target[index] = value``: check every leaf first, then allocate and write."""
+def assign_rows(batch_cls: type[Batch], target: BatchBase, index: Any, value: BatchBase) -> None:
+    """``target[index] = value``: check every leaf first, then allocate and write.
+
+    Nested Batches it has to create are ``batch_cls`` Batches.
+    """
     idx = _RowIndex(index)
     writes: list[tuple[Any, Any]] = []
     sets: list[tuple[dict[str, Any], str, Any]] = []
-    _plan(_Level(target.__dict__, None), value.__dict__, idx, "", writes, sets)
+    _plan(batch_cls, _Level(target.__dict__, None), value.__dict__, idx, "", writes, sets)
     for d, key, v in sets:
         d[key] = v
     for arr, v in writes:
@@ -308,6 +332,7 @@ def assign_rows(target: Batch, index: Any, value: Batch) -> None:
 
 
 def _plan(
+    batch_cls: type[Batch],
     level: _Level,
     vd: dict[str, Any],
     idx: _RowIndex,
@@ -322,14 +347,14 @@ def _plan(
         if v is None:
             continue
         tv = td.get(k, _MISSING)
-        if isinstance(v, Batch):
-            if isinstance(tv, Batch):
-                _plan(_Level(tv.__dict__, level), v.__dict__, idx, p + ".", writes, sets)
+        if isinstance(v, BatchBase):
+            if isinstance(tv, BatchBase):
+                _plan(batch_cls, _Level(tv.__dict__, level), v.__dict__, idx, p + ".", writes, sets)
             elif tv is _MISSING or tv is None:
                 nd: dict[str, Any] = {}
-                sets.append((td, k, Batch._from_dict(nd)))
+                sets.append((td, k, batch_cls._from_dict(nd)))
                 # The new dict has no rows of its own: it borrows this level's.
-                _plan(_Level(nd, level), v.__dict__, idx, p + ".", writes, sets)
+                _plan(batch_cls, _Level(nd, level), v.__dict__, idx, p + ".", writes, sets)
             else:
                 raise ValueError(
                     f"Batch row assignment: key {p!r} holds a {type(tv).__name__} here "
@@ -357,7 +382,7 @@ def _plan(
             arr = _alloc_rows(v, (n, *row))
             sets.append((td, k, arr))
             writes.append((arr, v))
-        elif isinstance(tv, Batch):
+        elif isinstance(tv, BatchBase):
             raise ValueError(
                 f"Batch row assignment: key {p!r} is a nested Batch here but a "
                 f"{type(v).__name__} in the value"

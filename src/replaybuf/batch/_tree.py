@@ -1,6 +1,9 @@
 """Whole-tree ``Batch`` operations: equality, copies, leaf maps, nulls, NumPy/torch, arithmetic.
 
-Everything here walks the data dicts (``batch.__dict__``) directly.
+Everything here walks the data dicts (``batch.__dict__``) directly.  New trees
+take the class of the tree they come from (``type(b)``); only
+:func:`apply_values`, which converts values like the constructor, takes the
+``Batch`` class as its ``batch_cls`` argument.
 """
 
 from __future__ import annotations
@@ -9,14 +12,17 @@ import copy as _copy
 import operator
 import warnings
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
-from replaybuf import _batch_convert as _conv
-from replaybuf.batch import Batch, _from_dict, _torch_tensor_type
+from replaybuf.batch import _convert as _conv
+from replaybuf.batch._core import BatchBase, _from_dict, _torch_tensor_type
 
-_B = TypeVar("_B", bound=Batch)
+if TYPE_CHECKING:
+    from replaybuf.batch._batch import Batch
+
+_B = TypeVar("_B", bound=BatchBase)
 _NUMBER_TYPES = (int, float, complex, bool, np.number, np.bool_)
 
 
@@ -29,8 +35,8 @@ def tree_equal(a: dict[str, Any], b: dict[str, Any]) -> bool:
         return False
     for k, x in a.items():
         y = b[k]
-        if isinstance(x, Batch) or isinstance(y, Batch):
-            if not (isinstance(x, Batch) and isinstance(y, Batch)):
+        if isinstance(x, BatchBase) or isinstance(y, BatchBase):
+            if not (isinstance(x, BatchBase) and isinstance(y, BatchBase)):
                 return False
             if not tree_equal(x.__dict__, y.__dict__):
                 return False
@@ -68,8 +74,12 @@ def leaf_equal(x: Any, y: Any) -> bool:
 def _object_equal(p: Any, q: Any) -> bool:
     if p is q:
         return True
-    if isinstance(p, Batch) or isinstance(q, Batch):
-        return isinstance(p, Batch) and isinstance(q, Batch) and tree_equal(p.__dict__, q.__dict__)
+    if isinstance(p, BatchBase) or isinstance(q, BatchBase):
+        return (
+            isinstance(p, BatchBase)
+            and isinstance(q, BatchBase)
+            and tree_equal(p.__dict__, q.__dict__)
+        )
     if isinstance(p, np.ndarray) or isinstance(q, np.ndarray):
         return leaf_equal(p, q)
     if _is_nan(p) and _is_nan(q):
@@ -94,7 +104,7 @@ def copy_tree(b: _B, deep: bool, memo: dict[int, Any] | None) -> _B:
     if memo is not None:
         memo[id(b)] = result
     for k, v in b.__dict__.items():
-        if isinstance(v, Batch):
+        if isinstance(v, BatchBase):
             out[k] = copy_tree(v, deep, memo)
         elif not deep or v is None:
             out[k] = v
@@ -108,27 +118,32 @@ def copy_tree(b: _B, deep: bool, memo: dict[int, Any] | None) -> _B:
 def _map_leaves(b: _B, fn: Callable[[str, Any], Any], path: str = "") -> _B:
     """A new tree with ``fn(path, leaf)`` for every leaf."""
     out = {
-        k: _map_leaves(v, fn, f"{path}{k}.") if isinstance(v, Batch) else fn(path + k, v)
+        k: _map_leaves(v, fn, f"{path}{k}.") if isinstance(v, BatchBase) else fn(path + k, v)
         for k, v in b.__dict__.items()
     }
     return _from_dict(type(b), out)
 
 
-def _update_leaves(b: Batch, fn: Callable[[str, Any], Any], path: str = "") -> None:
+def _update_leaves(b: BatchBase, fn: Callable[[str, Any], Any], path: str = "") -> None:
     """Replace every leaf by ``fn(path, leaf)``, in place."""
     d = b.__dict__
     for k, v in d.items():
-        if isinstance(v, Batch):
+        if isinstance(v, BatchBase):
             _update_leaves(v, fn, f"{path}{k}.")
         else:
             d[k] = fn(path + k, v)
 
 
-def apply_values(b: _B, fn: Callable[[Any], Any], inplace: bool) -> _B | None:
-    """Apply ``fn`` to every leaf, converting its results like the constructor."""
+def apply_values(
+    batch_cls: type[Batch], b: _B, fn: Callable[[Any], Any], inplace: bool
+) -> _B | None:
+    """Apply ``fn`` to every leaf, converting its results like the constructor.
+
+    Results that need a nested Batch (dicts, lists of dicts) get ``batch_cls`` ones.
+    """
 
     def leaf(path: str, v: Any) -> Any:
-        return _conv.convert(path, fn(v), False)
+        return _conv.convert(batch_cls, path, fn(v), False)
 
     if inplace:
         _update_leaves(b, leaf)
@@ -136,12 +151,12 @@ def apply_values(b: _B, fn: Callable[[Any], Any], inplace: bool) -> _B | None:
     return _map_leaves(b, leaf)
 
 
-def empty_inplace(b: Batch, index: Any) -> None:
+def empty_inplace(b: BatchBase, index: Any) -> None:
     """Zero (None for object dtype) the rows ``index`` of every leaf."""
     tensor = _torch_tensor_type()
     d = b.__dict__
     for k, v in d.items():
-        if isinstance(v, Batch):
+        if isinstance(v, BatchBase):
             empty_inplace(v, index)
         elif v is None:
             continue
@@ -157,12 +172,12 @@ def empty_inplace(b: Batch, index: Any) -> None:
 # --------------------------------------------------------------------------- numpy / torch
 
 
-def to_numpy_inplace(b: Batch) -> None:
+def to_numpy_inplace(b: BatchBase) -> None:
     """Turn every torch tensor leaf into a NumPy array."""
     _update_leaves(b, lambda _path, v: _to_numpy_leaf(v))
 
 
-def to_torch_inplace(b: Batch, dtype: Any, device: Any) -> None:
+def to_torch_inplace(b: BatchBase, dtype: Any, device: Any) -> None:
     """Turn every leaf (arrays, NumPy scalars, tensors) into a tensor on ``device``."""
     torch = _conv.import_torch()
     dev = device if isinstance(device, torch.device) else torch.device(device)
@@ -228,7 +243,7 @@ def isnull(b: _B) -> _B:
 def hasnull(d: dict[str, Any]) -> bool:
     """Whether any leaf under ``d`` holds a null."""
     for v in d.values():
-        if isinstance(v, Batch):
+        if isinstance(v, BatchBase):
             if hasnull(v.__dict__):
                 return True
         elif bool(_null_mask(v).any()):
@@ -238,7 +253,7 @@ def hasnull(d: dict[str, Any]) -> bool:
 
 def _null_rows(d: dict[str, Any], n: int, mask: np.ndarray) -> None:
     for v in d.values():
-        if isinstance(v, Batch):
+        if isinstance(v, BatchBase):
             _null_rows(v.__dict__, n, mask)
         elif v is not None:
             nulls = np.asarray(_to_numpy_leaf(_null_mask(v)))
@@ -282,7 +297,7 @@ def binary(b: _B, other: Any, op: str, inplace: bool) -> Any:
     None leaves and empty nested Batches are left as they are.
     """
     fn = _INPLACE[op] if inplace else _BINARY[op]
-    if isinstance(other, Batch):
+    if isinstance(other, BatchBase):
         if op.startswith("r"):
             return NotImplemented
         out = _zip_leaves(b.__dict__, other.__dict__, fn, "", inplace)
@@ -298,7 +313,7 @@ def _scalar_leaves(d: dict[str, Any], x: Any, fn: Callable[[Any, Any], Any], inp
     for k, v in d.items():
         if _conv.is_blank(v):
             out[k] = v if inplace or v is None else copy_tree(v, False, None)
-        elif isinstance(v, Batch):
+        elif isinstance(v, BatchBase):
             res = _scalar_leaves(v.__dict__, x, fn, inplace)
             out[k] = v if inplace else _from_dict(type(v), res)
         else:
@@ -324,10 +339,10 @@ def _zip_leaves(
             raise ValueError(
                 f"Batch arithmetic: key {path + k!r} is missing from the right operand"
             )
-        if isinstance(x, Batch) and isinstance(y, Batch):
+        if isinstance(x, BatchBase) and isinstance(y, BatchBase):
             res = _zip_leaves(x.__dict__, y.__dict__, fn, f"{path}{k}.", inplace)
             out[k] = x if inplace else _from_dict(type(x), res)
-        elif isinstance(x, Batch) or isinstance(y, Batch):
+        elif isinstance(x, BatchBase) or isinstance(y, BatchBase):
             raise ValueError(
                 f"Batch arithmetic: key {path + k!r} is a nested Batch on one side only"
             )

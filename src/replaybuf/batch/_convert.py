@@ -2,33 +2,42 @@
 
 The general (slower) paths behind the constructor, ``__setattr__`` and
 ``update``; the constructor's own loop handles the common value types itself.
+Also the small leaf helpers (blank values, shapes, torch) the other modules share.
+
+This module sits below the one that defines ``Batch``: the functions that build
+nested Batches take the class as their ``batch_cls`` argument (always ``Batch``).
 """
 
 from __future__ import annotations
 
 import copy as _copy
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from replaybuf.batch import (
+from replaybuf.batch import _core
+from replaybuf.batch._core import (
     _FAST_SCALARS,
     _OBJ,
-    _VALID_KEYS,
     _VALID_KEYS_MAX,
-    Batch,
+    BatchBase,
     _ndarray,
     _new,
     _torch_tensor_type,
 )
 
+if TYPE_CHECKING:
+    from replaybuf.batch._batch import Batch
+
+# Assigned, not imported by name, for the faster method calls on it (see ._batch).
+_VALID_KEYS = _core._VALID_KEYS
 _SCALARS = (bool, int, float, complex, str, bytes, np.generic)
 
 
 def is_blank(v: Any) -> bool:
     """None or a Batch without any leaf: a placeholder, not data."""
-    return v is None or (isinstance(v, Batch) and v.is_empty(recurse=True))
+    return v is None or (isinstance(v, BatchBase) and v.is_empty(recurse=True))
 
 
 def shape_of(v: Any) -> tuple[int, ...]:
@@ -51,8 +60,12 @@ def is_tensor(value: Any) -> bool:
     return tensor is not None and isinstance(value, tensor)
 
 
-def check_keys(cls: type, keys: Any) -> None:
-    """Raise ValueError for the first key that is not a valid Batch key."""
+def check_keys(cls: type, keys: Any, cache: bool) -> None:
+    """Raise ValueError for the first key that is not a valid key of ``cls`` Batches.
+
+    With ``cache`` (only for ``Batch`` itself: a subclass may reserve more
+    names), the keys that pass are remembered in ``_VALID_KEYS``.
+    """
     reserved = reserved_names(cls)
     for key in keys:
         if not isinstance(key, str):
@@ -65,7 +78,7 @@ def check_keys(cls: type, keys: Any) -> None:
                 "use another name"
             )
         # "batch_dict" must keep taking the general path of __init__
-        if cls is Batch and key != "batch_dict" and len(_VALID_KEYS) < _VALID_KEYS_MAX:
+        if cache and key != "batch_dict" and len(_VALID_KEYS) < _VALID_KEYS_MAX:
             _VALID_KEYS.add(key)
 
 
@@ -77,27 +90,27 @@ def reserved_names(cls: type) -> frozenset[str]:
     return names
 
 
-def convert(key: str, value: Any, copy: bool) -> Any:
-    """Turn one user value into a Batch leaf or nested Batch (the general path)."""
+def convert(batch_cls: type[Batch], key: str, value: Any, copy: bool) -> Any:
+    """Turn one user value into a Batch leaf or nested ``batch_cls`` (the general path)."""
     if isinstance(value, _ndarray):
         if value.dtype.kind == "O":
             if value.ndim >= 1 and len(value) > 0 and all_mappings(value):
-                return Batch.stack(list(value))
+                return batch_cls.stack(list(value))
             return _copy.deepcopy(value) if copy else value
         return value.copy() if copy else value
-    if isinstance(value, Batch):
+    if isinstance(value, BatchBase):
         return value.copy(deep=True) if copy else value
     if isinstance(value, Mapping):
         if not value:
-            return _new(Batch)
-        return Batch._from_dict(convert_mapping(Batch, value, copy))
+            return _new(batch_cls)
+        return batch_cls._from_dict(convert_mapping(batch_cls, batch_cls, value, copy))
     if value is None:
         return None
     if isinstance(value, _SCALARS):
         return np.array(value)
     if isinstance(value, list | tuple):
         if value and all_mappings(value):
-            return Batch.stack(value)
+            return batch_cls.stack(value)
         try:
             arr = np.array(value)
         except ValueError as exc:
@@ -121,38 +134,44 @@ def convert(key: str, value: Any, copy: bool) -> Any:
 
 def has_data(batches: Any) -> bool:
     """Whether any of ``batches`` has a key (non-Batch items count: they error later)."""
-    return any(not isinstance(b, Mapping | Batch) or len(b.keys()) > 0 for b in batches)
+    return any(not isinstance(b, Mapping | BatchBase) or len(b.keys()) > 0 for b in batches)
 
 
 def all_mappings(values: Any) -> bool:
-    return all(isinstance(v, Mapping | Batch) for v in values)
+    return all(isinstance(v, Mapping | BatchBase) for v in values)
 
 
-def convert_mapping(cls: type, src: Mapping[Any, Any], copy: bool) -> dict[str, Any]:
-    """Validate keys and convert values of ``src`` into a fresh data dict."""
-    if cls is not Batch or not _VALID_KEYS.issuperset(src):
-        check_keys(cls, src)
+def convert_mapping(
+    batch_cls: type[Batch], cls: type, src: Mapping[Any, Any], copy: bool
+) -> dict[str, Any]:
+    """Validate the keys of ``src`` for ``cls`` and convert its values into a fresh data dict.
+
+    ``cls`` is ``batch_cls`` or a subclass of it; nested values become
+    ``batch_cls`` Batches either way.
+    """
+    if cls is not batch_cls or not _VALID_KEYS.issuperset(src):
+        check_keys(cls, src, cls is batch_cls)
     if copy:
-        return {k: convert(k, v, True) for k, v in src.items()}
+        return {k: convert(batch_cls, k, v, True) for k, v in src.items()}
     out: dict[str, Any] = {}
     for k, v in src.items():
         t = type(v)
         if t is _ndarray:
-            out[k] = v if v.dtype is not _OBJ else convert(k, v, False)
+            out[k] = v if v.dtype is not _OBJ else convert(batch_cls, k, v, False)
         elif t in _FAST_SCALARS:
             out[k] = np.array(v)
-        elif t is Batch:
+        elif t is batch_cls:
             out[k] = v
         elif t is dict and not v:
-            out[k] = _new(Batch)
+            out[k] = _new(batch_cls)
         else:
-            out[k] = convert(k, v, False)
+            out[k] = convert(batch_cls, k, v, False)
     return out
 
 
 def leaf_shapes(d: dict[str, Any], out: list[tuple[int, ...]]) -> None:
     for v in d.values():
-        if isinstance(v, Batch):
+        if isinstance(v, BatchBase):
             leaf_shapes(v.__dict__, out)
         elif v is not None:
             out.append(tuple(getattr(v, "shape", ())))
@@ -166,7 +185,7 @@ def _leaf_repr(v: Any) -> str:
     return repr(v)
 
 
-def format_batch(b: Batch, level: int) -> str:
+def format_batch(b: BatchBase, level: int) -> str:
     d = b.__dict__
     name = type(b).__name__
     if not d:
@@ -174,7 +193,7 @@ def format_batch(b: Batch, level: int) -> str:
     pad = "    " * (level + 1)
     parts = [f"{name}(\n"]
     for k, v in d.items():
-        if isinstance(v, Batch):
+        if isinstance(v, BatchBase):
             text = format_batch(v, level + 1)
         else:
             text = _leaf_repr(v)

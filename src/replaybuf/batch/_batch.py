@@ -6,129 +6,43 @@ A :class:`Batch` maps string keys to leaves (NumPy arrays, torch tensors or
 
 The data lives in the instance ``__dict__``: ``b.obs`` is a plain attribute
 lookup, which matters because a Batch is built and read on every env step.
+
+This module holds the class itself: the constructor's hot path, attribute and
+row assignment, and the public methods, which hand the work to the helper
+modules below it (:mod:`._convert`, :mod:`._ops`, :mod:`._tree`).  Storage,
+row indexing and the mapping methods come from :class:`._core.BatchBase`.
 """
 
 from __future__ import annotations
 
 import inspect
-import sys
-from collections.abc import Iterator, Mapping, Sequence
-from types import EllipsisType
-from typing import TYPE_CHECKING, Any, ClassVar, TypeVar, overload
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
-import numpy as np
+from replaybuf.batch import _convert as _conv
+from replaybuf.batch import _core, _ops, _tree
+from replaybuf.batch._core import (
+    _FAST_SCALARS,
+    _OBJ,
+    BatchBase,
+    IndexType,
+    _array,
+    _from_dict,
+    _ndarray,
+    _new,
+    _set,
+)
 
-__all__ = ["Batch", "IndexType"]
+# Bound by assignment, not by ``from ... import``: CPython 3.11 compiles
+# ``name.method(...)`` on an imported name as an attribute load plus a call (it
+# expects a module there), which builds a bound method on every call of the
+# constructor's ``_VALID_KEYS.issuperset(kwargs)``.
+_VALID_KEYS = _core._VALID_KEYS
 
-IndexType = int | slice | EllipsisType | np.ndarray | Sequence[Any] | tuple[Any, ...]
 _B = TypeVar("_B", bound="Batch")
 
-_ndarray = np.ndarray
-_OBJ = np.dtype(object)
-_FAST_SCALARS = frozenset((bool, int, float))
-_array = np.array
-_new = object.__new__
-_set = object.__setattr__
-# Keys that already passed validation for plain ``Batch``; a set lookup per
-# key is much cheaper than re-checking prefix and reserved names each time.
-_VALID_KEYS: set[str] = set()
-_VALID_KEYS_MAX = 4096
 
-
-def _torch_tensor_type() -> Any:
-    """``torch.Tensor`` if torch was already imported by someone, else None.
-
-    Never imports torch itself: importing it costs seconds.
-    """
-    torch = sys.modules.get("torch")
-    return None if torch is None else torch.Tensor
-
-
-class _KeyPathError(Exception):
-    """Carries the key path of a failing leaf up through nested Batches."""
-
-    def __init__(self, path: list[str], error: Exception) -> None:
-        super().__init__(str(error))
-        self.path = path
-        self.error = error
-
-
-def _index_dict(d: dict[str, Any], index: Any, take: bool) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    k = ""
-    try:
-        for k, v in d.items():
-            if type(v) is _ndarray:
-                # take() beats fancy indexing on 2-D+ arrays, not on 1-D ones
-                out[k] = v.take(index, 0) if take and v.ndim > 1 else v[index]
-            elif isinstance(v, Batch):
-                vd = v.__dict__
-                out[k] = _from_dict(type(v), _index_dict(vd, index, take) if vd else {})
-            elif v is None:
-                out[k] = None
-            else:
-                out[k] = v[index]
-    except _KeyPathError as exc:
-        exc.path.insert(0, k)
-        raise
-    except (IndexError, TypeError, ValueError) as exc:
-        raise _KeyPathError([k], exc) from exc
-    return out
-
-
-def _from_dict(cls: type[_B], d: dict[str, Any]) -> _B:
-    b = _new(cls)
-    _set(b, "__dict__", d)
-    return b
-
-
-def _normalize_index(index: Any) -> tuple[Any, bool]:
-    """Return ``(index, take)``; ``take`` says ``ndarray.take(index, 0)`` is equivalent.
-
-    ``take`` is several times faster than fancy indexing for a 1-D signed int
-    index, the common case when sampling from a buffer.
-    """
-    t = type(index)
-    if t is list:
-        arr = np.asarray(index)
-        if arr.size == 0:
-            arr = arr.astype(np.intp)
-        if arr.dtype.kind in "iub":
-            index = arr
-            t = _ndarray
-    if t is _ndarray:
-        return index, index.dtype.kind == "i"
-    return index, False
-
-
-def _leaf_len(path: str, v: Any) -> int | None:
-    if v is None:
-        return None
-    if isinstance(v, Batch):
-        return _min_len(v.__dict__, path + ".")
-    shape: tuple[int, ...] = tuple(getattr(v, "shape", ()))
-    if not shape:
-        raise TypeError(f"Batch key {path!r} holds a 0-d value {v!r}, which has no length")
-    return int(shape[0])
-
-
-def _min_len(d: dict[str, Any], prefix: str = "") -> int | None:
-    """Smallest leading dimension over the leaves; None if there are no sized leaves."""
-    best: int | None = None
-    for k, v in d.items():
-        n: int | None
-        if type(v) is _ndarray and v.ndim:
-            n = v.shape[0]
-        else:
-            n = _leaf_len(prefix + k, v)
-            if n is None:
-                continue
-        if best is None or n < best:
-            best = n
-    return best
-
-
-class Batch:
+class Batch(BatchBase):
     """A tree of arrays sharing a leading row axis, with attribute access.
 
     Parameters
@@ -184,17 +98,17 @@ class Batch:
                 t = type(v)
                 if t is _ndarray:
                     if v.dtype is _OBJ:
-                        kwargs[k] = _conv.convert(k, v, False)
+                        kwargs[k] = _conv.convert(Batch, k, v, False)
                 elif t in _FAST_SCALARS:
                     kwargs[k] = _array(v)
                 elif t is dict:
                     kwargs[k] = (
-                        _from_dict(Batch, _conv.convert_mapping(Batch, v, False))
+                        _from_dict(Batch, _conv.convert_mapping(Batch, Batch, v, False))
                         if v
                         else _new(Batch)
                     )
                 elif t is not Batch:
-                    kwargs[k] = _conv.convert(k, v, False)
+                    kwargs[k] = _conv.convert(Batch, k, v, False)
             _set(self, "__dict__", kwargs)
 
     def _init_general(self, args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
@@ -215,92 +129,33 @@ class Batch:
         if batch_dict is not None:
             data.update(self._data_from(batch_dict, bool(copy)))
         if kwargs:
-            data.update(_conv.convert_mapping(type(self), kwargs, bool(copy)))
+            data.update(_conv.convert_mapping(Batch, type(self), kwargs, bool(copy)))
         _set(self, "__dict__", data)
 
     def _data_from(self, batch_dict: Any, copy: bool) -> dict[str, Any]:
         if isinstance(batch_dict, Batch):
-            return _conv.convert_mapping(type(self), batch_dict.__dict__, copy)
+            return _conv.convert_mapping(Batch, type(self), batch_dict.__dict__, copy)
         if isinstance(batch_dict, Mapping):
-            return _conv.convert_mapping(type(self), batch_dict, copy)
+            return _conv.convert_mapping(Batch, type(self), batch_dict, copy)
         if isinstance(batch_dict, list | tuple | _ndarray):
             items = list(batch_dict)
             if not _conv.all_mappings(items):
                 raise TypeError("a list/tuple batch_dict must hold only dicts or Batches")
             # ``stack`` always builds new arrays, so ``copy`` needs no extra work.
-            return _ops.stack_dicts(items, 0) if items else {}
+            return _ops.stack_dicts(Batch, items, 0) if items else {}
         raise TypeError(
             f"batch_dict must be a dict, a Batch or a list of them, got {type(batch_dict).__name__}"
         )
 
-    @classmethod
-    def _from_dict(cls: type[_B], d: dict[str, Any]) -> _B:
-        """Wrap a ready data dict without conversion or validation (internal fast path).
-
-        The dict becomes the new Batch's storage; its values must already be
-        arrays, tensors, None or Batches and its keys valid.
-        """
-        b = _new(cls)
-        _set(b, "__dict__", d)
-        return b
-
-    if TYPE_CHECKING:
-        # Only for type checkers: data keys are dynamic attributes.  At run time
-        # there is no __getattr__, so attribute reads stay plain dict lookups.
-        def __getattr__(self, key: str) -> Any: ...
-
     def __setattr__(self, key: str, value: Any) -> None:
         """Set ``self.key = value``, converting ``value`` like the constructor."""
         if type(self) is not Batch or key not in _VALID_KEYS:
-            _conv.check_keys(type(self), (key,))
+            _conv.check_keys(type(self), (key,), type(self) is Batch)
         t = type(value)
         if (t is _ndarray and value.dtype is not _OBJ) or t is Batch:
             self.__dict__[key] = value
         else:
-            self.__dict__[key] = _conv.convert(key, value, False)
-
-    def __delattr__(self, key: str) -> None:
-        try:
-            del self.__dict__[key]
-        except KeyError:
-            raise AttributeError(f"Batch has no key {key!r}") from None
-
-    def __delitem__(self, key: str) -> None:
-        del self.__dict__[key]
-
-    def __contains__(self, key: object) -> bool:
-        return key in self.__dict__
-
-    @overload
-    def __getitem__(self, index: str) -> Any: ...
-
-    @overload
-    def __getitem__(self: _B, index: IndexType) -> _B: ...
-
-    def __getitem__(self, index: Any) -> Any:
-        """Return the value of key ``index`` (a str), or a new Batch of the selected rows.
-
-        Examples
-        --------
-        >>> b = Batch(a=np.arange(4), n=Batch(c=np.arange(8).reshape(4, 2)))
-        >>> b[[0, 2]].n.c
-        array([[0, 1],
-               [4, 5]])
-        """
-        if type(index) is str:
-            return self.__dict__[index]
-        d = self.__dict__
-        if not d:
-            raise IndexError("cannot index an empty Batch")
-        idx, take = _normalize_index(index)
-        try:
-            return _from_dict(type(self), _index_dict(d, idx, take))
-        except _KeyPathError as exc:
-            err = exc.error
-            cls = IndexError if isinstance(err, IndexError) else type(err)
-            if cls not in (IndexError, TypeError, ValueError):
-                cls = ValueError
-            raise cls(f"Batch index {index!r} failed at key {'.'.join(exc.path)!r}: {err}") from err
+            self.__dict__[key] = _conv.convert(Batch, key, value, False)
 
     def __setitem__(self, index: str | IndexType, value: Any) -> None:
         """Set key ``index`` (a str) or assign the rows ``index`` from a Batch or dict.
@@ -319,19 +174,7 @@ class Batch:
                 "row assignment needs a Batch or dict value, got "
                 f"{type(value).__name__}; assign arrays per key instead"
             )
-        _ops.assign_rows(self, index, value)
-
-    def __len__(self) -> int:
-        """Smallest leading dimension over all leaves (None and empty Batches ignored).
-
-        Raises TypeError naming the key when a leaf is 0-d.
-        """
-        n = _min_len(self.__dict__)
-        return 0 if n is None else n
-
-    def __iter__(self: _B) -> Iterator[_B]:
-        for i in range(len(self)):
-            yield self[i]
+        _ops.assign_rows(Batch, self, index, value)
 
     @property
     def shape(self) -> list[int]:
@@ -353,30 +196,6 @@ class Batch:
             common.append(int(dims[0]))
         return common
 
-    def keys(self) -> Any:
-        """Top-level keys (a dict keys view)."""
-        return self.__dict__.keys()
-
-    def values(self) -> Any:
-        """Top-level values (a dict values view)."""
-        return self.__dict__.values()
-
-    def items(self) -> Any:
-        """Top-level ``(key, value)`` pairs (a dict items view)."""
-        return self.__dict__.items()
-
-    def get_keys(self) -> Any:
-        """Top-level keys, like :meth:`keys` (Tianshou's name)."""
-        return self.__dict__.keys()
-
-    def get(self, key: str, default: Any = None) -> Any:
-        """Value of ``key``, or ``default`` if missing."""
-        return self.__dict__.get(key, default)
-
-    def pop(self, key: str, default: Any = None) -> Any:
-        """Remove ``key`` and return its value, or ``default`` if missing."""
-        return self.__dict__.pop(key, default)
-
     def update(self, other: Mapping[str, Any] | Batch | None = None, **kwargs: Any) -> None:
         """Set the keys of ``other`` and ``kwargs`` (values converted, whole keys replaced).
 
@@ -390,24 +209,9 @@ class Batch:
         cls = type(self)
         if other is not None:
             src = other.__dict__ if isinstance(other, Batch) else other
-            self.__dict__.update(_conv.convert_mapping(cls, src, False))
+            self.__dict__.update(_conv.convert_mapping(Batch, cls, src, False))
         if kwargs:
-            self.__dict__.update(_conv.convert_mapping(cls, kwargs, False))
-
-    def is_empty(self, recurse: bool = False) -> bool:
-        """True if there are no keys; with ``recurse``, also if every value is an empty Batch.
-
-        Examples
-        --------
-        >>> Batch(info=Batch()).is_empty(), Batch(info=Batch()).is_empty(recurse=True)
-        (False, True)
-        """
-        d = self.__dict__
-        if not d:
-            return True
-        if not recurse:
-            return False
-        return all(isinstance(v, Batch) and v.is_empty(recurse=True) for v in d.values())
+            self.__dict__.update(_conv.convert_mapping(Batch, cls, kwargs, False))
 
     def __repr__(self) -> str:
         return _conv.format_batch(self, 0)
@@ -437,55 +241,6 @@ class Batch:
     def __deepcopy__(self: _B, memo: dict[int, Any]) -> _B:
         return _tree.copy_tree(self, True, memo)
 
-    def to_dict(self, recurse: bool = True, *, recursive: bool | None = None) -> dict[str, Any]:
-        """A dict of the data; nested Batches become dicts when ``recurse``.
-
-        ``recursive`` is accepted as an alias (Tianshou's spelling).
-        """
-        if recursive is not None:
-            recurse = recursive
-        return {
-            k: v.to_dict(recurse=True) if recurse and isinstance(v, Batch) else v
-            for k, v in self.__dict__.items()
-        }
-
-    def to_list_of_dicts(self) -> list[dict[str, Any]]:
-        """One dict per row: ``[self[i].to_dict() for i in range(len(self))]``."""
-        return [row.to_dict() for row in self]
-
-    def split(self: _B, size: int, shuffle: bool = True, merge_last: bool = False) -> Iterator[_B]:
-        """Yield consecutive Batches of ``size`` rows (``-1``: one Batch of all rows).
-
-        Parameters
-        ----------
-        size
-            Rows per piece; larger than ``len(self)`` gives the whole Batch.
-        shuffle
-            Visit the rows in a random order (``np.random.permutation``).
-        merge_last
-            Merge a short last piece into the one before it.
-
-        Examples
-        --------
-        >>> [len(p) for p in Batch(a=np.arange(10)).split(4, shuffle=False)]
-        [4, 4, 2]
-        """
-        length = len(self)
-        if size == -1:
-            size = length
-        if not isinstance(size, int | np.integer) or size < 1:
-            if length == 0 and size == 0:
-                return
-            raise ValueError(f"split size must be a positive int or -1, got {size!r}")
-        # The legacy global RNG on purpose: ``np.random.seed`` seeds it, as in Tianshou.
-        order = np.random.permutation(length) if shuffle else np.arange(length)
-        merge_last = merge_last and length % size > 0
-        for start in range(0, length, size):
-            if merge_last and start + 2 * size >= length:
-                yield self[order[start:]]
-                return
-            yield self[order[start : start + size]]
-
     @staticmethod
     def stack(batches: Sequence[Mapping[str, Any] | Batch], axis: int = 0) -> Batch:
         """Stack Batches/dicts along a new ``axis``; see :meth:`stack_`.
@@ -498,7 +253,7 @@ class Batch:
             b: array([0., 3.]),
         )
         """
-        return Batch._from_dict(_ops.stack_dicts(batches, axis))
+        return Batch._from_dict(_ops.stack_dicts(Batch, batches, axis))
 
     def stack_(self, batches: Sequence[Mapping[str, Any] | Batch], axis: int = 0) -> None:
         """Replace the data of ``self`` by ``stack([self, *batches], axis)``.
@@ -509,7 +264,7 @@ class Batch:
         """
         if not _conv.has_data(batches):
             return
-        data = _ops.stack_dicts([self, *batches] if self.__dict__ else batches, axis)
+        data = _ops.stack_dicts(Batch, [self, *batches] if self.__dict__ else batches, axis)
         self.__dict__.clear()
         self.__dict__.update(data)
 
@@ -522,7 +277,7 @@ class Batch:
         >>> Batch.cat([Batch(a=np.zeros(2)), Batch(a=np.ones(1))]).a
         array([0., 0., 1.])
         """
-        return Batch._from_dict(_ops.cat_dicts(batches))
+        return Batch._from_dict(_ops.cat_dicts(Batch, batches))
 
     def cat_(
         self, batches: Mapping[str, Any] | Batch | Sequence[Mapping[str, Any] | Batch]
@@ -537,7 +292,7 @@ class Batch:
             batches = [batches]
         if not _conv.has_data(batches):
             return
-        data = _ops.cat_dicts([self, *batches] if self.__dict__ else batches)
+        data = _ops.cat_dicts(Batch, [self, *batches] if self.__dict__ else batches)
         self.__dict__.clear()
         self.__dict__.update(data)
 
@@ -584,7 +339,7 @@ class Batch:
 
     def apply_values_transform(self: _B, values_transform: Any, inplace: bool = False) -> _B | None:
         """Apply ``values_transform`` to every leaf; a new tree unless ``inplace``."""
-        return _tree.apply_values(self, values_transform, inplace)
+        return _tree.apply_values(Batch, self, values_transform, inplace)
 
     def empty_(self: _B, index: IndexType | None = None) -> _B:
         """Zero the rows ``index`` (all rows if None) of every leaf in place; returns self."""
@@ -633,12 +388,10 @@ class Batch:
         return _tree.binary(self, other, "truediv", True)
 
 
-# At the end on purpose: the helper modules import Batch from this one.
-from replaybuf import _batch_convert as _conv  # noqa: E402
-from replaybuf import _batch_ops as _ops  # noqa: E402
-from replaybuf import _batch_tree as _tree  # noqa: E402
-
 _conv.reserved_names(Batch)
+# Pickles and reprs name the public module, not this private one, so pickled
+# Batches keep loading whatever this package's layout becomes.
+Batch.__module__ = "replaybuf.batch"
 
 
 def _documented_init(
