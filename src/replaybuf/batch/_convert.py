@@ -94,6 +94,10 @@ def convert(batch_cls: type[Batch], key: str, value: Any, copy: bool) -> Any:
     """Turn one user value into a Batch leaf or nested ``batch_cls`` (the general path)."""
     if isinstance(value, _ndarray):
         if value.dtype.kind == "O":
+            if value.ndim == 1 and value.size and _all_empty_dicts(value.tolist()):
+                # Per-row empty dicts (np.array([{}] * n, dtype=object), as the
+                # reference's examples write info): stacking them gives nothing.
+                return _new(batch_cls)
             if value.ndim >= 1 and len(value) > 0 and all_mappings(value):
                 return batch_cls.stack(list(value))
             return _copy.deepcopy(value) if copy else value
@@ -135,6 +139,13 @@ def convert(batch_cls: type[Batch], key: str, value: Any, copy: bool) -> Any:
 def has_data(batches: Any) -> bool:
     """Whether any of ``batches`` has a key (non-Batch items count: they error later)."""
     return any(not isinstance(b, Mapping | BatchBase) or len(b.keys()) > 0 for b in batches)
+
+
+def _all_empty_dicts(values: list[Any]) -> bool:
+    for v in values:
+        if type(v) is not dict or v:
+            return False
+    return True
 
 
 def all_mappings(values: Any) -> bool:

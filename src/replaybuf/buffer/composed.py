@@ -62,7 +62,6 @@ __all__ = ["ComposedReplayBuffer", "LaneView"]
 
 IndexLike = int | slice | np.ndarray | Sequence[int]
 _B = TypeVar("_B", bound="ComposedReplayBuffer")
-_REQUIRED = frozenset({"obs", "act", "rew", "terminated", "truncated"})
 # Set on the instance; __getattr__ must never look these up as columns.
 _OWN = frozenset({"config", "sampler", "maxsize", "stack_num"})
 
@@ -180,12 +179,16 @@ class ComposedReplayBuffer:
         checks: list[Callable[[Mapping[str, Any]], None]] = [
             t.check_add for t in transforms if type(t).check_add is not Transform.check_add
         ]
+        # A sampler that keeps no per-slot state need not hear about writes.
+        listens = type(sampler).on_write is not Sampler.on_write
+        notify = sampler.on_write if listens else None
+        reserved = frozenset(sampler.batch_keys)
         writer = (
             EpisodeCacheWriter(
-                config, ctx.storage, ctx.lanes, sampler.on_write, checks, remove=sampler.on_remove
+                config, ctx.storage, ctx.lanes, notify, checks, sampler.on_remove, reserved
             )
             if config.cached
-            else LaneWriter(config, ctx.storage, ctx.lanes, sampler.on_write, checks)
+            else LaneWriter(config, ctx.storage, ctx.lanes, notify, checks, reserved)
         )
         api: dict[str, Sampler | Transform] = {name: sampler for name in sampler.api}
         for transform in transforms:
@@ -312,12 +315,6 @@ class ComposedReplayBuffer:
             data = batch.__dict__
         else:
             raise TypeError(f"add() takes a Batch or a dict, got {type(batch).__name__}")
-        if not _REQUIRED <= data.keys():
-            missing = sorted(_REQUIRED.difference(data.keys()))
-            raise ValueError(
-                f"add() input lacks the required keys {missing} "
-                f"(needs {sorted(_REQUIRED)}; 'done' is computed)"
-            )
         with self._lock:
             return self._writer.add(data, buffer_ids)
 
@@ -457,8 +454,6 @@ class ComposedReplayBuffer:
         if size is None:
             with self._streams.borrowed(stream=0) as rs:
                 return rs.permutation(sampler.candidates())
-        if len(self._lanes) == 0:
-            return np.zeros(0, dtype=np.int64)
         return sampler.draw_slots(size)
 
     def sample(self, batch_size: int | None) -> tuple[Batch, np.ndarray]:
@@ -469,7 +464,7 @@ class ComposedReplayBuffer:
         """
         size = _batch_size(batch_size)
         with self._lock:
-            if size is not None and size > 0 and len(self._lanes):
+            if size is not None and size > 0:
                 indices, extras = self.sampler.draw(size)
             else:
                 indices = self._indices(size)
@@ -616,6 +611,9 @@ class ComposedReplayBuffer:
         if not isinstance(data, Mapping):
             raise TypeError("state 'data' must be a tree of columns")
         whole.check_tree_rows(data, buf.maxsize)
+        taken = set(buf.sampler.batch_keys).intersection(data)
+        if taken:
+            raise ValueError(f"columns {sorted(taken)} collide with the sampler's batch keys")
         buf._lanes.load_state_dict(state["lanes"])
         whole.check_columns(data, buf._lanes)
         buf._storage.load_columns(data)
@@ -689,6 +687,8 @@ class ComposedReplayBuffer:
 
 
 def _batch_size(batch_size: Any) -> int | None:
+    if type(batch_size) is int:
+        return batch_size
     if batch_size is not None and (
         isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer)
     ):

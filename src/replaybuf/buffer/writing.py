@@ -37,6 +37,7 @@ _INT64 = np.dtype(np.int64)
 _F64 = np.dtype(np.float64)
 _BOOL = np.dtype(bool)
 _FLAG_KINDS = frozenset("biu")
+_REQUIRED = frozenset({"obs", "act", "rew", "terminated", "truncated"})
 # Written by the commit step itself; "done" is derived there.
 _STEP_COLUMNS = ("terminated", "truncated", "done", "rew")
 _STEP_SET = frozenset(_STEP_COLUMNS)
@@ -100,6 +101,16 @@ def _leading_dim(value: Any, key: str) -> int:
     return int(shape[0])
 
 
+def _require(data: Mapping[str, Any]) -> None:
+    """ValueError unless ``data`` has the keys every transition needs."""
+    if not _REQUIRED <= data.keys():
+        missing = sorted(_REQUIRED.difference(data.keys()))
+        raise ValueError(
+            f"add() input lacks the required keys {missing} "
+            f"(needs {sorted(_REQUIRED)}; 'done' is computed)"
+        )
+
+
 def _numeric_reward(value: Any) -> np.ndarray:
     rew = as_leaf(value, "rew")
     if rew.dtype.kind not in "biuf":
@@ -117,9 +128,12 @@ class LaneWriter:
     storage, lanes:
         Its columns and lane state.
     notify:
-        Called with the slots of every committed write (the sampler's ``on_write``).
+        Called with the slots of every committed write (the sampler's ``on_write``),
+        or None when the sampler does not listen.
     checks:
         Called with every add's input before anything else (transforms' ``check_add``).
+    reserved:
+        Keys the sampler adds to sampled batches, which an add may not store.
     """
 
     def __init__(
@@ -127,10 +141,12 @@ class LaneWriter:
         config: BufferConfig,
         storage: ColumnStorage,
         lanes: LaneState,
-        notify: Notify,
+        notify: Notify | None,
         checks: list[Callable[[Mapping[str, Any]], None]],
+        reserved: frozenset[str] = frozenset(),
     ) -> None:
         self.storage = storage
+        self.reserved = reserved
         self.lanes = lanes
         self.notify = notify
         self.checks = checks
@@ -145,61 +161,89 @@ class LaneWriter:
         self.fast = True
         # (schema version, [terminated, truncated, done, rew] columns, rew dtype) or None.
         self._step_columns: tuple[int, list[np.ndarray]] | None = None
+        self._commit_one: Callable[..., float] | None = None  # the kernel, once loaded
 
     # -- entry --------------------------------------------------------------------------------
 
     def add(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult:
         """Add one transition (``buffer_ids`` None, one-transition layout) or one row per lane."""
-        for check in self.checks:
-            check(data)
+        if self.checks:
+            for check in self.checks:
+                check(data)
         if buffer_ids is None and not self.rows_per_lane:
+            if self.fast:
+                result = self._add_one_fast(data)
+                if result is not None:
+                    return result
             return self.add_one(data)
         if self.fast:
             result = self._add_rows_fast(data, buffer_ids)
             if result is not None:
                 return result
+        _require(data)
         return self._add_rows(data, self.check_ids(buffer_ids, data))
 
     # -- one transition -----------------------------------------------------------------------
 
+    def _add_one_fast(self, data: Mapping[str, Any]) -> AddResult | None:
+        """The per-step path of a one-transition add, or None to take the general one.
+
+        Taken for bool flags and a float reward when every other value fits its
+        column as it is (``plan_row``); the step columns are written by the
+        commit kernel.
+        """
+        term, trunc, rew = data.get("terminated"), data.get("truncated"), data.get("rew")
+        if type(term) is not bool:
+            if type(term) is not np.ndarray or term.dtype is not _BOOL or term.shape:
+                return None
+            term = bool(term)
+        if type(trunc) is not bool:
+            if type(trunc) is not np.ndarray or trunc.dtype is not _BOOL or trunc.shape:
+                return None
+            trunc = bool(trunc)
+        if type(rew) is not float:
+            if type(rew) is not np.ndarray or rew.shape or rew.dtype.kind != "f":
+                return None
+            rew = float(rew)
+        if self.trims:
+            return None
+        step = self._step_cols()
+        if step is None:
+            return None
+        assign = self.storage.plan_row(data, None, _STEP_SET)
+        if assign is None:
+            return None
+        commit = self._commit_one
+        if commit is None:
+            commit = self._commit_one = kernels().commit_one
+        lanes = self.lanes
+        out = np.empty((3, 1), dtype=np.int64)
+        ret = commit(
+            0, term, trunc, rew, lanes.edges, lanes.table, lanes.returns, lanes.generation,
+            *step, out,
+        )  # fmt: skip
+        slots = out[0]
+        slot = slots[0]
+        for column, value in assign:
+            column[slot] = value
+        if self.notify is not None:
+            self.notify(slots)
+        if term or trunc:
+            return slots, np.array([ret]), out[1], out[2]
+        return slots, _ZERO_F, _ZERO_I, out[2]
+
     def add_one(self, data: Mapping[str, Any]) -> AddResult:
-        """One unstacked transition into lane 0."""
+        """One unstacked transition into lane 0 (the general path)."""
+        _require(data)
         term = flag(data["terminated"], "terminated")
         trunc = flag(data["truncated"], "truncated")
-        rew = data["rew"]
-        kind = type(rew)
-        if (
-            self.fast
-            and not self.trims
-            and (
-                kind is float or (kind is np.ndarray and rew.shape == () and rew.dtype.kind == "f")
-            )
-        ):
-            step = self._step_cols()
-            assign = self.storage.plan_row(data, None, _STEP_SET) if step is not None else None
-            if assign is not None:
-                assert step is not None
-                out = np.empty((3, 1), dtype=np.int64)
-                ret = np.empty(1, dtype=np.float64)
-                lanes = self.lanes
-                kernels().commit_one(
-                    0, term, trunc, float(rew), lanes.edges, lanes.table, lanes.returns,
-                    lanes.generation, *step, out, ret,
-                )  # fmt: skip
-                slots = out[0]
-                slot = slots[0]
-                for column, value in assign:
-                    column[slot] = value
-                self.notify(slots)
-                if term or trunc:
-                    return slots, ret, out[1], out[2]
-                return slots, _ZERO_F, _ZERO_I, out[2]
         prepared = dict(data)
         prepared["terminated"], prepared["truncated"] = term, trunc
         prepared["done"] = done = term or trunc
         if self.trims:
             self._trim(prepared, stacked=False)
         rew_arr = prepared["rew"] = _numeric_reward(prepared["rew"])
+        self._check_reserved(prepared)
         plan = self.storage.plan(prepared, None)
         self.lanes.set_reward_shape(rew_arr.shape)
         slots, ret, ep_len, ep_start = self.commit(
@@ -210,7 +254,8 @@ class LaneWriter:
             book=True,
         )
         self.storage.write(plan, int(slots[0]))
-        self.notify(slots)
+        if self.notify is not None:
+            self.notify(slots)
         if not done and not self.lanes.rew_shape:
             return slots, _ZERO_F, _ZERO_I, ep_start
         return slots, ret, ep_len, ep_start
@@ -256,7 +301,7 @@ class LaneWriter:
         columns are then one kernel call.
         """
         lanes = self.all_lanes if buffer_ids is None else buffer_ids
-        term, trunc, rew = data["terminated"], data["truncated"], data["rew"]
+        term, trunc, rew = data.get("terminated"), data.get("truncated"), data.get("rew")
         if (
             type(lanes) is not np.ndarray
             or lanes.dtype is not _INT64
@@ -290,7 +335,8 @@ class LaneWriter:
         slots = out[0]
         for column, value in assign:
             column[slots] = value
-        self.notify(slots)
+        if self.notify is not None:
+            self.notify(slots)
         return slots, ret, out[1], out[2]
 
     def _add_rows(self, data: Mapping[str, Any], lanes: np.ndarray) -> AddResult:
@@ -305,13 +351,15 @@ class LaneWriter:
         rew = prepared["rew"] = _numeric_reward(prepared["rew"])
         if rew.shape[:1] != (rows,):
             raise ValueError(f"key 'rew' must have {rows} rows, got shape {rew.shape}")
+        self._check_reserved(prepared)
         plan = self.storage.plan(prepared, rows)
         self.lanes.set_reward_shape(rew.shape[1:])
         slots, ret, ep_len, ep_start = self.commit(
             lanes, term, trunc, np.ascontiguousarray(rew, dtype=np.float64).reshape(-1), True
         )
         self.storage.write(plan, slots)
-        self.notify(slots)
+        if self.notify is not None:
+            self.notify(slots)
         return slots, ret, ep_len, ep_start
 
     # -- the commit step ------------------------------------------------------------------------
@@ -344,7 +392,8 @@ class LaneWriter:
         lanes = np.full(count, lane, dtype=np.int64)
         slots = self.commit(lanes, _NO_BOOL, _NO_BOOL, _NO_FLOAT, book=False)[0]
         self.storage.write(plan, slots)
-        self.notify(slots)
+        if self.notify is not None:
+            self.notify(slots)
         return slots
 
     def _step_cols(self) -> list[np.ndarray] | None:
@@ -362,6 +411,15 @@ class LaneWriter:
         )
         self._step_columns = (storage.version, columns if ok else None)  # type: ignore[assignment]
         return columns if ok else None  # type: ignore[return-value]
+
+    def _check_reserved(self, prepared: Mapping[str, Any]) -> None:
+        taken = self.reserved.intersection(prepared)
+        if taken:
+            raise ValueError(
+                f"keys {sorted(taken)} are reserved: this buffer's sampler puts them in every "
+                "sampled batch (a prioritized buffer's importance weights); store it under "
+                "another name"
+            )
 
     def _trim(self, prepared: dict[str, Any], stacked: bool) -> None:
         if self.save_only_last_obs:
@@ -385,11 +443,12 @@ class EpisodeCacheWriter(LaneWriter):
         config: BufferConfig,
         storage: ColumnStorage,
         lanes: LaneState,
-        notify: Notify,
+        notify: Notify | None,
         checks: list[Callable[[Mapping[str, Any]], None]],
         remove: Notify,
+        reserved: frozenset[str] = frozenset(),
     ) -> None:
-        super().__init__(config, storage, lanes, notify, checks)
+        super().__init__(config, storage, lanes, notify, checks, reserved)
         self.remove = remove
         self.caches = self.lanes.num - 1
 

@@ -260,23 +260,26 @@ def commit_one(
     done_col: np.ndarray,
     rew_col: np.ndarray,
     out: np.ndarray,
-    out_ret: np.ndarray,
-) -> None:
+) -> float:
     """:func:`commit_rows` for one booked row with a scalar reward, taking scalars.
 
     The single-transition add calls this, saving the boxing of one-element
-    arrays; it writes the flag and reward columns.
+    arrays; it writes the flag and reward columns. ``out`` (shape ``(3, 1)``)
+    receives the slot, episode length and start; the episode return is
+    returned (0 while the episode goes on).
     """
     done = term or trunc
     step = np.empty(1, dtype=np.float64)
     step[0] = rew
+    ret = np.empty(1, dtype=np.float64)
     slot = _claim(lane, edges, table, generation)
     out[0, 0] = slot
-    _book(lane, 0, done, step, edges, table, returns, out, out_ret)
+    _book(lane, 0, done, step, edges, table, returns, out, ret)
     term_col[slot] = term
     trunc_col[slot] = trunc
     done_col[slot] = done
     rew_col[slot] = rew
+    return ret[0]
 
 
 @njit(cache=True, nogil=True)

@@ -41,6 +41,7 @@ class StackAvailable(Sampler):
         super().__init__(ctx)
         self.inner = inner
         self.api = inner.api  # type: ignore[misc]
+        self.batch_keys = inner.batch_keys  # type: ignore[misc]
         self.flags = (
             None
             if ctx.live
@@ -111,6 +112,8 @@ class StackAvailable(Sampler):
         if self.inner.uniform:
             return self._draw_uniform(batch_size)
         slots = self.inner.draw_slots(batch_size)
+        if slots.size == 0:
+            return slots
         for _ in range(_REDRAWS):
             bad = np.flatnonzero(~self.contains(slots))
             if bad.size == 0:

@@ -100,11 +100,14 @@ class SamplerContext:
 class Sampler(ABC):
     """Draws slots of one buffer; built by a :class:`SamplerSpec`.
 
-    Calls arrive with the buffer's lock held, and ``draw``/``draw_slots``
-    only while the buffer holds at least one transition.
+    Calls arrive with the buffer's lock held. ``draw``/``draw_slots`` return
+    no slots when there is nothing to draw (a cheap test is theirs to make:
+    the buffer does not count its transitions on every sample).
     """
 
     api: ClassVar[tuple[str, ...]] = ()
+    # Keys extras() adds to batches: they cannot also be stored columns.
+    batch_keys: ClassVar[tuple[str, ...]] = ()
     # True when draws are uniform over the stored slots (a filter can then draw exactly).
     uniform: ClassVar[bool] = False
 
@@ -113,7 +116,7 @@ class Sampler(ABC):
 
     @abstractmethod
     def draw_slots(self, batch_size: int) -> np.ndarray:
-        """``batch_size`` slots (int64), with replacement."""
+        """``batch_size`` slots (int64), with replacement; none if nothing can be drawn."""
 
     def draw(self, batch_size: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Slots and their per-row extras (see :meth:`extras`), as one sample needs them."""

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from replaybuf.core.segtree import SegmentTree
-from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec
+from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec, empty_slots
 from replaybuf.sampling.stamps import generations_of, stamped
 
 __all__ = ["Prioritized", "PrioritizedSampler"]
@@ -109,6 +109,7 @@ class PrioritizedSampler(Sampler):
     """Proportional sampler over a sum tree; serves the buffer's priority methods."""
 
     api = ("update_weight", "set_beta", "init_weight", "get_weight", "weight", "stale_updates")
+    batch_keys = ("weight",)
 
     def __init__(self, spec: Prioritized, ctx: SamplerContext) -> None:
         super().__init__(ctx)
@@ -128,8 +129,10 @@ class PrioritizedSampler(Sampler):
     # -- drawing ------------------------------------------------------------------------------
 
     def draw(self, batch_size: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        u = self.ctx.streams.uniform(batch_size, stream=0)
         tree = self.weight
+        if not tree._sum[1] > 0:  # nothing stored (stored slots have positive priority)
+            return empty_slots(), {"weight": np.zeros(0)}
+        u = self.ctx.streams.uniform(batch_size, stream=0)
         p_min = 0.0 if self.weight_norm else tree.min()
         indices, generations = stamped(batch_size)
         weight = np.empty(batch_size, dtype=np.float64)
@@ -149,6 +152,8 @@ class PrioritizedSampler(Sampler):
         return indices, {"weight": weight}
 
     def draw_slots(self, batch_size: int) -> np.ndarray:
+        if not self.weight._sum[1] > 0:
+            return empty_slots()
         slots = self.weight.sample_proportional(self.ctx.streams.uniform(batch_size, stream=0))
         return self._stamp(slots)
 

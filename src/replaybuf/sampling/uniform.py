@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec
+from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec, empty_slots
 
 __all__ = ["Uniform", "UniformSampler"]
 
@@ -45,5 +45,10 @@ class UniformSampler(Sampler):
     def draw_slots(self, batch_size: int) -> np.ndarray:
         lanes = self.ctx.lanes
         if lanes.num == 1:
-            return self.ctx.streams.integers(int(lanes.lengths[0]), batch_size, stream=0)
+            n = int(lanes.lengths[0])
+            if n == 0:
+                return empty_slots()
+            return self.ctx.streams.integers(n, batch_size, stream=0)
+        if not lanes.lengths.any():
+            return empty_slots()
         return self.ctx.streams.lanes_then_slots(lanes.lengths, lanes.offset, batch_size)
