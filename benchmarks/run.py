@@ -37,6 +37,7 @@ WORKLOAD_NAMES = (
     "batch",
     "add",
     "vec_add",
+    "vec_add_spec",
     "sample",
     "vec_sample",
     "prio",

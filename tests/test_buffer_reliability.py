@@ -945,6 +945,7 @@ def test_set_batch_replaces_columns_but_not_lane_state() -> None:
     after = buf.state_dict()["lanes"]
     # Every stored slot holds new data: its generation moved on; the pointers did not.
     np.testing.assert_array_equal(after.pop("generation"), state.pop("generation") + 1)
+    assert after.pop("writes") == state.pop("writes") + 1
     assert_states_equal(after, state)
 
 

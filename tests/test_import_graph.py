@@ -26,7 +26,13 @@ import replaybuf
 
 # Subpackages (or modules) whose import cycles fail the test: a cycle through
 # any module named by one of these prefixes is an error.
-CHECKED_PREFIXES = ("replaybuf.batch",)
+CHECKED_PREFIXES = (
+    "replaybuf.batch",
+    "replaybuf.core",
+    "replaybuf.sampling",
+    "replaybuf.buffer",
+    "replaybuf.io",
+)
 
 # Not resolved: the package under test may be a link farm.
 PACKAGE_DIR = Path(replaybuf.__file__).parent

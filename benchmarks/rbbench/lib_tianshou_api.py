@@ -9,6 +9,7 @@ for a vector buffer and ``add`` of one frame per step for a frame-stacked one.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -182,6 +183,15 @@ class TianshouAPI(Library):
         return Case(op, note=buf.note)
 
     def case_vec_add(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        return self._vec_add(buf, pool, n_envs, lambda: {})
+
+    def case_vec_add_spec(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        # The spec's examples build info like this, a fresh array every step.
+        return self._vec_add(buf, pool, n_envs, lambda: np.array([{}] * n_envs, dtype=object))
+
+    def _vec_add(
+        self, buf: Built, pool: Transitions, n_envs: int, info: Callable[[], Any]
+    ) -> Case:
         batch_cls = self.mod.Batch
         chunks = cycle(
             [pool.slice(s, s + n_envs) for s in range(0, len(pool) - n_envs + 1, n_envs)]
@@ -199,7 +209,7 @@ class TianshouAPI(Library):
                     terminated=c.terminated,
                     truncated=c.truncated,
                     obs_next=c.obs_next,
-                    info={},
+                    info=info(),
                 ),
                 buffer_ids=ids,
             )

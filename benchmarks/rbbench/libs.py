@@ -96,6 +96,10 @@ class Library:
         """Add one transition per environment in one call."""
         raise self._na("no vector add")
 
+    def case_vec_add_spec(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        """The vector add with ``info`` as the spec writes it: one empty dict per row."""
+        raise self._na("no Batch input (no info)")
+
     def case_sample(self, buf: Built, batch_size: int) -> Case:
         """Sample ``batch_size`` transitions uniformly."""
         raise self._na("no uniform sampling")

@@ -221,6 +221,25 @@ def wl_vec_add(ctx: Context) -> list[Section]:
     ]
 
 
+def wl_vec_add_spec(ctx: Context) -> list[Section]:
+    """3b. Vector add with the spec's info: ``np.array([{}] * n, dtype=object)`` per step."""
+    p, k = pool(), ctx.params.n_envs
+    cells = run_rounds(
+        _cases(ctx, _vector(ctx), lambda lib, b: lib.case_vec_add_spec(b, p, k)),
+        ctx.timing,
+        ctx.log,
+    )
+    return [
+        Section(
+            "vec_add_spec",
+            f"3b. Vector add ({k} environments), info as the spec writes it",
+            f"As 3, with `info=np.array([{{}}] * {k}, dtype=object)` built every step, as the "
+            "spec's examples pass it (Batch-based libraries only).",
+            cells,
+        )
+    ]
+
+
 def wl_sample(ctx: Context) -> list[Section]:
     """4. Uniform sample of 256 from a full 1e6 buffer."""
     bs = ctx.params.batch
@@ -457,6 +476,7 @@ WORKLOADS: tuple[Workload, ...] = (
     Workload("sample", frozenset({"plain", "data"}), wl_sample),
     Workload("hdf5", frozenset({"plain", "hdf5", "data"}), wl_hdf5),
     Workload("vec_add", frozenset({"vector", "data"}), wl_vec_add),
+    Workload("vec_add_spec", frozenset({"vector", "data"}), wl_vec_add_spec),
     Workload("vec_sample", frozenset({"vector", "data"}), wl_vec_sample),
     Workload("prio", frozenset({"data"}), wl_prio),
     Workload("framestack", frozenset({"frames", "frames_bytes"}), wl_framestack),
@@ -469,6 +489,7 @@ PRESENTATION = (
     "batch",
     "add",
     "vec_add",
+    "vec_add_spec",
     "sample",
     "vec_sample",
     "prio",

@@ -522,7 +522,7 @@ class ComposedReplayBuffer:
         with self._lock:
             self._storage.load_columns(tree)
             stored = self._lanes.stored_in_order()
-            self._lanes.generation[stored] += 1
+            self._lanes.bump(stored)
             self.sampler.refresh()
 
     @classmethod
@@ -552,7 +552,7 @@ class ComposedReplayBuffer:
         lane_state = whole.lane_state_of_data(n, columns["done"], columns["rew"])
         with buf._lock:
             buf._lanes.load_state_dict(lane_state)
-            buf._lanes.generation[:] = 1
+            buf._lanes.bump(np.arange(n, dtype=np.int64))
             buf._storage.load_columns(columns)
             buf.sampler.on_write(np.arange(n, dtype=np.int64))
         return buf

@@ -219,7 +219,7 @@ class LaneWriter:
         lanes = self.lanes
         out = np.empty((3, 1), dtype=np.int64)
         ret = commit(
-            0, term, trunc, rew, lanes.edges, lanes.table, lanes.returns, lanes.generation,
+            0, term, trunc, rew, lanes.edges, lanes.table, lanes.returns, lanes.clocked,
             *step, out,
         )  # fmt: skip
         slots = out[0]
@@ -328,7 +328,7 @@ class LaneWriter:
         ret = np.empty(rows, dtype=np.float64)
         status = kernels().commit_rows(
             lanes, term, trunc, rew, True, True, state.edges, state.table, state.returns,
-            state.generation, *step, out, ret,
+            state.clocked, *step, out, ret,
         )  # fmt: skip
         if status != 0:
             return None  # the general path raises the precise error
@@ -380,7 +380,7 @@ class LaneWriter:
         ret = np.empty(rows * k, dtype=np.float64)
         kernels().commit_rows(
             lanes, term, trunc, rew, False, book, state.edges, state.table, state.returns,
-            state.generation, _NO_BOOL, _NO_BOOL, _NO_BOOL, _NO_FLOAT, out, ret,
+            state.clocked, _NO_BOOL, _NO_BOOL, _NO_BOOL, _NO_FLOAT, out, ret,
         )  # fmt: skip
         shape = state.rew_shape
         return out[0], ret.reshape((rows, *shape)) if shape else ret, out[1], out[2]
@@ -482,6 +482,6 @@ class EpisodeCacheWriter(LaneWriter):
         cache = lanes.lane_order(lane)
         lanes.table[lane] = 0
         lanes.returns[lane] = 0.0
-        lanes.generation[cache] += 1
+        lanes.bump(cache)
         self.remove(cache)
         return dest

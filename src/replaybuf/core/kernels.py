@@ -142,7 +142,10 @@ def stack_available(
 
 @njit(cache=True, nogil=True, inline="always")
 def _claim(j: int, edges: np.ndarray, table: np.ndarray, generation: np.ndarray) -> int:
-    """Take the next slot of lane ``j`` (the ring step); return it (global)."""
+    """Take the next slot of lane ``j`` (the ring step); return it (global).
+
+    ``generation`` holds one count per slot, then the write clock; both move on.
+    """
     offset = edges[j]
     cap = edges[j + 1] - offset
     cur = table[j, CURSOR]
@@ -155,6 +158,7 @@ def _claim(j: int, edges: np.ndarray, table: np.ndarray, generation: np.ndarray)
     if table[j, LENGTH] < cap:
         table[j, LENGTH] += 1
     generation[slot] += 1
+    generation[generation.shape[0] - 1] += 1
     return slot
 
 

@@ -18,7 +18,10 @@ Invariants, for every lane ``j`` (``cap = edges[j+1] - edges[j]``):
   ones already overwritten); ``ep_start[j]`` is lane-relative. ``returns`` is
   ``(lanes, k)``: ``k`` reward components (1 for scalar rewards).
 - ``generation[s]`` counts the writes into global slot ``s`` (and resets):
-  a slot whose generation changed holds a different transition.
+  a slot whose generation changed holds a different transition. ``clock``
+  counts every write into any slot: while it stands still, no slot changed.
+  Both live in one array (``lanes/generation``: the slots, then the clock),
+  which the commit kernel moves on.
 - Positions are lane-relative so that a lane's state is a slice of these
   arrays (see :meth:`LaneState.view`); slots handed out are global.
 """
@@ -67,7 +70,9 @@ class LaneState:
         self.table = backing.allocate("lanes/table", (self.num, len(STATE_COLUMNS)), np.int64)
         self._returns = backing.allocate("lanes/returns", (self.num, 1), np.float64)
         self._rew_shape: tuple[int, ...] = ()
-        self.generation = backing.allocate("lanes/generation", (self.total,), np.int64)
+        self.clocked = backing.allocate("lanes/generation", (self.total + 1,), np.int64)
+        self.generation = self.clocked[: self.total]
+        self.clock = self.clocked[self.total :]
         self._bind_columns()
 
     def _bind_columns(self) -> None:
@@ -103,7 +108,7 @@ class LaneState:
             self.ep_len[:] = kept
         else:
             self.returns[...] = 0.0
-        self.generation += 1
+        self.clocked += 1
 
     def set_reward_shape(self, rew_shape: tuple[int, ...]) -> None:
         """Give the running returns the per-step shape of ``rew`` (vector rewards)."""
@@ -122,6 +127,7 @@ class LaneState:
         state["ep_return"] = self.ep_return.copy()
         state["capacity"] = self.capacity.copy()
         state["generation"] = self.generation.copy()
+        state["writes"] = int(self.clock[0])
         return state
 
     def check_state(self, state: dict[str, Any]) -> None:
@@ -155,6 +161,9 @@ class LaneState:
             gen = np.asarray(state["generation"])
             if gen.shape != (self.total,) or gen.dtype.kind not in "iu" or np.any(gen < 0):
                 raise ValueError(f"lane state 'generation' must be {self.total} counts >= 0")
+        writes = state.get("writes", 0)
+        if isinstance(writes, bool) or not isinstance(writes, int | np.integer) or writes < 0:
+            raise ValueError(f"lane state 'writes' must be a count >= 0, got {writes!r}")
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Adopt ``state`` (checked first; nothing changes if it is refused)."""
@@ -168,6 +177,12 @@ class LaneState:
             self.generation[:] = np.asarray(state["generation"], dtype=np.int64)
         else:
             self.generation[:] = 0
+        self.clock[0] = int(state.get("writes", 0))
+
+    def bump(self, slots: np.ndarray) -> None:
+        """``slots`` hold new data (or none): move their generations and the clock on."""
+        self.generation[slots] += 1
+        self.clock[0] += 1
 
     # -- queries ------------------------------------------------------------------------------
 
@@ -239,6 +254,8 @@ class _LaneStateView(LaneState):
         self.table = owner.table[sl]
         lo = int(owner.edges[lane])
         self.generation = owner.generation[lo : lo + self.total]
+        self.clock = owner.clock
+        self.clocked = owner.clocked  # views never write
         self._bind_columns()
 
     @property

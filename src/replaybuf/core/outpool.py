@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 # Below this, malloc serves requests from the heap anyway.
-_MIN_BYTES = 256 * 1024
+MIN_BYTES = 256 * 1024
 _MAX_BLOCKS = 8
 _MAX_TOTAL = 512 * 1024 * 1024
 
@@ -54,14 +54,14 @@ _entries: list[_Entry] = []
 
 def pooled(shape: tuple[int, ...], dtype: np.dtype) -> bool:
     """Whether :func:`empty` would serve this request from the pool."""
-    return not dtype.hasobject and math.prod(shape) * dtype.itemsize >= _MIN_BYTES
+    return not dtype.hasobject and math.prod(shape) * dtype.itemsize >= MIN_BYTES
 
 
 def empty(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
     """An uninitialised array like ``np.empty(shape, dtype)``, from a reused block if large."""
     dtype = np.dtype(dtype)
     nbytes = math.prod(shape) * dtype.itemsize
-    if nbytes < _MIN_BYTES or dtype.hasobject:
+    if nbytes < MIN_BYTES or dtype.hasobject:
         return np.empty(shape, dtype)
     with _lock:
         entry = next((e for e in _entries if e.block.nbytes >= nbytes and e.free()), None)

@@ -26,6 +26,7 @@ import numpy as np
 from replaybuf.batch import Batch
 from replaybuf.core import outpool as _outpool
 from replaybuf.core.backing import Backing
+from replaybuf.core.rowplan import compile_plan, schema_of
 
 Node: TypeAlias = "np.ndarray | dict[str, Node]"
 
@@ -43,32 +44,6 @@ def _castable(src: np.dtype, dst: np.dtype) -> bool:
         ok = dst.kind == "O" or (src.kind != "O" and np.can_cast(src, dst, "same_kind"))
         _cast_ok[key] = ok
     return ok
-
-
-_fast_ok: dict[tuple[np.dtype, np.dtype], int] = {}
-_NO, _YES, _IF_IN_RANGE = 0, 1, 2
-
-
-def _fast_cast(src: np.dtype, dst: np.dtype) -> int:
-    """How the fast path may write ``src`` values into a ``dst`` column.
-
-    ``_YES`` for safe casts and float narrowing (a Python float into a
-    float32 column), ``_IF_IN_RANGE`` for integer narrowing of a single
-    value, ``_NO`` otherwise (the full plan decides, and explains).
-    """
-    key = (src, dst)
-    code = _fast_ok.get(key)
-    if code is None:
-        if src.kind == "O" or dst.kind == "O":
-            code = _NO
-        elif np.can_cast(src, dst, "safe") or (src.kind == "f" and dst.kind == "f"):
-            code = _YES
-        elif src.kind in "iu" and dst.kind in "iu":
-            code = _IF_IN_RANGE
-        else:
-            code = _NO
-        _fast_ok[key] = code
-    return code
 
 
 def as_leaf(value: Any, path: str) -> np.ndarray:
@@ -142,8 +117,8 @@ class ColumnStorage:
         self.version = 0
         # key -> (column, row shape, dtype, scalar kinds) or nested dict: plan_row's lookup.
         self._schema: dict[str, Any] = {}
-        # (key order, rows) -> per-key specs, so a repeated layout is checked in one pass.
-        self._fast: dict[Any, list[tuple[Any, ...]]] = {}
+        # (key order, rows, skip) -> the compiled checker of that layout (None: never fast).
+        self._fast: dict[Any, Any] = {}
 
     # -- reading ------------------------------------------------------------------------------
 
@@ -212,82 +187,17 @@ class ColumnStorage:
         needs the full :meth:`plan` (new keys, missing keys, conversions, or
         an error to report). Never accepts what :meth:`plan` would reject.
         ``skip`` names top-level leaf columns the caller checks and writes itself.
+        The checker is compiled once per input layout (:mod:`replaybuf.core.rowplan`).
         """
-        keys = tuple(data)
-        specs = self._fast.get((keys, rows, skip))
-        if specs is None:
-            specs = self._fast_specs(keys, rows, skip)
-            if specs is None:
-                return None
-        assign: list[tuple[np.ndarray, Any]] = []
-        touched = len(skip)
-        # specs has one entry per key of data (built from the same key tuple).
-        for value, (column, shape, dtype, scalars, sub, bounds) in zip(  # noqa: B905
-            data.values(), specs
-        ):
-            if column is None and sub is None:
-                continue  # a skipped key
-            kind = type(value)
-            if kind is np.ndarray:
-                if sub is not None or value.shape != shape or dtype.hasobject:
-                    return None
-                if value.dtype is not dtype:
-                    code = _fast_cast(value.dtype, dtype)
-                    if code == _NO or (
-                        code == _IF_IN_RANGE
-                        and (rows is not None or not bounds[0] <= value <= bounds[1])
-                    ):
-                        return None
-            elif sub is not None:
-                if kind is Batch:
-                    inner = value.__dict__
-                elif kind is dict:
-                    inner = value
-                else:
-                    return None
-                if inner:
-                    count = _row_node(sub, inner, assign, rows)
-                    if count < 0:
-                        return None
-                    touched += count
-                continue
-            elif kind not in scalars or (kind is int and not _INT64_MIN <= value <= _INT64_MAX):
-                return None
-            assign.append((column, value))
-            touched += 1
-        if touched != self._leaf_count:
-            return None
-        return assign
-
-    def _fast_specs(
-        self, keys: tuple[str, ...], rows: int | None, skip: frozenset[str]
-    ) -> list[tuple[Any, ...]] | None:
-        """Per key of ``keys``: (column, expected shape, dtype, scalar types, nested schema).
-
-        A skipped key gets ``(None, None, None, frozenset(), None, None)``.
-        """
-        specs: list[tuple[Any, ...]] = []
-        if any(not isinstance(self._schema.get(key), tuple) for key in skip):
-            return None
-        for key in keys:
-            if key in skip:
-                specs.append((None, None, None, frozenset(), None, None))
-                continue
-            spec = self._schema.get(key)
-            if spec is None:
-                return None
-            if isinstance(spec, dict):
-                specs.append((None, None, None, frozenset(), spec, None))
-                continue
-            column, row_shape, dtype, scalars, bounds = spec
-            if rows is None:
-                specs.append((column, row_shape, dtype, scalars, None, bounds))
-            else:
-                specs.append((column, (rows, *row_shape), dtype, frozenset(), None, bounds))
-        if len(self._fast) > 64:
-            self._fast.clear()
-        self._fast[(keys, rows, skip)] = specs
-        return specs
+        layout = (tuple(data), rows, skip)
+        plan = self._fast.get(layout, _UNKNOWN)
+        if plan is _UNKNOWN:
+            if len(self._fast) > 64:
+                self._fast.clear()
+            plan = self._fast[layout] = compile_plan(
+                self._schema, layout[0], rows, skip, self._leaf_count
+            )
+        return None if plan is None else plan(data)
 
     def write(self, plan: WritePlan, slots: Any) -> None:
         """Carry out a plan at ``slots`` (an int, or an index array of ``rows`` slots)."""
@@ -341,7 +251,7 @@ class ColumnStorage:
         return _copy_tree(self.tree) if copy else _nested(self.tree)
 
     def _schema_changed(self) -> None:
-        self._schema = _schema_of(self.tree)
+        self._schema = schema_of(self.tree)
         self._fast.clear()
         self.version += 1
 
@@ -412,11 +322,7 @@ class ColumnStorage:
         return [arr for _, arr in _walk(self.tree, "") if id(arr) not in written]
 
 
-_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
-# Column kinds a Python scalar of each type may be written into as is (ints only
-# into int64 columns here: narrower ones need the range check of the full plan).
-_SCALAR_KINDS = {float: "fcO", int: "fcO", bool: "biufcO", str: "O"}
-_INT64 = np.dtype(np.int64)
+_UNKNOWN = object()  # a layout not compiled yet
 
 
 def _for_column(leaf: np.ndarray, column: np.ndarray) -> Any:
@@ -435,78 +341,6 @@ def _check_range(leaf: np.ndarray, dtype: np.dtype, path: str) -> None:
     if low < info.min or high > info.max:
         bad = low if low < info.min else high
         raise ValueError(f"key '{path}': value {bad} does not fit the column's dtype {dtype}")
-
-
-def _schema_of(node: dict[str, Node]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, column in node.items():
-        if isinstance(column, dict):
-            out[key] = _schema_of(column)
-        else:
-            scalars = frozenset(
-                t
-                for t, allowed in _SCALAR_KINDS.items()
-                if column.ndim == 1 and column.dtype.kind in allowed
-            )
-            if column.ndim == 1 and column.dtype == _INT64:
-                scalars = scalars | {int}
-            info = np.iinfo(column.dtype) if column.dtype.kind in "iu" else None
-            bounds = (int(info.min), int(info.max)) if info is not None else None
-            out[key] = (column, column.shape[1:], column.dtype, scalars, bounds)
-    return out
-
-
-def _row_node(
-    schema: dict[str, Any], data: Mapping[str, Any], assign: list[Any], rows: int | None
-) -> int:
-    """Leaves of ``data`` that fit existing columns as they are; -1 if any doesn't."""
-    touched = 0
-    for key, value in data.items():
-        spec = schema.get(key)
-        if spec is None:
-            return -1
-        kind = type(value)
-        if kind is np.ndarray:
-            if type(spec) is dict:
-                return -1
-            column, row_shape, dtype, _, bounds = spec
-            shape = value.shape
-            if rows is not None:
-                if not shape or shape[0] != rows:
-                    return -1
-                shape = shape[1:]
-            if shape != row_shape or dtype.hasobject:
-                return -1
-            if value.dtype is not dtype:
-                code = _fast_cast(value.dtype, dtype)
-                if code == _NO or (
-                    code == _IF_IN_RANGE
-                    and (rows is not None or not bounds[0] <= value <= bounds[1])
-                ):
-                    return -1
-        elif kind is Batch or kind is dict:
-            if type(spec) is not dict:
-                return -1
-            sub = value.__dict__ if kind is Batch else value
-            if sub:
-                inner = _row_node(spec, sub, assign, rows)
-                if inner < 0:
-                    return -1
-                touched += inner
-            continue
-        else:
-            if type(spec) is dict:
-                return -1
-            column, _, _, scalars, _ = spec
-            if (
-                rows is not None
-                or kind not in scalars
-                or (kind is int and not _INT64_MIN <= value <= _INT64_MAX)
-            ):
-                return -1
-        assign.append((column, value))
-        touched += 1
-    return touched
 
 
 def _walk(node: dict[str, Node], prefix: str) -> Iterator[tuple[str, np.ndarray]]:
@@ -528,8 +362,9 @@ def _gather(node: Node, index: Any) -> np.ndarray | Batch:
         return Batch._from_dict({k: _gather(v, index) for k, v in node.items()})
     if type(index) is np.ndarray:
         # take() is several times faster than fancy indexing for row gathers.
-        shape = index.shape + node.shape[1:]
-        if _outpool.pooled(shape, node.dtype):
+        # Columns are C-contiguous rows, so a row is strides[0] bytes.
+        if index.size * node.strides[0] >= _outpool.MIN_BYTES and not node.dtype.hasobject:
+            shape = index.shape + node.shape[1:]
             # mode="clip" avoids take's buffered path with out= (slots are in range)
             return node.take(index, axis=0, out=_outpool.empty(shape, node.dtype), mode="clip")
         return node.take(index, axis=0)

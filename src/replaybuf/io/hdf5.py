@@ -226,20 +226,16 @@ def _read(
         raise BufferFileError(f"{target}: lane capacities {capacities.tolist()} are invalid")
     maxsize = int(capacities.sum())
     state: dict[str, Any] = {
-        "lanes": _arrays(_group(f, "lanes"), "lanes", "biuf"),
+        "lanes": _part(_group(f, "lanes"), "lanes", "biuf"),
         "data": _read_tree(_group(f, "data"), maxsize, ""),
-        "rng": _arrays(_group(f, "rng"), "rng", "uif"),
+        "rng": _part(_group(f, "rng"), "rng", "uif"),
     }
     code = {"hindsight": {"compute_reward_fn": compute_reward_fn}}
     if version == 1:
         config, state["sampler"] = _config_v1(name, capacities, attrs, f, code)
     else:
         config = BufferConfig.from_attrs(capacities.tolist(), attrs, code)
-        sampler = _group(f, "sampler")
-        state["sampler"] = {
-            **{k: _plain(v) for k, v in sampler.attrs.items()},
-            **_arrays(sampler, "sampler", "biuf"),
-        }
+        state["sampler"] = _part(_group(f, "sampler"), "sampler", "biuf")
     return file_cls, config, state
 
 
@@ -305,8 +301,11 @@ def _group(parent: h5py.Group, name: str) -> h5py.Group:
     return group
 
 
-def _arrays(group: h5py.Group, where: str, kinds: str) -> dict[str, np.ndarray]:
-    return {key: _numeric(group.get(key), f"{where}/{key}", kinds) for key in group}
+def _part(group: h5py.Group, where: str, kinds: str) -> dict[str, Any]:
+    """A state part: its numbers from the attributes, its arrays from the datasets."""
+    part: dict[str, Any] = {k: _plain(v) for k, v in group.attrs.items()}
+    part.update((key, _numeric(group.get(key), f"{where}/{key}", kinds)) for key in group)
+    return part
 
 
 def _read_tree(group: h5py.Group, rows: int, prefix: str) -> dict[str, Any]:

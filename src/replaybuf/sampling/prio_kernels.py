@@ -75,6 +75,8 @@ def update_priorities(
     to the newer transition. Every entry is checked before the tree changes.
     ``mins`` is the min-tree, or empty.
 
+    ``generation`` holds the slots' generations (the write clock may follow).
+
     Returns ``(status, position, largest, smallest, stale)``: status 0 is
     success, 1 an index that holds no transition (and is not stale), 2 a
     value that is not finite; ``position`` is the first bad entry; largest

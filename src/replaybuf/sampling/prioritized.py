@@ -30,7 +30,7 @@ import numpy as np
 
 from replaybuf.core.segtree import SegmentTree
 from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec, empty_slots
-from replaybuf.sampling.stamps import generations_of, stamped
+from replaybuf.sampling.stamps import stamp_of, stamped
 
 __all__ = ["Prioritized", "PrioritizedSampler"]
 
@@ -134,7 +134,7 @@ class PrioritizedSampler(Sampler):
             return empty_slots(), {"weight": np.zeros(0)}
         u = self.ctx.streams.uniform(batch_size, stream=0)
         p_min = 0.0 if self.weight_norm else tree.min()
-        indices, generations = stamped(batch_size)
+        indices, generations = stamped(batch_size, int(self.ctx.lanes.clock[0]))
         weight = np.empty(batch_size, dtype=np.float64)
         status = _prio().draw_stamped(
             tree._sum,
@@ -158,7 +158,7 @@ class PrioritizedSampler(Sampler):
         return self._stamp(slots)
 
     def _stamp(self, slots: np.ndarray) -> np.ndarray:
-        indices, generations = stamped(slots.shape[0])
+        indices, generations = stamped(slots.shape[0], int(self.ctx.lanes.clock[0]))
         _prio().stamp(slots, self.ctx.lanes.generation, indices, generations)
         return indices
 
@@ -196,7 +196,7 @@ class PrioritizedSampler(Sampler):
         idx = index if type(index) is np.ndarray else np.asarray(index)
         if idx.dtype.kind not in "iu":
             raise TypeError(f"index must hold integers, got dtype {idx.dtype}")
-        known = generations_of(index) if generation is None else generation
+        stamp = stamp_of(index) if generation is None else None
         idx = np.ascontiguousarray(idx, dtype=np.int64).reshape(-1)
         torch = sys.modules.get("torch")
         if torch is not None and isinstance(new_weight, torch.Tensor):
@@ -204,16 +204,17 @@ class PrioritizedSampler(Sampler):
         error = np.ascontiguousarray(new_weight, dtype=np.float64).reshape(-1)
         if error.shape != idx.shape:
             raise ValueError(f"got {error.size} weights for {idx.size} indices")
-        if known is None:
-            known = _NO_GENERATIONS
-        else:
-            known = np.ascontiguousarray(known, dtype=np.int64).reshape(-1)
+        known = _NO_GENERATIONS
+        if generation is not None:
+            known = np.ascontiguousarray(generation, dtype=np.int64).reshape(-1)
             if known.shape != idx.shape:
                 raise ValueError(f"got {known.size} generations for {idx.size} indices")
         if idx.size == 0:
             return
         with self.ctx.lock:
             lanes, tree = self.ctx.lanes, self.weight
+            if stamp is not None and stamp.clock != lanes.clock[0]:
+                known = stamp.generation  # something was written since the sample: check
             status, bad, largest, smallest, stale = _prio().update_priorities(
                 tree._sum,
                 _NO_MINS if tree._min is None else tree._min,

@@ -2,40 +2,49 @@
 
 ``sample`` on a buffer that takes priority updates returns its indices as a
 plain ``int64`` array whose memory belongs to a :class:`StampedSlots`
-holder, which also keeps the generation of every sampled slot. When that very
-array comes back to ``update_weight`` (the usual ``update_weight(indices,
-td)``), the update knows exactly which transitions were sampled, and one
-for a slot rewritten since is ignored. Anything else (a slice, a copy, a
-tensor) is applied as it is: its generations are unknown.
+holder, which also keeps the generation of every sampled slot and the
+buffer's write clock at that moment. When that very array comes back to
+``update_weight`` (the usual ``update_weight(indices, td)``), the update
+knows exactly which transitions were sampled, and one for a slot rewritten
+since is ignored; if the clock did not move, nothing was rewritten and no
+slot needs checking. Anything else (a slice, a copy, a tensor) is applied as
+it is: its generations are unknown.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["StampedSlots", "generations_of", "stamped"]
+__all__ = ["StampedSlots", "stamp_of", "stamped"]
 
 
 class StampedSlots(np.ndarray):
-    """Owner of the memory of sampled indices; ``generation`` holds their generations."""
+    """Owner of the memory of sampled indices: their generations and the write clock."""
 
     generation: np.ndarray
+    clock: int
 
 
-def stamped(size: int) -> tuple[np.ndarray, np.ndarray]:
+_new = np.ndarray.__new__  # a holder must own its memory, so it is made directly
+_INT64 = np.dtype(np.int64)
+
+
+def stamped(size: int, clock: int) -> tuple[np.ndarray, np.ndarray]:
     """``(indices, generations)``: two empty int64 arrays of ``size``, linked as above."""
-    holder = StampedSlots((size,), dtype=np.int64)
-    holder.generation = np.empty(size, dtype=np.int64)
-    return holder.view(np.ndarray), holder.generation
+    holder = _new(StampedSlots, (size,), _INT64)
+    holder.generation = generations = np.empty(size, dtype=_INT64)
+    holder.clock = clock
+    return holder.view(np.ndarray), generations
 
 
-def generations_of(index: object) -> np.ndarray | None:
-    """The generations recorded for ``index`` when it was sampled, or None if unknown."""
-    base = getattr(index, "base", None)
-    if type(base) is not StampedSlots:
+def stamp_of(index: object) -> StampedSlots | None:
+    """The holder of ``index`` if it is the very array ``sample`` returned, else None."""
+    if type(index) is not np.ndarray:
         return None
-    assert isinstance(index, np.ndarray)
-    # Same shape and stride inside one buffer of that size: the same elements in order.
-    if index.shape != base.shape or index.strides != base.strides:
+    base = index.base
+    # A plain array whose base is a holder is a view made from the holder itself
+    # (views of that view have the view as base; slices of the holder keep its
+    # type): the same elements in the same order, if it has them all.
+    if type(base) is not StampedSlots or index.size != base.size:
         return None
-    return base.generation
+    return base
