@@ -189,9 +189,7 @@ class TianshouAPI(Library):
         # The spec's examples build info like this, a fresh array every step.
         return self._vec_add(buf, pool, n_envs, lambda: np.array([{}] * n_envs, dtype=object))
 
-    def _vec_add(
-        self, buf: Built, pool: Transitions, n_envs: int, info: Callable[[], Any]
-    ) -> Case:
+    def _vec_add(self, buf: Built, pool: Transitions, n_envs: int, info: Callable[[], Any]) -> Case:
         batch_cls = self.mod.Batch
         chunks = cycle(
             [pool.slice(s, s + n_envs) for s in range(0, len(pool) - n_envs + 1, n_envs)]
