@@ -8,7 +8,7 @@ reward columns. Before it, the whole input is checked (``plan``), so a
 refused add changes nothing; after it, the planned column assignments run
 and the sampler hears about the new slots.
 
-The *fast path* is ``ColumnStorage.plan_row``: for an input layout seen
+The *fast path* is ``ColumnStorage.row_plan``: for an input layout seen
 before it returns the same assignments as the full plan, or None, never
 accepting what the plan refuses (a property test holds it to that, with
 :attr:`LaneWriter.fast` switched off as the reference). The benchmarks show
@@ -29,6 +29,7 @@ from replaybuf.batch import Batch
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.lazy import kernels
+from replaybuf.core.rowplan import Plan
 from replaybuf.core.storage import ColumnStorage, as_leaf
 
 AddResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -37,10 +38,20 @@ _INT64 = np.dtype(np.int64)
 _F64 = np.dtype(np.float64)
 _BOOL = np.dtype(bool)
 _FLAG_KINDS = frozenset("biu")
+# Dtypes the compiled row scatter takes (numba has no float16, strings or objects).
+_SCATTER_DTYPES = frozenset(
+    np.dtype(t)
+    for t in (
+        *(bool, np.int8, np.int16, np.int32, np.int64),
+        *(np.uint8, np.uint16, np.uint32, np.uint64),
+        *(np.float32, np.float64, np.complex64, np.complex128),
+    )
+)
 _REQUIRED = frozenset({"obs", "act", "rew", "terminated", "truncated"})
 # Written by the commit step itself; "done" is derived there.
 _STEP_COLUMNS = ("terminated", "truncated", "done", "rew")
 _STEP_SET = frozenset(_STEP_COLUMNS)
+_UNKNOWN: Any = object()  # a layout not compiled yet
 _NO_BOOL = np.zeros(0, dtype=bool)
 _NO_FLOAT = np.zeros(0, dtype=np.float64)
 _LANE_0 = np.zeros(1, dtype=np.int64)
@@ -156,12 +167,18 @@ class LaneWriter:
         self.trims = config.save_only_last_obs or config.ignore_obs_next
         self.all_lanes = np.arange(lanes.num, dtype=np.int64)
         self.all_lanes.flags.writeable = False
-        # The fast path (plan_row, step columns written by the commit kernel); the
+        # The fast path (row_plan, step columns written by the commit kernel); the
         # property tests switch it off to compare against the general plan.
         self.fast = True
-        # (schema version, [terminated, truncated, done, rew] columns, rew dtype) or None.
-        self._step_columns: tuple[int, list[np.ndarray]] | None = None
-        self._commit_one: Callable[..., float] | None = None  # the kernel, once loaded
+        # As of the storage version _version: the [terminated, truncated, done, rew]
+        # columns (None: not in the kernel's layout) and the compiled fast checks by
+        # input layout (None: never fast).
+        self._version = -1
+        self._step_columns: list[np.ndarray] | None = None
+        self._plans: dict[Any, Plan | None] = {}
+        # The kernels, once loaded.
+        self._commit_one: Callable[..., float] | None = None
+        self._scatter: Callable[..., None] | None = None
 
     # -- entry --------------------------------------------------------------------------------
 
@@ -189,7 +206,7 @@ class LaneWriter:
         """The per-step path of a one-transition add, or None to take the general one.
 
         Taken for bool flags and a float reward when every other value fits its
-        column as it is (``plan_row``); the step columns are written by the
+        column as it is (``row_plan``); the step columns are written by the
         commit kernel.
         """
         term, trunc, rew = data.get("terminated"), data.get("truncated"), data.get("rew")
@@ -207,10 +224,16 @@ class LaneWriter:
             rew = float(rew)
         if self.trims:
             return None
-        step = self._step_cols()
+        if self._version != self.storage.version:
+            self._refresh()
+        step = self._step_columns
         if step is None:
             return None
-        assign = self.storage.plan_row(data, None, _STEP_SET)
+        keys = tuple(data)
+        plan = self._plans.get(keys, _UNKNOWN)
+        if plan is _UNKNOWN:
+            plan = self._compile(keys, keys, None)
+        assign = None if plan is None else plan(data)  # type: ignore[operator]
         if assign is None:
             return None
         commit = self._commit_one
@@ -223,7 +246,7 @@ class LaneWriter:
             *step, out,
         )  # fmt: skip
         slots = out[0]
-        slot = slots[0]
+        slot = out.item(0)
         for column, value in assign:
             column[slot] = value
         if self.notify is not None:
@@ -317,10 +340,16 @@ class LaneWriter:
         rows = lanes.shape[0]
         if rows == 0 or term.shape != (rows,) or trunc.shape != (rows,) or rew.shape != (rows,):
             return None
-        step = self._step_cols()
+        if self._version != self.storage.version:
+            self._refresh()
+        step = self._step_columns
         if step is None or step[3].dtype is not rew.dtype:
             return None
-        assign = self.storage.plan_row(data, rows, _STEP_SET)
+        layout = (tuple(data), rows)
+        plan = self._plans.get(layout, _UNKNOWN)
+        if plan is _UNKNOWN:
+            plan = self._compile(layout, layout[0], rows)
+        assign = None if plan is None else plan(data)  # type: ignore[operator]
         if assign is None:
             return None
         state = self.lanes
@@ -333,8 +362,19 @@ class LaneWriter:
         if status != 0:
             return None  # the general path raises the precise error
         slots = out[0]
+        scatter = self._scatter
+        if scatter is None:
+            scatter = self._scatter = kernels().scatter_rows
         for column, value in assign:
-            column[slots] = value
+            if (
+                column.ndim > 1
+                and value.dtype is column.dtype
+                and type(value) is np.ndarray
+                and column.dtype in _SCATTER_DTYPES
+            ):
+                scatter(column, slots, value)
+            else:
+                column[slots] = value
         if self.notify is not None:
             self.notify(slots)
         return slots, ret, out[1], out[2]
@@ -396,21 +436,24 @@ class LaneWriter:
             self.notify(slots)
         return slots
 
-    def _step_cols(self) -> list[np.ndarray] | None:
-        """The step columns the commit kernel writes, when they have the layout it needs."""
-        cached = self._step_columns
+    def _compile(self, layout: Any, keys: tuple[str, ...], rows: int | None) -> Plan | None:
+        if len(self._plans) > 64:  # inputs of ever new layouts: keep the cache small
+            self._plans.clear()
+        plan = self._plans[layout] = self.storage.row_plan(keys, rows, _STEP_SET)
+        return plan
+
+    def _refresh(self) -> None:
+        """The columns changed: find the step columns again and forget the compiled checks."""
         storage = self.storage
-        if cached is not None and cached[0] == storage.version:
-            return cached[1]
-        tree = storage.tree
-        columns = [tree.get(k) for k in _STEP_COLUMNS]
+        columns = [storage.tree.get(k) for k in _STEP_COLUMNS]
         ok = (
             all(type(c) is np.ndarray and c.ndim == 1 for c in columns)
             and all(c.dtype is _BOOL for c in columns[:3])  # type: ignore[union-attr]
             and columns[3].dtype.kind == "f"  # type: ignore[union-attr]
         )
-        self._step_columns = (storage.version, columns if ok else None)  # type: ignore[assignment]
-        return columns if ok else None  # type: ignore[return-value]
+        self._step_columns = columns if ok else None  # type: ignore[assignment]
+        self._plans.clear()
+        self._version = storage.version
 
     def _check_reserved(self, prepared: Mapping[str, Any]) -> None:
         taken = self.reserved.intersection(prepared)

@@ -328,3 +328,13 @@ def check_lane_ids(lanes: np.ndarray, num: int) -> int:
             return 2
         seen[j] = True
     return 0
+
+
+@njit(cache=True, nogil=True)
+def scatter_rows(column: np.ndarray, slots: np.ndarray, values: np.ndarray) -> None:
+    """``column[slots] = values`` for rows of two or more dimensions (same dtype).
+
+    NumPy's fancy assignment costs several times this for a few rows.
+    """
+    for r in range(slots.shape[0]):
+        column[slots[r]] = values[r]

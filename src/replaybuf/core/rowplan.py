@@ -21,7 +21,7 @@ import numpy as np
 
 from replaybuf.batch import Batch
 
-__all__ = ["compile_plan", "row_node", "schema_of"]
+__all__ = ["Plan", "compile_plan", "row_node", "schema_of"]
 
 Plan = Callable[[Mapping[str, Any]], "list[tuple[np.ndarray, Any]] | None"]
 

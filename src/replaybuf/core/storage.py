@@ -10,8 +10,8 @@ Writing is two-phase: :meth:`ColumnStorage.plan` checks a whole input
 against the columns and raises before anything changes (a new column is
 only described there); :meth:`ColumnStorage.write` allocates what the plan
 described and assigns, and cannot fail on shapes or dtypes.
-:meth:`ColumnStorage.plan_row` is the fast path of ``plan`` for a layout
-seen before: it returns the same assignments or None, never accepting what
+:meth:`ColumnStorage.row_plan` compiles the fast path of ``plan`` for one
+input layout: it returns the same assignments or None, never accepting what
 ``plan`` refuses.
 """
 
@@ -26,7 +26,7 @@ import numpy as np
 from replaybuf.batch import Batch
 from replaybuf.core import outpool as _outpool
 from replaybuf.core.backing import Backing
-from replaybuf.core.rowplan import compile_plan, schema_of
+from replaybuf.core.rowplan import Plan, compile_plan, schema_of
 
 Node: TypeAlias = "np.ndarray | dict[str, Node]"
 
@@ -115,10 +115,8 @@ class ColumnStorage:
         self._leaf_count = 0
         # Bumped whenever columns appear or are replaced (row views rebuild on it).
         self.version = 0
-        # key -> (column, row shape, dtype, scalar kinds) or nested dict: plan_row's lookup.
+        # key -> (column, row shape, dtype, scalar kinds) or nested dict: row_plan's lookup.
         self._schema: dict[str, Any] = {}
-        # (key order, rows, skip) -> the compiled checker of that layout (None: never fast).
-        self._fast: dict[Any, Any] = {}
 
     # -- reading ------------------------------------------------------------------------------
 
@@ -175,29 +173,20 @@ class ColumnStorage:
             plan.untouched = self._untouched(plan)
         return plan
 
-    def plan_row(
-        self,
-        data: Mapping[str, Any],
-        rows: int | None = None,
-        skip: frozenset[str] = frozenset(),
-    ) -> list[tuple[np.ndarray, Any]] | None:
-        """Fast check of one transition (or ``rows`` stacked ones) against existing columns.
+    def row_plan(
+        self, keys: tuple[str, ...], rows: int | None, skip: frozenset[str] = frozenset()
+    ) -> Plan | None:
+        """The fast check of inputs with exactly ``keys`` against the current columns.
 
-        Returns the ``(column, value)`` pairs to assign, or None when the data
-        needs the full :meth:`plan` (new keys, missing keys, conversions, or
-        an error to report). Never accepts what :meth:`plan` would reject.
-        ``skip`` names top-level leaf columns the caller checks and writes itself.
-        The checker is compiled once per input layout (:mod:`replaybuf.core.rowplan`).
+        The returned function takes one transition (or ``rows`` stacked ones)
+        and gives the ``(column, value)`` pairs to assign, or None when the
+        data needs the full :meth:`plan` (a conversion, an error to report);
+        it never accepts what :meth:`plan` would reject. None instead of a
+        function: no input of this layout can take the fast path. ``skip``
+        names top-level leaf columns the caller checks and writes itself. A
+        plan is good until :attr:`version` changes (:mod:`replaybuf.core.rowplan`).
         """
-        layout = (tuple(data), rows, skip)
-        plan = self._fast.get(layout, _UNKNOWN)
-        if plan is _UNKNOWN:
-            if len(self._fast) > 64:
-                self._fast.clear()
-            plan = self._fast[layout] = compile_plan(
-                self._schema, layout[0], rows, skip, self._leaf_count
-            )
-        return None if plan is None else plan(data)
+        return compile_plan(self._schema, keys, rows, skip, self._leaf_count)
 
     def write(self, plan: WritePlan, slots: Any) -> None:
         """Carry out a plan at ``slots`` (an int, or an index array of ``rows`` slots)."""
@@ -252,7 +241,6 @@ class ColumnStorage:
 
     def _schema_changed(self) -> None:
         self._schema = schema_of(self.tree)
-        self._fast.clear()
         self.version += 1
 
     def _plan_node(
@@ -320,9 +308,6 @@ class ColumnStorage:
     def _untouched(self, plan: WritePlan) -> list[np.ndarray]:
         written = {id(column) for column, _ in plan.assign}
         return [arr for _, arr in _walk(self.tree, "") if id(arr) not in written]
-
-
-_UNKNOWN = object()  # a layout not compiled yet
 
 
 def _for_column(leaf: np.ndarray, column: np.ndarray) -> Any:
