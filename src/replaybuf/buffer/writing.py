@@ -233,7 +233,7 @@ class LaneWriter:
         plan = self._plans.get(keys, _UNKNOWN)
         if plan is _UNKNOWN:
             plan = self._compile(keys, keys, None)
-        assign = None if plan is None else plan(data)  # type: ignore[operator]
+        assign = None if plan is None else plan(data)
         if assign is None:
             return None
         commit = self._commit_one
@@ -349,7 +349,7 @@ class LaneWriter:
         plan = self._plans.get(layout, _UNKNOWN)
         if plan is _UNKNOWN:
             plan = self._compile(layout, layout[0], rows)
-        assign = None if plan is None else plan(data)  # type: ignore[operator]
+        assign = None if plan is None else plan(data)
         if assign is None:
             return None
         state = self.lanes
