@@ -197,15 +197,21 @@ class Transform(ABC):
         return {}
 
 
-_SAMPLER_KINDS: dict[str, type[SamplerSpec]] = {}
-_TRANSFORM_KINDS: dict[str, type[TransformSpec]] = {}
-
-
 @dataclass(frozen=True)
 class _Spec:
-    """Common part of sampler and transform specs: a kind and persisted settings."""
+    """Common part of sampler and transform specs: a kind and persisted settings.
+
+    A subclass with a ``kind`` registers itself in its family's ``_kinds``, which
+    is how a file's ``sampler = "prioritized"`` finds its spec class.
+    """
 
     kind: ClassVar[str] = ""
+    _kinds: ClassVar[dict[str, type[_Spec]]]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.kind:
+            cls._kinds[cls.kind] = cls
 
     def settings(self) -> dict[str, Any]:
         """The settings a file records: every field not marked ``persist=False``."""
@@ -220,10 +226,7 @@ class _Spec:
 class SamplerSpec(_Spec):
     """Settings of a sampling strategy; :meth:`build` makes its sampler for one buffer."""
 
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        if cls.kind:
-            _SAMPLER_KINDS[cls.kind] = cls
+    _kinds: ClassVar[dict[str, type[_Spec]]] = {}
 
     def build(self, ctx: SamplerContext) -> Sampler:
         """The sampler of these settings for the buffer of ``ctx``."""
@@ -234,10 +237,7 @@ class SamplerSpec(_Spec):
 class TransformSpec(_Spec):
     """Settings of a batch transform; :meth:`build` makes it for one buffer."""
 
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        if cls.kind:
-            _TRANSFORM_KINDS[cls.kind] = cls
+    _kinds: ClassVar[dict[str, type[_Spec]]] = {}
 
     def build(self, ctx: SamplerContext) -> Transform:
         """The transform of these settings for the buffer of ``ctx``."""
@@ -249,7 +249,7 @@ class TransformSpec(_Spec):
 
 def sampler_spec(kind: str, settings: Mapping[str, Any]) -> SamplerSpec:
     """The spec of sampler ``kind`` with ``settings`` (from a file); ValueError if unknown."""
-    return _from_settings(_SAMPLER_KINDS, "sampler", kind, settings)  # type: ignore[return-value]
+    return _from_settings(SamplerSpec._kinds, "sampler", kind, settings)  # type: ignore[return-value]
 
 
 def transform_spec(
@@ -259,7 +259,7 @@ def transform_spec(
 
     ``code`` gives the fields a file does not hold (a reward function).
     """
-    spec = _from_settings(_TRANSFORM_KINDS, "transform", kind, settings, code or {})
+    spec = _from_settings(TransformSpec._kinds, "transform", kind, settings, code or {})
     return spec  # type: ignore[return-value]
 
 
