@@ -602,7 +602,11 @@ class ComposedReplayBuffer:
 
     @classmethod
     def from_state(cls: type[_B], config: BufferConfig, state: Mapping[str, Any]) -> _B:
-        """A buffer of ``config`` holding ``state``; raises (naming the field) if they disagree."""
+        """A buffer of ``config`` holding ``state``; raises (naming the field) if they disagree.
+
+        Column leaves may be arrays or array sources with ``read_direct(out)``
+        (h5py datasets), which are read straight into the buffer's memory.
+        """
         buf = cls.from_config(config)
         for part in ("lanes", "data", "rng", "sampler"):
             if part not in state:
@@ -615,8 +619,8 @@ class ComposedReplayBuffer:
         if taken:
             raise ValueError(f"columns {sorted(taken)} collide with the sampler's batch keys")
         buf._lanes.load_state_dict(state["lanes"])
-        whole.check_columns(data, buf._lanes)
-        buf._storage.load_columns(data)
+        buf._storage.load_columns(data)  # a fresh buffer: checked now, dropped if refused
+        whole.check_columns(buf._storage.tree, buf._lanes)
         buf._streams.load_state_dict(state["rng"])
         buf.sampler.load_state_dict(state["sampler"])
         buf.sampler.check_loaded()

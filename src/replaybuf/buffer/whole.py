@@ -98,6 +98,13 @@ def lane_state_of_data(capacity: int, done: np.ndarray, rew: np.ndarray) -> dict
     }
 
 
+def _array_like(value: Any) -> bool:
+    """An array, or an array source (an h5py dataset) with a shape and a dtype."""
+    return isinstance(value, np.ndarray) or (
+        hasattr(value, "read_direct") and hasattr(value, "shape") and hasattr(value, "dtype")
+    )
+
+
 def check_columns(tree: Mapping[str, Any], lanes: LaneState) -> None:
     """A non-empty buffer must hold its transitions' columns, consistent with each other."""
     stored = lanes.stored_ranges()
@@ -130,6 +137,6 @@ def check_tree_rows(tree: Mapping[str, Any], rows: int, prefix: str = "") -> Non
         path = prefix + key
         if isinstance(value, Mapping):
             check_tree_rows(value, rows, path + "/")
-        elif not isinstance(value, np.ndarray) or value.ndim == 0 or value.shape[0] != rows:
+        elif not _array_like(value) or len(value.shape) == 0 or value.shape[0] != rows:
             shape = getattr(value, "shape", None)
             raise ValueError(f"column '{path}' has shape {shape}; every column needs {rows} rows")

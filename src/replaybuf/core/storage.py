@@ -209,9 +209,11 @@ class ColumnStorage:
                 column[slots] = None if column.dtype.kind == "O" else 0
 
     def load_columns(self, tree: Mapping[str, Any]) -> None:
-        """Replace every column by a copy of ``tree``'s (checked arrays of ``capacity`` rows).
+        """Replace every column by a copy of ``tree``'s (checked, ``capacity`` rows each).
 
-        The copies are allocated through the backing; the old columns are released.
+        Leaves are arrays, or array sources with ``read_direct(out)`` (h5py
+        datasets), read straight into the new column. The copies are allocated
+        through the backing; the old columns are released.
         """
         for path, _ in list(self.leaves()):
             self.backing.release("columns/" + path)
@@ -226,8 +228,11 @@ class ColumnStorage:
             if isinstance(value, Mapping):
                 out[key] = self._copy_node(value, path + "/")
                 continue
-            arr = self.backing.allocate("columns/" + path, value.shape, value.dtype)
-            arr[...] = value
+            arr = self.backing.allocate("columns/" + path, tuple(value.shape), value.dtype)
+            if isinstance(value, np.ndarray):
+                arr[...] = value
+            else:
+                value.read_direct(arr)
             out[key] = arr
         return out
 

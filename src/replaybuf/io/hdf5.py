@@ -184,17 +184,20 @@ def load(
         f = h5py.File(target, "r")
     except OSError as exc:
         raise BufferFileError(f"{target} is not a readable HDF5 file ({exc})") from None
-    try:
-        with f:
+    with f:
+        try:
             file_cls, config, state = _read(cls, f, target, compute_reward_fn)
-    except BufferFileError:
-        raise
-    except (KeyError, OSError, ValueError, TypeError, RuntimeError, AttributeError) as exc:
-        raise BufferFileError(f"{target} is damaged or incomplete: {exc}") from None
-    try:
-        return file_cls.from_state(config, state)
-    except (ValueError, TypeError, KeyError) as exc:
-        raise BufferFileError(f"{target} holds an inconsistent buffer: {exc}") from None
+        except BufferFileError:
+            raise
+        except (KeyError, OSError, ValueError, TypeError, RuntimeError, AttributeError) as exc:
+            raise BufferFileError(f"{target} is damaged or incomplete: {exc}") from None
+        try:
+            # Numeric columns are still datasets: they are read into the new buffer here.
+            return file_cls.from_state(config, state)
+        except OSError as exc:
+            raise BufferFileError(f"{target} is damaged or incomplete: {exc}") from None
+        except (ValueError, TypeError, KeyError) as exc:
+            raise BufferFileError(f"{target} holds an inconsistent buffer: {exc}") from None
 
 
 def _read(
@@ -329,8 +332,10 @@ def _read_tree(group: h5py.Group, rows: int, prefix: str) -> dict[str, Any]:
         elif kind == "unicode":
             arr = np.char.decode(_numeric(item, path, "S"), "utf-8")
         else:
-            arr = _numeric(item, path, "biufc")
-        if arr.ndim == 0 or arr.shape[0] != rows:
+            if item.dtype.kind not in "biufc":
+                raise BufferFileError(f"'{path}' has unsupported dtype {item.dtype}")
+            arr = item  # read later, straight into the buffer's column
+        if len(arr.shape) == 0 or arr.shape[0] != rows:
             raise BufferFileError(f"column '{path}' has {arr.shape[:1]} rows, expected {rows}")
         tree[key] = arr
     return tree
