@@ -37,6 +37,9 @@ FACES = {
 # One transition's value of each key, in the forms users pass (some refused).
 _SCALAR_FLAGS = [False, True, np.array(False), np.array(True), 0, np.int64(1), "yes", 1.5]
 _SCALAR_REWARDS = [1.0, -2.5, np.array(0.5), np.float32(2.0), 3, True, np.array([1.0, 2.0]), "r"]
+# Numbers at the edges of float32/float16 columns: overflow (refused), underflow and
+# rounding (accepted), NaN and infinities (stored as given).
+_EDGE_FLOATS = [1e300, -3.5e38, 3.4e38, 1e-50, 1e-40, float("nan"), float("inf"), 7e4, 65519.0]
 _SCALAR_ACTS = [0, 7, np.array(3), np.int8(2), 2**40, 1.5, np.array([1, 2]), None]
 _OBS = [
     np.zeros(2, np.float32),
@@ -46,8 +49,29 @@ _OBS = [
     np.zeros((2, 1), np.float32),
     [1.0, 2.0],
     5,
+    np.zeros(2, np.float16),
+    np.array([1e300, 0.0]),
+    np.array([1e-50, -3.5e38]),
+    np.array([np.nan, -np.inf]),
+    np.array([7e4, 1.0]),
 ]
-_INFOS = [{}, {"t": 1}, {"t": 2.5}, {"u": 1}, Batch(), {"t": np.array([1, 2])}, None]
+_INFOS = [
+    {},
+    {"t": 1},
+    {"t": 2.5},
+    {"u": 1},
+    Batch(),
+    {"t": np.array([1, 2])},
+    None,
+    {"t": np.float32(1.0)},
+    {"t": np.float16(1.0)},
+    {"t": 1e300},
+    {"t": 7e4},
+    {"t": 70000},
+    {"t": "text"},
+    {"t": "a\0b"},
+    {"t": b"bytes"},
+]
 
 
 def _single(draw: Any, usual: dict[str, Any]) -> dict[str, Any]:
@@ -55,13 +79,15 @@ def _single(draw: Any, usual: dict[str, Any]) -> dict[str, Any]:
     if draw(st.integers(0, 3)):
         data = dict(usual)
         data["act"] = draw(st.integers(0, 5))
-        data["rew"] = draw(st.floats(-3, 3))
+        data["rew"] = draw(st.floats(-3, 3) | st.sampled_from(_EDGE_FLOATS))
+        if draw(st.integers(0, 4)) == 0:
+            data["obs"] = np.full(2, draw(st.sampled_from(_EDGE_FLOATS)))
         data["terminated"] = draw(st.booleans())
         return data
     data = {
         "obs": draw(st.sampled_from(_OBS)),
         "act": draw(st.sampled_from(_SCALAR_ACTS)),
-        "rew": draw(st.sampled_from(_SCALAR_REWARDS)),
+        "rew": draw(st.sampled_from(_SCALAR_REWARDS + _EDGE_FLOATS)),
         "terminated": draw(st.sampled_from(_SCALAR_FLAGS)),
         "truncated": draw(st.sampled_from(_SCALAR_FLAGS[:4])),
     }
@@ -81,7 +107,7 @@ def _rows(draw: Any, n: int, usual: dict[str, Any]) -> dict[str, Any]:
     """Mostly the ``usual`` layout with new values, sometimes anything."""
     if draw(st.integers(0, 3)):
         return {k: (v[:n] if isinstance(v, np.ndarray) else v) for k, v in usual.items()} | {
-            "rew": np.full(n, draw(st.floats(-3, 3))),
+            "rew": np.full(n, draw(st.floats(-3, 3) | st.sampled_from(_EDGE_FLOATS))),
             "terminated": np.array([draw(st.booleans()) for _ in range(n)]),
         }
     rows = n if draw(st.integers(0, 5)) else n + 1  # sometimes the wrong row count
@@ -96,11 +122,17 @@ def _rows(draw: Any, n: int, usual: dict[str, Any]) -> dict[str, Any]:
     if draw(st.booleans()) and kinds == "bool":
         term[0] = True
     rew_dtype = draw(st.sampled_from([np.float64, np.float32, np.int64]))
-    obs_dtype = draw(st.sampled_from([np.float32, np.float64, np.int16]))
+    obs_dtype = draw(st.sampled_from([np.float32, np.float64, np.int16, np.float16]))
+    scale = draw(st.sampled_from([1, 1, 1, *_EDGE_FLOATS]))
+    with np.errstate(all="ignore"):
+        obs = np.ones((rows, 2), obs_dtype) * draw(st.integers(-3, 3))
+        if obs.dtype.kind == "f":
+            obs = obs * np.array(scale, obs_dtype)
+        rew = np.ones(rows, rew_dtype) * (draw(st.sampled_from([1, *_EDGE_FLOATS])) if rew_dtype != np.int64 else 1)
     data: dict[str, Any] = {
-        "obs": np.ones((rows, 2), obs_dtype) * draw(st.integers(-3, 3)),
+        "obs": obs,
         "act": np.arange(rows, dtype=draw(st.sampled_from([np.int64, np.int32, np.float64]))),
-        "rew": np.ones(rows, rew_dtype),
+        "rew": rew.astype(rew_dtype) if rew_dtype == np.int64 else rew,
         "terminated": term,
         "truncated": np.zeros(rows, bool),
         "info": draw(
@@ -119,7 +151,7 @@ def _outcome(buf: Any, data: dict[str, Any], ids: Any) -> Any:
         result = buf.add(Batch(data) if isinstance(data, dict) else data, buffer_ids=ids)
     except Exception as exc:  # the comparison is the point
         return type(exc), str(exc)
-    return [np.asarray(part).tolist() for part in result]
+    return [repr(np.asarray(part).tolist()) for part in result]  # repr: NaN equals NaN
 
 
 _USUAL_ONE = {

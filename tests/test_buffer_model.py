@@ -91,6 +91,7 @@ class BufferMachine(RuleBasedStateMachine):
     ) -> None:
         if kind in PLAIN_KINDS:
             lanes = 1
+        stack_num = min(stack_num, capacity)  # a longer stack than a lane is refused
         opts = dict(
             stack_num=stack_num,
             ignore_obs_next=ignore_obs_next,

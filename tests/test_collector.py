@@ -17,42 +17,17 @@ gym = pytest.importorskip("gymnasium")  # the "gym" (or "test") extra
 
 from gymnasium.vector import AutoresetMode  # noqa: E402
 
-from _envs import CounterEnv, CyclingPolicy, env_log, make_counter_vec  # noqa: E402
+from _envs import (  # noqa: E402
+    CounterEnv,
+    CyclingPolicy,
+    assert_matches_log,
+    env_log,
+    episodes_of,
+    lane_rows,
+    make_counter_vec,
+)
 
 MODES = [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP, AutoresetMode.DISABLED]
-
-
-def lane_rows(buf: Any, lane: int) -> Any:
-    """Every stored transition of one lane, oldest first."""
-    view = buf.buffers[lane] if buf.buffer_num > 1 else buf
-    return view[:]
-
-
-def assert_matches_log(rows: Any, log: list[dict[str, Any]]) -> None:
-    """The stored transitions are the emitted ones, one by one."""
-    assert len(rows) == len(log)
-    np.testing.assert_array_equal(rows.obs, np.stack([e["obs"] for e in log]))
-    np.testing.assert_array_equal(rows.obs_next, np.stack([e["obs_next"] for e in log]))
-    np.testing.assert_array_equal(rows.act, [e["act"] for e in log])
-    np.testing.assert_allclose(rows.rew, [e["rew"] for e in log])
-    np.testing.assert_array_equal(rows.terminated, [e["terminated"] for e in log])
-    np.testing.assert_array_equal(rows.truncated, [e["truncated"] for e in log])
-    np.testing.assert_array_equal(rows.done, rows.terminated | rows.truncated)
-    # The info stored with a transition is that step's info (not the reset's).
-    np.testing.assert_array_equal(rows.info.t, [e["t"] for e in log])
-    assert rows.info._t.all()
-
-
-def episodes_of(log: list[dict[str, Any]]) -> list[tuple[float, int]]:
-    """(return, length) of each finished episode in an env's log."""
-    out, ret, n = [], 0.0, 0
-    for e in log:
-        ret += e["rew"]
-        n += 1
-        if e["terminated"] or e["truncated"]:
-            out.append((ret, n))
-            ret, n = 0.0, 0
-    return out
 
 
 # -- transitions, one by one -------------------------------------------------------------------

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 import replaybuf
+from _reseal import reseal
 from _state import assert_states_equal
 from replaybuf import (
     Batch,
@@ -334,9 +335,16 @@ def test_reference_save_hdf5_output_is_refused(
     _assert_refused(path, "not a replaybuf")
 
 
-def _edit(path: Path, fn: Any) -> Path:
+def _edit(path: Path, fn: Any, seal: bool = True) -> Path:
+    """Apply ``fn`` to the open file; then, by default, forge its checksums again so that
+    the check under test, not the checksum, is what must refuse it."""
     with h5py.File(path, "a") as f:
         fn(f)
+    if seal:
+        try:
+            reseal(path)
+        except BufferFileError:
+            pass  # not even a structure a checksum could cover: refused anyway
     return path
 
 

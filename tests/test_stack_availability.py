@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from replaybuf import ReplayBuffer, VectorReplayBuffer
@@ -36,6 +36,7 @@ def _stack_by_prev(buf: ReplayBuffer, slot: int, stack_num: int) -> list[int]:
 def test_available_matches_definition(
     lanes: int, cap: int, stack_num: int, steps: list[tuple[list[int], int, list[bool]]]
 ) -> None:
+    assume(stack_num <= cap)  # a stack longer than a lane is refused
     if lanes == 1:
         buf: ReplayBuffer = ReplayBuffer(cap, stack_num=stack_num, sample_avail=True)
     else:
@@ -82,6 +83,7 @@ def test_available_matches_definition(
 def test_obs_next_stack_is_the_stack_at_next(
     lanes: int, cap: int, stack_num: int, ends: list[bool]
 ) -> None:
+    assume(stack_num <= cap)  # a stack longer than a lane is refused
     buf = VectorReplayBuffer(lanes * cap, lanes, stack_num=stack_num, ignore_obs_next=True)
     for t, end in enumerate(ends):
         lane = t % lanes

@@ -42,12 +42,34 @@ Info.
     sub-environment, each key ``k`` paired with a boolean mask ``_k`` that says
     which rows hold it. The collector stores every numeric or boolean entry
     (nested dicts too) *together with its mask*, rows selected for the
-    environments that stepped; entries of other types (objects, strings) and
-    ``final_obs``/``final_info`` themselves are dropped. A key that is absent
-    in one step reads as zeros with its mask ``False`` there (the buffer
-    zero-fills columns a write does not carry), so ``info._k`` always tells
-    whether ``info.k`` is real. A single ``Env``'s info is batched the same
-    way. Pass ``store_info=False`` to store no info at all.
+    environments that stepped; ``final_obs``/``final_info`` themselves are not
+    stored. A key that is absent in one step reads as zeros with its mask
+    ``False`` there (the buffer zero-fills columns a write does not carry), so
+    ``info._k`` always tells whether ``info.k`` is real. A single ``Env``'s
+    info is batched the same way. Pass ``store_info=False`` to store no info
+    at all.
+
+    A value that cannot be stored for a step is never stored as real:
+
+    - an entry that is not a numeric or boolean array with a row per
+      environment (objects, strings, ``None``, a nested dict with nothing
+      numeric in it) is dropped *with its mask*, so it reads as an absent key:
+      zeros, mask ``False`` (a ``_k`` counts as the mask of ``k`` only where
+      the info holds ``k``);
+    - ``SAME_STEP``: the rows that ended take their values from
+      ``final_info``; where ``final_info`` lacks the key, or holds it in a
+      layout that differs from the top level's (another shape, a dict against
+      an array), the step's own value is unknown, so those rows are zeroed
+      and their mask is ``False``. Differing dtypes are promoted, not cast
+      down;
+    - a value the buffer refuses (its shape or dtype does not fit the column
+      that the key's first stored value made, e.g. a float where ints were
+      stored) makes the collector store that step's transitions *without any
+      info*: every info column, every mask included, reads zero/``False`` for
+      them, and a ``RuntimeWarning`` names the refused value. If the buffer
+      refuses the transitions without info too (a malformed observation or
+      reward), nothing of the step is stored and the error escapes (see
+      *Failures*).
 
 Counting.
     ``collect(n_step=N)`` stops after the step in which at least ``N``
@@ -72,7 +94,48 @@ Counting.
 Episode statistics.
     The collector keeps each sub-environment's running return and length
     between calls, so an episode that spans several ``collect()`` calls is
-    reported once, whole, by the call in which it ends.
+    reported once, whole, by the call in which it ends. The returns and
+    lengths reported are the collector's own count of the steps it stored
+    since the environment's reset, not the buffer's (see *Failures* for where
+    the two differ).
+
+Failures.
+    When an exception escapes ``collect()`` once it has begun (an environment
+    whose ``step`` or ``reset`` raises, an observation, reward or action the
+    buffer or the vector environment refuses, a failing policy, a
+    ``KeyboardInterrupt``), the environments are in an unknown state: a
+    vector environment may have stepped some sub-environments and not others,
+    and the step in flight was not stored. The collector is then marked as
+    needing a reset, and the next ``collect()`` starts with a fresh reset of
+    every environment (as ``reset_before_collect=True`` would; the buffer
+    keeps its content). So it never stores a transition from the stale
+    observation, nor one of the unstored step's successors. The failed call
+    stored only whole transitions that happened (the buffer refuses an add
+    as a whole), in the order they happened.
+
+    What carries over and what does not:
+
+    - the per-environment state (observation, info, running returns and
+      lengths, pending ``NEXT_STEP`` autoresets) is reset with the
+      environments: an episode cut by the exception is never reported, and
+      the first episode after the reset is counted from that reset only;
+    - the lifetime counters ``collect_step`` and ``collect_episode`` include
+      what the failed call stored (they count what went into the buffer),
+      and ``collect_time`` its time; the episodes that ended in the failed
+      call before the exception are stored but reported in no
+      :class:`CollectStats` (the call returned none);
+    - the buffer is append-only: the last stored transition of an episode cut
+      by the exception stays not done, and the buffer has no way to end a
+      lane's episode without storing a transition. So in the buffer, a cut
+      episode runs on into the episode that follows in its lane
+      (``next()``/``prev()``, frame stacks and the episode return and length
+      that ``add`` returns join them), exactly as after :meth:`Collector.
+      reset_env` in the middle of an episode. The collector says which lanes
+      were cut: a ``RuntimeWarning`` and :attr:`CollectStats.cut_lanes` of the
+      call that resets.
+
+    Invalid arguments to ``collect()`` are refused before anything happens and
+    need no reset.
 """
 
 from __future__ import annotations
@@ -131,6 +194,12 @@ class CollectStats:
         Wall-clock seconds the call took.
     steps_per_s:
         ``n_collected_steps / collect_time``.
+    cut_lanes:
+        Lanes whose episode under way in the buffer was cut off by the reset
+        this call began with (``reset_before_collect=True``, or the reset
+        after an exception ended the previous call): their last stored
+        transition is not done, so the buffer joins that episode to the one
+        that follows in the lane (see the module documentation, *Failures*).
     """
 
     n_collected_steps: int
@@ -143,10 +212,16 @@ class CollectStats:
     lens_std: float
     collect_time: float
     steps_per_s: float
+    cut_lanes: tuple[int, ...] = ()
 
     @classmethod
     def from_episodes(
-        cls, n_steps: int, returns: list[float], lens: list[int], collect_time: float
+        cls,
+        n_steps: int,
+        returns: list[float],
+        lens: list[int],
+        collect_time: float,
+        cut_lanes: tuple[int, ...] = (),
     ) -> CollectStats:
         """Build the statistics from the raw per-episode numbers."""
         rets = np.asarray(returns, dtype=np.float64)
@@ -163,6 +238,7 @@ class CollectStats:
             lens_std=float(lengths.std()) if some else float("nan"),
             collect_time=float(collect_time),
             steps_per_s=float(n_steps / collect_time) if collect_time > 0 else float("nan"),
+            cut_lanes=tuple(int(j) for j in cut_lanes),
         )
 
 
@@ -253,6 +329,8 @@ class Collector:
             isinstance(env, gym.vector.VectorEnv) and getattr(env.unwrapped, "copy", True) is False
         )
         self._all_ids = np.arange(self.env_num, dtype=np.int64)
+        # True until the environments are reset, and again after a collect() that raised.
+        self._needs_reset = True
         self._obs: Any = None
         self._info: dict[str, Any] = {}
         self._pending = np.zeros(self.env_num, dtype=bool)
@@ -304,23 +382,45 @@ class Collector:
             transition is not marked done, so the buffer will join it to the
             episode that follows in the same lane.
         """
-        cut = np.flatnonzero(self._ep_len > 0)
-        if cut.size:
+        self._reset_envs(seed, options, "reset_env()")
+
+    def _reset_envs(
+        self,
+        seed: int | None,
+        options: dict[str, Any] | None,
+        cause: str,
+        advise: bool = True,
+    ) -> tuple[int, ...]:
+        """Reset the environments and every per-environment state; return the lanes cut off.
+
+        ``cause`` starts the warning about cut episodes (``advise``: with what
+        to do instead), which points at the caller of the public method that
+        called this one.
+        """
+        cut = tuple(int(j) for j in np.flatnonzero(self._ep_len > 0))
+        if cut:
+            advice = " (reset the buffer too, or finish the episodes first)" if advise else ""
             warnings.warn(
-                f"reset_env() cuts off the episodes under way in lanes {cut.tolist()}: their "
-                "last stored transitions are not marked done, so the buffer joins them to the "
-                "episodes that follow (reset the buffer too, or finish the episodes first)",
+                f"{cause} cuts off the episodes under way in lanes {list(cut)}: their last "
+                "stored transitions are not marked done, so the buffer joins them to the "
+                f"episodes that follow{advice}",
                 RuntimeWarning,
-                stacklevel=2,
+                stacklevel=3,
             )
+        # Forgotten before the reset: a reset that raises must not leave them for later
+        # (nor report the same cut twice). Until it succeeds, the envs are in no known state.
+        self._needs_reset = True
+        self._obs, self._info = None, {}
+        self._pending[:] = False
+        self._ep_rew[:] = 0.0
+        self._ep_len[:] = 0
         obs, info = self._env.reset(seed=seed, options=options)
         if seed is not None:
             self._env.action_space.seed(seed)
         self._obs = _copy_tree(obs) if self._copy_obs else obs
         self._info = info
-        self._pending[:] = False
-        self._ep_rew[:] = 0.0
-        self._ep_len[:] = 0
+        self._needs_reset = False
+        return cut
 
     def close(self) -> None:
         """Close the environment."""
@@ -348,7 +448,9 @@ class Collector:
         random:
             Act uniformly at random instead of asking the policy.
         reset_before_collect:
-            Reset the environments first (they are reset anyway if they never were).
+            Reset the environments first (they are reset anyway if they never
+            were, or if the previous call raised: see the module documentation,
+            *Failures*).
         progress:
             Show a tqdm progress bar (needs tqdm: ``pip install "replaybuf[gym]"``).
 
@@ -356,6 +458,14 @@ class Collector:
         -------
         CollectStats
             Counts, per-episode returns and lengths, and timing of this call.
+
+        Warns
+        -----
+        RuntimeWarning
+            When the reset this call begins with cuts off episodes under way in
+            the buffer (their lanes are also in ``CollectStats.cut_lanes``), or
+            when the buffer refused a step's info and the step was stored
+            without it.
         """
         if (n_step is None) == (n_episode is None):
             raise ValueError(
@@ -368,30 +478,40 @@ class Collector:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         bar = _progress_bar(n_step if n_step is not None else n_episode, n_step is None, progress)
         start = time.perf_counter()
-        if reset_before_collect or self._obs is None:
-            self.reset_env()
+        tally = _Tally()
+        cut: tuple[int, ...] = ()
         try:
+            if self._needs_reset:
+                cut = self._reset_envs(
+                    None,
+                    None,
+                    "collect() resets the environments after the exception that interrupted "
+                    "the previous collection, which",
+                    advise=False,
+                )
+            elif reset_before_collect:
+                cut = self._reset_envs(None, None, "collect(reset_before_collect=True)")
             if n_step is not None:
-                steps, returns, lens = self._run(int(n_step), None, random, bar)
+                self._run(int(n_step), None, random, bar, tally)
             else:
                 assert n_episode is not None
-                try:
-                    steps, returns, lens = self._run(
-                        None, self._quotas(int(n_episode)), random, bar
-                    )
-                except BaseException:
-                    self._obs = None  # some envs are inside unstored episodes: reset next time
-                    raise
+                self._run(None, self._quotas(int(n_episode)), random, bar, tally)
                 # Discarded steps left some environments inside episodes the buffer lacks.
                 self.reset_env()
+        except BaseException:
+            # The environments may have moved past what was stored (or be half-stepped):
+            # the next collect() starts from a fresh reset (see "Failures").
+            self._needs_reset = True
+            raise
         finally:
             if bar is not None:
                 bar.close()
-        elapsed = time.perf_counter() - start
-        self.collect_step += steps
-        self.collect_episode += len(returns)
-        self.collect_time += elapsed
-        return CollectStats.from_episodes(steps, returns, lens, elapsed)
+            elapsed = time.perf_counter() - start
+            # The lifetime counters count what went into the buffer, even if the call raised.
+            self.collect_step += tally.steps
+            self.collect_episode += len(tally.returns)
+            self.collect_time += elapsed
+        return CollectStats.from_episodes(tally.steps, tally.returns, tally.lens, elapsed, cut)
 
     def _quotas(self, n_episode: int) -> np.ndarray:
         """Episodes each environment contributes: even shares, under-way episodes first."""
@@ -419,15 +539,19 @@ class Collector:
         return act
 
     def _run(
-        self, n_step: int | None, quota: np.ndarray | None, random: bool, bar: Any
-    ) -> tuple[int, list[float], list[int]]:
-        """The collection loop; returns (stored steps, episode returns, episode lengths)."""
+        self, n_step: int | None, quota: np.ndarray | None, random: bool, bar: Any, tally: _Tally
+    ) -> None:
+        """The collection loop; counts the stored steps and ended episodes into ``tally``.
+
+        ``tally`` is updated as the loop goes, so that it is right when the
+        loop raises. What can fail in a step happens before its ``add`` (which
+        stores all of the step or nothing): the running statistics never lag
+        behind the buffer.
+        """
         env, buffer, mode = self._env, self.buffer, self._mode
         all_ids = self._all_ids
         active = np.ones(self.env_num, dtype=bool) if quota is None else quota > 0
-        returns: list[float] = []
-        lens: list[int] = []
-        steps = 0
+        returns, lens = tally.returns, tally.lens
         while True:
             obs = self._obs
             act = self._actions(obs, random)
@@ -437,7 +561,12 @@ class Collector:
             rew = np.asarray(rew)
             term = np.asarray(term, dtype=bool)
             trunc = np.asarray(trunc, dtype=bool)
+            _check_step(rew, term, trunc, self.env_num)
             done = term | trunc
+            rew_total = np.asarray(
+                rew.reshape(self.env_num, -1).sum(axis=1) if rew.ndim > 1 else rew,
+                dtype=np.float64,
+            )
             # Rows that are real transitions of an episode this buffer is recording.
             valid = ~self._pending
             store = valid & active
@@ -462,10 +591,9 @@ class Collector:
                     "obs_next": _take(true_next, rows),
                     "info": _numeric_info(step_info, rows, self.env_num) if self.store_info else {},
                 }
-                buffer.add(batch, buffer_ids=ids)
-                steps += int(ids.size)
+                _add_steps(buffer, batch, ids)
+                tally.steps += int(ids.size)
             # Running statistics of the episodes being stored (not of discarded ones).
-            rew_total = rew.reshape(self.env_num, -1).sum(axis=1) if rew.ndim > 1 else rew
             self._ep_rew[store] += rew_total[store]
             self._ep_len[store] += 1
             ended = done & valid
@@ -493,16 +621,56 @@ class Collector:
                 bar.update(ids.size if quota is None else len(returns) - finished_before)
             if quota is None:
                 assert n_step is not None
-                if steps >= n_step:
+                if tally.steps >= n_step:
                     break
             elif not active.any():
                 break
-        return steps, returns, lens
 
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(env_num={self.env_num}, autoreset={self._mode}, "
             f"buffer={type(self.buffer).__name__}(maxsize={self.buffer.maxsize}))"
+        )
+
+
+@dataclass
+class _Tally:
+    """What a collection loop stored so far: transitions, and the episodes that ended."""
+
+    steps: int = 0
+    returns: list[float] = field(default_factory=list)
+    lens: list[int] = field(default_factory=list)
+
+
+def _check_step(rew: np.ndarray, term: np.ndarray, trunc: np.ndarray, num: int) -> None:
+    """ValueError unless a step gave a reward and flags per environment (checked before the
+    add: nothing after a successful add may fail, or the statistics would lag the buffer)."""
+    for name, value in (("rewards", rew), ("terminations", term), ("truncations", trunc)):
+        if value.shape[:1] != (num,) or (name != "rewards" and value.ndim != 1):
+            raise ValueError(
+                f"the environment returned {name} of shape {value.shape} for {num} environments"
+            )
+
+
+def _add_steps(buffer: Any, batch: dict[str, Any], ids: np.ndarray) -> None:
+    """``buffer.add(batch, buffer_ids=ids)``; if the buffer refuses the info, add without it.
+
+    A refused add changes nothing in the buffer, so trying again is safe. Without
+    ``info`` the buffer zero-fills every info column for these rows, masks included:
+    the transitions are stored and no info value claims to be real.
+    """
+    try:
+        buffer.add(batch, buffer_ids=ids)
+    except (TypeError, ValueError) as exc:
+        if not batch["info"]:
+            raise
+        # Raises again (chained to exc) when something besides the info is wrong.
+        buffer.add({**batch, "info": {}}, buffer_ids=ids)
+        warnings.warn(
+            f"the buffer refused this step's info ({exc}); the step's transitions were stored "
+            "without info: every info value reads 0 and every mask False there",
+            RuntimeWarning,
+            stacklevel=4,
         )
 
 
@@ -625,51 +793,98 @@ def _with_final_obs(obs: Any, info: Mapping[str, Any], done: np.ndarray) -> Any:
 
 
 def _set_row(dst: Any, i: int, value: Any) -> None:
+    """``dst[i] = value`` for a final observation, refusing what the batch cannot hold as it is.
+
+    Plain assignment would broadcast a wrong shape or cut a float down to an
+    int: a final observation that does not fit is an error, as it is for the
+    vector environment's own batching.
+    """
     if isinstance(dst, dict):
+        if not isinstance(value, Mapping):
+            raise TypeError(f"info['final_obs'][{i}] is not a dict like the observations")
         for k in dst:
             _set_row(dst[k], i, value[k])
-    else:
-        dst[i] = value
+        return
+    row = dst[i, ...]  # a view, also for a row of a 1-d array
+    arr = np.asarray(value)
+    if arr.shape != row.shape:
+        raise ValueError(
+            f"info['final_obs'][{i}] has shape {arr.shape}, the observations' rows {row.shape}"
+        )
+    np.copyto(row, arr, casting="same_kind")
 
 
 def _with_final_info(info: Mapping[str, Any], done: np.ndarray) -> dict[str, Any]:
-    """SAME_STEP autoreset: rows that ended take their info from ``info["final_info"]``."""
+    """SAME_STEP autoreset: rows that ended take their info from ``info["final_info"]``.
+
+    Without a ``final_info`` the ended rows' own info is unknown (the top level
+    holds their reset's): it is zeroed there, masks included.
+    """
     final = info.get("final_info")
     top = {k: v for k, v in info.items() if k not in _FINAL_KEYS}
-    if not isinstance(final, Mapping):
-        return top
-    return _merge_rows(top, final, done)
+    return _merge_rows(top, final if isinstance(final, Mapping) else {}, done)
+
+
+def _vector(value: Any, num: int) -> bool:
+    """Whether ``value`` is in the vector info layout: an array with a row per environment."""
+    return isinstance(value, np.ndarray) and value.shape[:1] == (num,)
 
 
 def _merge_rows(top: Mapping[str, Any], final: Mapping[str, Any], rows: np.ndarray) -> dict:
+    """``top`` with the rows ``rows`` (a bool mask) taken from ``final``, key by key.
+
+    Where a key's rows cannot come from ``final`` (it lacks the key, or holds it
+    in another layout) they are zeroed and the key's mask ``_key`` is False
+    there, so that no mask claims a value the step did not give.
+    """
+    num = rows.shape[0]
     out: dict[str, Any] = {}
+    unknown: list[str] = []  # keys whose ended rows are not the step's own
     for key in [*top, *(k for k in final if k not in top)]:
         a, b = top.get(key), final.get(key)
         if isinstance(a, Mapping) or isinstance(b, Mapping):
-            out[key] = _merge_rows(
-                a if isinstance(a, Mapping) else {}, b if isinstance(b, Mapping) else {}, rows
-            )
+            if a is None or isinstance(a, Mapping):
+                if b is not None and not isinstance(b, Mapping):
+                    unknown.append(key)
+                out[key] = _merge_rows(a or {}, b if isinstance(b, Mapping) else {}, rows)
+            else:  # an array at the top level, a dict in final_info: keep the top level's
+                out[key] = _merge_rows({key: a}, {}, rows)[key]
+                unknown.append(key)
             continue
-        if (
-            a is not None
-            and b is not None
-            and (
-                not isinstance(a, np.ndarray) or not isinstance(b, np.ndarray) or a.shape != b.shape
-            )
-        ):
-            out[key] = a  # incompatible layouts: keep the top level's
+        if a is not None and not _vector(a, num):
+            out[key] = a  # not in the vector layout: not stored anyway (nor its mask)
             continue
-        base = np.array(a if a is not None else np.zeros_like(b), copy=True)
-        if b is not None:
+        if b is not None and not (_vector(b, num) and (a is None or a.shape[1:] == b.shape[1:])):
+            b = None  # incompatible layouts: the ended rows' values are unknown
+        if a is None and b is None:
+            continue
+        if b is None:
+            unknown.append(key)
+            base = np.array(a, copy=True)
+            base[rows] = None if base.dtype.kind == "O" else 0
+        elif a is None:
+            base = np.zeros_like(b)
             base[rows] = b[rows]
         else:
-            base[rows] = None if base.dtype.kind == "O" else 0
+            # Promote rather than cast down (a float final value into int reset values).
+            base = np.array(a, dtype=np.result_type(a, b), copy=True)
+            base[rows] = b[rows]
         out[key] = base
+    for key in unknown:
+        mask = out.get("_" + key)
+        if isinstance(mask, np.ndarray) and mask.shape == (num,) and mask.dtype == bool:
+            mask[rows] = False
     return out
 
 
 def _numeric_info(info: Mapping[str, Any], rows: Any, num: int) -> dict[str, Any]:
-    """The numeric and boolean entries of a vector info (masks included), at ``rows``."""
+    """The numeric and boolean entries of a vector info (masks included), at ``rows``.
+
+    A mask goes with its value: when ``k`` is dropped (not numeric, not one row
+    per environment, a dict with nothing numeric), so is ``_k``, and the buffer
+    zero-fills its column for these rows: False. (``_k`` is a mask only where
+    the info holds ``k``; otherwise it is an entry of its own.)
+    """
     out: dict[str, Any] = {}
     for key, value in info.items():
         if key in _FINAL_KEYS:
@@ -678,12 +893,11 @@ def _numeric_info(info: Mapping[str, Any], rows: Any, num: int) -> dict[str, Any
             sub = _numeric_info(value, rows, num)
             if sub:
                 out[key] = sub
-        elif (
-            isinstance(value, np.ndarray)
-            and value.dtype.kind in "biuf"
-            and value.shape[:1] == (num,)
-        ):
+        elif _vector(value, num) and value.dtype.kind in "biuf":
             out[key] = value if isinstance(rows, slice) else value[rows]
+    for key in info:
+        if key not in out and "_" + key in out:
+            del out["_" + key]
     return out
 
 

@@ -11,6 +11,7 @@ nested Batches take the class as their ``batch_cls`` argument (always ``Batch``)
 from __future__ import annotations
 
 import copy as _copy
+import sys
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
@@ -58,6 +59,28 @@ def import_torch() -> Any:
 def is_tensor(value: Any) -> bool:
     tensor = _torch_tensor_type()
     return tensor is not None and isinstance(value, tensor)
+
+
+def tensor_to_numpy(value: Any, key: str) -> np.ndarray:
+    """A torch tensor as a NumPy array (detached, on the CPU), or a TypeError naming ``key``.
+
+    NumPy has no bfloat16, no float8 and no complex32: such tensors are widened
+    to float32 (complex64), which holds every one of their values exactly, so
+    nothing is lost. A tensor of any other dtype NumPy lacks is refused.
+    """
+    t = value.detach().cpu().resolve_conj().resolve_neg()
+    try:
+        return t.numpy()
+    except TypeError:
+        pass  # a dtype NumPy lacks
+    torch = sys.modules["torch"]
+    if t.is_complex() and t.element_size() <= 4:
+        return t.to(torch.complex64).numpy()
+    if t.is_floating_point() and t.element_size() <= 2:
+        return t.to(torch.float32).numpy()
+    raise TypeError(
+        f"key '{key}': torch dtype {t.dtype} has no NumPy equivalent; convert the tensor first"
+    )
 
 
 def check_keys(cls: type, keys: Any, cache: bool) -> None:

@@ -45,10 +45,10 @@ def tree_equal(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return True
 
 
-def _to_numpy_leaf(v: Any) -> Any:
+def _to_numpy_leaf(v: Any, path: str = "?") -> Any:
     tensor = _torch_tensor_type()
     if tensor is not None and isinstance(v, tensor):
-        return v.detach().cpu().numpy()
+        return _conv.tensor_to_numpy(v, path)
     return v
 
 
@@ -174,7 +174,7 @@ def empty_inplace(b: BatchBase, index: Any) -> None:
 
 def to_numpy_inplace(b: BatchBase) -> None:
     """Turn every torch tensor leaf into a NumPy array."""
-    _update_leaves(b, lambda _path, v: _to_numpy_leaf(v))
+    _update_leaves(b, lambda path, v: _to_numpy_leaf(v, path))
 
 
 def to_torch_inplace(b: BatchBase, dtype: Any, device: Any) -> None:

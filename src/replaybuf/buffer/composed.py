@@ -41,7 +41,7 @@ import numpy as np
 
 from replaybuf.batch import Batch
 from replaybuf.buffer import indexing, reading, whole
-from replaybuf.buffer.config import BufferConfig, positive_int
+from replaybuf.buffer.config import BufferConfig, capacity, positive_int
 from replaybuf.buffer.writing import AddResult, EpisodeCacheWriter, LaneWriter
 from replaybuf.core.backing import make_backing
 from replaybuf.core.generators import Streams
@@ -130,7 +130,7 @@ class ComposedReplayBuffer:
         storage: str = "ram",
     ) -> None:
         lanes: tuple[int, ...] = (
-            (positive_int(capacities, "capacity"),)
+            (capacity(capacities, "capacities"),)
             if isinstance(capacities, int | np.integer)
             else tuple(capacities)
         )
@@ -160,16 +160,25 @@ class ComposedReplayBuffer:
         return buf
 
     def _build(self, config: BufferConfig) -> None:
-        """Make every part of the buffer from ``config`` (the only place that does)."""
-        backing = make_backing(config.storage)
-        lanes = LaneState(np.array(config.capacities, dtype=np.int64), backing)
-        storage = ColumnStorage(lanes.total, backing)
-        streams = Streams(config.random_seed, 1 if lanes.num == 1 else lanes.num + 1, backing)
-        lock = threading.RLock()
-        ctx = SamplerContext(
-            backing, lanes, storage, streams, config.stack_num, not config.ignore_obs_next, lock
-        )
-        self._assemble(config, ctx)
+        """Make every part of the buffer from ``config`` (the only place that does).
+
+        Raises MemoryError naming the size asked for when the arrays do not fit.
+        """
+        try:
+            backing = make_backing(config.storage)
+            lanes = LaneState(np.array(config.capacities, dtype=np.int64), backing)
+            storage = ColumnStorage(lanes.total, backing)
+            streams = Streams(config.random_seed, 1 if lanes.num == 1 else lanes.num + 1, backing)
+            lock = threading.RLock()
+            ctx = SamplerContext(
+                backing, lanes, storage, streams, config.stack_num, not config.ignore_obs_next, lock
+            )
+            self._assemble(config, ctx)
+        except MemoryError as exc:
+            raise MemoryError(
+                f"cannot allocate a buffer of {config.maxsize} transitions in "
+                f"{config.lanes} lane(s) (size asked for: {config.maxsize}): {exc}"
+            ) from None
 
     def _assemble(self, config: BufferConfig, ctx: SamplerContext) -> None:
         sampler = config.sampler.build(ctx)
@@ -479,13 +488,14 @@ class ComposedReplayBuffer:
     # -- whole-buffer operations ----------------------------------------------------------------
 
     def reset(self, keep_statistics: bool = False) -> None:
-        """Forget every transition (the columns stay allocated).
+        """Forget every transition (the columns stay allocated, zeroed).
 
         With ``keep_statistics`` the running episode return and length carry on.
         Everything is cleared in place: lane views stay true.
         """
         with self._lock:
             self._lanes.reset(keep_statistics)
+            self._storage.clear_rows()
             self.sampler.on_reset()
 
     def update(self, buffer: ComposedReplayBuffer) -> np.ndarray:
@@ -516,11 +526,18 @@ class ComposedReplayBuffer:
 
         The lane state (pointers, lengths) is not changed; ``done`` is recomputed
         as ``terminated | truncated``. The columns are copied into the buffer's
-        storage.
+        storage. The batch is checked as loading checks a file or a state
+        (:func:`~replaybuf.buffer.whole.check_batch_columns`: bool flags of one
+        per slot, float rewards, every column of a transition when some are
+        stored, only values a file holds), so whatever is accepted saves and
+        loads back; if it is refused (TypeError/ValueError naming the key),
+        nothing changes.
         """
         tree = whole.batch_columns(batch, self.maxsize, self._reserved_keys)
         with self._lock:
-            self._storage.load_columns(tree)
+            whole.check_batch_columns(tree, self._lanes)
+            # Rows of slots that hold nothing stay zero, as everywhere.
+            self._storage.load_columns(tree, self._lanes.stored_ranges())
             stored = self._lanes.stored_in_order()
             self._lanes.bump(stored)
             self.sampler.refresh()
@@ -619,7 +636,8 @@ class ComposedReplayBuffer:
         if taken:
             raise ValueError(f"columns {sorted(taken)} collide with the sampler's batch keys")
         buf._lanes.load_state_dict(state["lanes"])
-        buf._storage.load_columns(data)  # a fresh buffer: checked now, dropped if refused
+        # A fresh buffer: checked after loading, dropped if refused.
+        buf._storage.load_columns(data, buf._lanes.stored_ranges())
         whole.check_columns(buf._storage.tree, buf._lanes)
         buf._streams.load_state_dict(state["rng"])
         buf.sampler.load_state_dict(state["sampler"])
@@ -645,17 +663,25 @@ class ComposedReplayBuffer:
         hdf5.save(self, path, compression)
 
     @classmethod
-    def load_hdf5(cls, path: str, device: str | None = None, compute_reward_fn: Any = None) -> Any:
+    def load_hdf5(
+        cls,
+        path: str,
+        device: str | None = None,
+        compute_reward_fn: Any = None,
+        max_bytes: int | None = None,
+    ) -> Any:
         """Load a buffer saved by :meth:`save_hdf5`; adding continues where it stopped.
 
         Raises :class:`~replaybuf.BufferFileError` for a missing, damaged or
         foreign file. ``device`` is accepted for compatibility and ignored
         (buffers hold numpy arrays). A hindsight buffer's reward function is
         code, so the file does not hold it: pass it as ``compute_reward_fn``.
+        ``max_bytes`` bounds the memory the file's columns may claim (default:
+        this machine's physical memory), checked before anything is read.
         """
         from replaybuf.io import hdf5
 
-        return hdf5.load(cls, path, compute_reward_fn=compute_reward_fn)
+        return hdf5.load(cls, path, compute_reward_fn=compute_reward_fn, max_bytes=max_bytes)
 
     # -- lanes as buffers -----------------------------------------------------------------------
 

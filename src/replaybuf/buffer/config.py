@@ -20,8 +20,14 @@ import numpy as np
 
 from replaybuf.sampling import SamplerSpec, TransformSpec, Uniform, sampler_spec, transform_spec
 
-__all__ = ["BufferConfig", "positive_int"]
+__all__ = ["MAX_LANES", "MAX_SLOTS", "BufferConfig", "capacity", "positive_int"]
 
+# The most transitions a buffer may hold: far beyond any machine (the slot
+# generations alone would take 2 PiB) yet far from int64's end, which every
+# index, the trees' ``2 * bound`` nodes and every size in bytes must fit.
+MAX_SLOTS = 2**48
+# The most lanes: each has a generator state of 2.5 KB (16M lanes: 40 GB).
+MAX_LANES = 2**24
 _FLAGS = ("ignore_obs_next", "save_only_last_obs", "sample_avail", "rows_per_lane", "cached")
 _STORAGES = ("ram",)
 
@@ -33,6 +39,14 @@ def positive_int(value: Any, name: str) -> int:
     if value < 1:
         raise ValueError(f"{name} must be at least 1, got {value}")
     return int(value)
+
+
+def capacity(value: Any, name: str) -> int:
+    """``value`` as a capacity in transitions (1 to :data:`MAX_SLOTS`), naming ``name`` if not."""
+    n = positive_int(value, name)
+    if n > MAX_SLOTS:
+        raise ValueError(f"{name} must be at most 2**48 = {MAX_SLOTS} transitions, got {n}")
+    return n
 
 
 @dataclass(frozen=True)
@@ -81,11 +95,25 @@ class BufferConfig:
         caps = self.capacities
         if isinstance(caps, int | np.integer) or not isinstance(caps, Sequence | np.ndarray):
             raise TypeError(f"capacities must be a sequence of ints, got {caps!r}")
-        caps = tuple(positive_int(c, "a lane capacity") for c in caps)
+        if len(caps) > MAX_LANES:
+            raise ValueError(f"a buffer has at most {MAX_LANES} lanes, got {len(caps)}")
+        caps = tuple(capacity(c, "a lane capacity") for c in caps)
         if not caps:
             raise ValueError("capacities is empty: a buffer needs at least one lane")
+        if sum(caps) > MAX_SLOTS:
+            raise ValueError(
+                f"the lane capacities add up to {sum(caps)} transitions, more than the "
+                f"2**48 = {MAX_SLOTS} a buffer may hold"
+            )
         object.__setattr__(self, "capacities", caps)
-        object.__setattr__(self, "stack_num", positive_int(self.stack_num, "stack_num"))
+        stack_num = positive_int(self.stack_num, "stack_num")
+        if stack_num > min(caps):
+            lane = caps.index(min(caps))
+            raise ValueError(
+                f"stack_num ({stack_num}) must not exceed the smallest lane capacity "
+                f"({min(caps)}, lane {lane}): a frame stack longer than its lane is never complete"
+            )
+        object.__setattr__(self, "stack_num", stack_num)
         for name in _FLAGS:
             value = getattr(self, name)
             if not isinstance(value, bool | np.bool_):

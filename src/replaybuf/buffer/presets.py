@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from replaybuf.buffer.composed import ComposedReplayBuffer
-from replaybuf.buffer.config import BufferConfig, positive_int
+from replaybuf.buffer.config import MAX_LANES, MAX_SLOTS, BufferConfig, capacity, positive_int
 from replaybuf.sampling import Hindsight, Prioritized
 from replaybuf.sampling.hindsight import RewardFn
 
@@ -44,9 +44,17 @@ def _settings(face: str, kwargs: dict[str, Any]) -> dict[str, Any]:
 
 
 def _lanes(total_size: int, buffer_num: int) -> tuple[int, ...]:
-    total_size = positive_int(total_size, "total_size")
+    total_size = capacity(total_size, "total_size")
     buffer_num = positive_int(buffer_num, "buffer_num")
-    return (-(-total_size // buffer_num),) * buffer_num
+    if buffer_num > MAX_LANES:
+        raise ValueError(f"buffer_num must be at most {MAX_LANES}, got {buffer_num}")
+    lane = -(-total_size // buffer_num)
+    if lane * buffer_num > MAX_SLOTS:
+        raise ValueError(
+            f"{buffer_num} lanes of {lane} transitions exceed the 2**48 = {MAX_SLOTS} a buffer "
+            "may hold (total_size, buffer_num)"
+        )
+    return (lane,) * buffer_num
 
 
 def _from_list(
@@ -111,7 +119,7 @@ class ReplayBuffer(ComposedReplayBuffer):
     ) -> None:
         ComposedReplayBuffer.__init__(
             self,
-            (positive_int(size, "size"),),
+            (capacity(size, "size"),),
             stack_num=stack_num,
             ignore_obs_next=ignore_obs_next,
             save_only_last_obs=save_only_last_obs,
@@ -221,7 +229,7 @@ class PrioritizedReplayBuffer(ReplayBuffer):
     ) -> None:
         ComposedReplayBuffer.__init__(
             self,
-            (positive_int(size, "size"),),
+            (capacity(size, "size"),),
             Prioritized(alpha, beta, weight_norm),
             rows_per_lane=False,
             **_settings("PrioritizedReplayBuffer", kwargs),
@@ -315,7 +323,9 @@ class CachedReplayBuffer(ReplayBufferManager):
         self, main_buffer: ReplayBuffer, cached_buffer_num: int, max_episode_length: int
     ) -> None:
         caches = positive_int(cached_buffer_num, "cached_buffer_num")
-        length = positive_int(max_episode_length, "max_episode_length")
+        if caches > MAX_LANES:
+            raise ValueError(f"cached_buffer_num must be at most {MAX_LANES}, got {caches}")
+        length = capacity(max_episode_length, "max_episode_length")
         if type(main_buffer) is not ReplayBuffer:
             raise TypeError(
                 f"main_buffer must be a plain ReplayBuffer, got {type(main_buffer).__name__}"
@@ -376,7 +386,7 @@ class HERReplayBuffer(ReplayBuffer):
     ) -> None:
         ComposedReplayBuffer.__init__(
             self,
-            (positive_int(size, "size"),),
+            (capacity(size, "size"),),
             transforms=(Hindsight(compute_reward_fn, horizon, future_k),),
             rows_per_lane=False,
             **_settings("HERReplayBuffer", kwargs),

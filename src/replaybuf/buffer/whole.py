@@ -39,14 +39,71 @@ def _tree_of(batch: Batch, rows: int, prefix: str) -> dict[str, Any]:
     tree: dict[str, Any] = {}
     for key, value in batch.items():
         path = prefix + key
+        if "/" in key or key in ("", "."):
+            raise ValueError(f"set_batch(): key '{path}' cannot be a column name in a buffer file")
         if isinstance(value, Batch):
             tree[key] = _tree_of(value, rows, path + "/")
             continue
-        arr = as_leaf(value, path)
+        arr = as_leaf(value, path)  # refuses bytes, NUL strings, dates, structured dtypes
         if arr.ndim == 0 or arr.shape[0] != rows:
             raise ValueError(f"key '{path}' has shape {arr.shape}; every column needs {rows} rows")
+        if arr.dtype.kind == "U":
+            # As add() stores text: in an object column, so a longer string later is kept whole.
+            arr = arr.astype(object)
+        elif arr.dtype.kind == "O":
+            for item in arr.flat:
+                if item is not None and not isinstance(item, str):
+                    raise TypeError(
+                        f"set_batch(): key '{path}' holds a {type(item).__name__} object; "
+                        "a buffer's columns hold numbers, bools or strings (files hold nothing "
+                        "else)"
+                    )
         tree[key] = arr
     return tree
+
+
+def check_batch_columns(tree: Mapping[str, Any], lanes: LaneState) -> None:
+    """``set_batch``'s checks: every column as loading a file or a state would check it.
+
+    Whatever passes, saved and loaded again (file or state dict), gives the
+    same state. The flags must be bools of one per slot, ``rew`` floats
+    (shaped like the stored rewards when transitions are stored), ``act`` and
+    ``rew`` plain arrays; when the buffer stores transitions, every column a
+    transition needs must be there. ``done`` is recomputed by
+    :func:`batch_columns`; leaves were checked there (:func:`_tree_of`).
+    """
+    rows = lanes.total
+    for key in ("terminated", "truncated", "done", "act", "rew"):
+        if key in tree and not isinstance(tree[key], np.ndarray):
+            raise TypeError(f"set_batch(): '{key}' must be an array, got nested data")
+    for key in ("terminated", "truncated", "done"):
+        column = tree.get(key)
+        if column is None:
+            continue
+        if column.dtype != np.bool_:
+            raise TypeError(f"set_batch(): '{key}' must hold bools, got dtype {column.dtype}")
+        if column.shape != (rows,):
+            raise ValueError(
+                f"set_batch(): '{key}' must be one flag per slot, shape ({rows},); "
+                f"got {column.shape}"
+            )
+    stored = bool(lanes.stored_ranges())
+    rew = tree.get("rew")
+    if rew is not None:
+        if rew.dtype.kind != "f":
+            raise TypeError(f"set_batch(): 'rew' must hold floats, got dtype {rew.dtype}")
+        if stored and rew.shape[1:] != lanes.rew_shape:
+            raise ValueError(
+                f"set_batch(): 'rew' must have shape {(rows, *lanes.rew_shape)} like the stored "
+                f"rewards, got {rew.shape}"
+            )
+    if stored:
+        missing = [k for k in _COLUMNS_OF_A_TRANSITION if k not in tree]
+        if missing:
+            raise ValueError(
+                f"set_batch(): the buffer stores transitions, so the batch needs {missing} "
+                "('done' is computed from 'terminated' and 'truncated')"
+            )
 
 
 def columns_from_data(**columns: Any) -> tuple[int, dict[str, np.ndarray]]:
@@ -99,9 +156,9 @@ def lane_state_of_data(capacity: int, done: np.ndarray, rew: np.ndarray) -> dict
 
 
 def _array_like(value: Any) -> bool:
-    """An array, or an array source (an h5py dataset) with a shape and a dtype."""
+    """An array, or a column source (a file's column) with a shape, a dtype and ``read_into``."""
     return isinstance(value, np.ndarray) or (
-        hasattr(value, "read_direct") and hasattr(value, "shape") and hasattr(value, "dtype")
+        hasattr(value, "read_into") and hasattr(value, "shape") and hasattr(value, "dtype")
     )
 
 

@@ -48,6 +48,11 @@ _SCATTER_DTYPES = frozenset(
     )
 )
 _REQUIRED = frozenset({"obs", "act", "rew", "terminated", "truncated"})
+# Reward columns the commit kernels write (numba has no float16 or longdouble arrays).
+_KERNEL_REWARDS = frozenset({np.dtype(np.float32), np.dtype(np.float64)})
+# A float64 below this in magnitude stays finite in float32 (rounded to nearest);
+# from it on it rounds to inf, which the full plan refuses.
+_F32_OVERFLOW = float((2 - 2.0**-24) * 2.0**127)
 # Written by the commit step itself; "done" is derived there.
 _STEP_COLUMNS = ("terminated", "truncated", "done", "rew")
 _STEP_SET = frozenset(_STEP_COLUMNS)
@@ -129,6 +134,25 @@ def _numeric_reward(value: Any) -> np.ndarray:
     return rew
 
 
+def _reward_steps(rew: np.ndarray) -> np.ndarray:
+    """``rew`` as flat float64, what the episode returns add up; TypeError if it overflows.
+
+    Only a longdouble reward beyond float64 can; the cast ignores ``np.errstate``.
+    """
+    if rew.dtype == _F64:
+        return np.ascontiguousarray(rew).reshape(-1)
+    with np.errstate(all="ignore"):
+        steps = np.ascontiguousarray(rew, dtype=np.float64).reshape(-1)
+    if rew.dtype.kind == "f" and np.isinf(steps).any():
+        bad = np.isinf(steps) & np.isfinite(rew.reshape(-1))
+        if bad.any():
+            raise TypeError(
+                f"key 'rew': value {rew.reshape(-1)[np.argmax(bad)].item()!r} overflows float64, "
+                "in which episode returns are kept"
+            )
+    return steps
+
+
 class LaneWriter:
     """Adds transitions to the lanes of one buffer (see the module docstring).
 
@@ -175,6 +199,8 @@ class LaneWriter:
         # input layout (None: never fast).
         self._version = -1
         self._step_columns: list[np.ndarray] | None = None
+        # |rew| a one-transition fast add may write into a float32 reward column (None: float64).
+        self._rew_limit: float | None = None
         self._plans: dict[Any, Plan | None] = {}
         # The kernels, once loaded.
         self._commit_one: Callable[..., float] | None = None
@@ -219,7 +245,12 @@ class LaneWriter:
                 return None
             trunc = bool(trunc)
         if type(rew) is not float:
-            if type(rew) is not np.ndarray or rew.shape or rew.dtype.kind != "f":
+            if (
+                type(rew) is not np.ndarray
+                or rew.shape
+                or rew.dtype.kind != "f"
+                or rew.dtype.itemsize > 8
+            ):
                 return None
             rew = float(rew)
         if self.trims:
@@ -229,6 +260,9 @@ class LaneWriter:
         step = self._step_columns
         if step is None:
             return None
+        limit = self._rew_limit
+        if limit is not None and not -limit < rew < limit:
+            return None  # overflows the float32 column (refused), or NaN: the full plan
         keys = tuple(data)
         plan = self._plans.get(keys, _UNKNOWN)
         if plan is _UNKNOWN:
@@ -266,15 +300,12 @@ class LaneWriter:
         if self.trims:
             self._trim(prepared, stacked=False)
         rew_arr = prepared["rew"] = _numeric_reward(prepared["rew"])
+        steps = _reward_steps(rew_arr)
         self._check_reserved(prepared)
         plan = self.storage.plan(prepared, None)
         self.lanes.set_reward_shape(rew_arr.shape)
         slots, ret, ep_len, ep_start = self.commit(
-            _LANE_0,
-            np.array([term]),
-            np.array([trunc]),
-            np.ascontiguousarray(rew_arr, dtype=np.float64).reshape(-1),
-            book=True,
+            _LANE_0, np.array([term]), np.array([trunc]), steps, book=True
         )
         self.storage.write(plan, int(slots[0]))
         if self.notify is not None:
@@ -391,12 +422,11 @@ class LaneWriter:
         rew = prepared["rew"] = _numeric_reward(prepared["rew"])
         if rew.shape[:1] != (rows,):
             raise ValueError(f"key 'rew' must have {rows} rows, got shape {rew.shape}")
+        steps = _reward_steps(rew)
         self._check_reserved(prepared)
         plan = self.storage.plan(prepared, rows)
         self.lanes.set_reward_shape(rew.shape[1:])
-        slots, ret, ep_len, ep_start = self.commit(
-            lanes, term, trunc, np.ascontiguousarray(rew, dtype=np.float64).reshape(-1), True
-        )
+        slots, ret, ep_len, ep_start = self.commit(lanes, term, trunc, steps, True)
         self.storage.write(plan, slots)
         if self.notify is not None:
             self.notify(slots)
@@ -449,9 +479,12 @@ class LaneWriter:
         ok = (
             all(type(c) is np.ndarray and c.ndim == 1 for c in columns)
             and all(c.dtype is _BOOL for c in columns[:3])  # type: ignore[union-attr]
-            and columns[3].dtype.kind == "f"  # type: ignore[union-attr]
+            and columns[3].dtype in _KERNEL_REWARDS  # type: ignore[union-attr]
         )
         self._step_columns = columns if ok else None  # type: ignore[assignment]
+        rew_column = columns[3]
+        narrow = ok and rew_column.dtype != _F64  # type: ignore[union-attr]
+        self._rew_limit = _F32_OVERFLOW if narrow else None
         self._plans.clear()
         self._version = storage.version
 
@@ -496,18 +529,33 @@ class EpisodeCacheWriter(LaneWriter):
         self.caches = self.lanes.num - 1
 
     def add(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult:
+        # Every check of the ids happens here, on the caller's cache ids 0 .. n-1:
+        # the lanes they map to (1 .. n) never show in an error.
         num = self.caches
         if buffer_ids is None:
             caches = np.arange(num, dtype=np.int64)
         else:
-            caches = np.asarray(buffer_ids)
-            if caches.ndim != 1 or caches.size == 0 or caches.dtype.kind not in "iu":
+            given = np.asarray(buffer_ids)
+            if given.ndim != 1 or given.size == 0 or given.dtype.kind not in "iu":
                 raise ValueError(
                     f"buffer_ids must be a non-empty 1-d sequence of ints: {buffer_ids!r}"
                 )
-            if caches.min() < 0 or caches.max() >= num:
-                raise ValueError(f"buffer_ids {caches.tolist()} out of range [0, {num})")
-        idx, ep_rew, ep_len, ep_start = super().add(data, caches.astype(np.int64) + 1)
+            if given.min() < 0 or given.max() >= num:
+                raise ValueError(f"buffer_ids {given.tolist()} out of range [0, {num})")
+            caches = given.astype(np.int64)
+            if kernels().check_lane_ids(caches, num) != 0:
+                raise ValueError(f"buffer_ids {given.tolist()} name a cache more than once")
+        if "rew" in data:
+            rew = data["rew"]
+            rows = rew.shape[0] if type(rew) is np.ndarray and rew.ndim else None
+            if rows is None:
+                rows = _leading_dim(rew, "rew")
+            if rows != caches.size:
+                raise IndexError(
+                    f"batch has {rows} rows but buffer_ids {caches.tolist()} names "
+                    f"{caches.size} caches; they must match one to one"
+                )
+        idx, ep_rew, ep_len, ep_start = super().add(data, caches + 1)
         done = self.storage.tree["done"]
         assert isinstance(done, np.ndarray)
         for row in np.flatnonzero(done[idx]):
@@ -526,5 +574,6 @@ class EpisodeCacheWriter(LaneWriter):
         lanes.table[lane] = 0
         lanes.returns[lane] = 0.0
         lanes.bump(cache)
+        self.storage.clear_rows(int(lanes.edges[lane]), int(lanes.edges[lane + 1]))
         self.remove(cache)
         return dest

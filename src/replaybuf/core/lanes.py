@@ -154,9 +154,23 @@ class LaneState:
             arr = np.asarray(state[name])
             if np.any(arr < 0) or np.any(arr >= self.capacity):
                 raise ValueError(f"lane state '{name}' points outside its lane")
+        cap = self.capacity
+        last, ep_len = np.asarray(state["last"]), np.asarray(state["ep_len"])
+        ep_start = np.asarray(state["ep_start"])
+        stored = lengths > 0
+        if np.any(last[stored] != (cursor[stored] - 1) % cap[stored]) or np.any(last[~stored]):
+            raise ValueError("lane state 'last' is not the slot before the cursor")
+        if np.any(ep_len < 0):
+            raise ValueError("lane state 'ep_len' is negative")
+        # The running episode starts at a stored slot, or at the cursor when it has not
+        # begun (copies by update() or cache commits move the cursor but book no episode).
+        if np.any(ep_start[not_full] > lengths[not_full]):
+            raise ValueError("lane state 'ep_start' points at a slot that holds nothing")
         ep_return = np.asarray(state["ep_return"])
         if ep_return.shape[:1] != (self.num,) or ep_return.dtype.kind not in "fiu":
             raise ValueError("lane state 'ep_return' must hold one number per lane")
+        if ep_return.ndim > 1 + 8 or ep_return.size > self.num * (1 << 20):
+            raise ValueError("lane state 'ep_return' has an impossible reward shape")
         if "generation" in state:
             gen = np.asarray(state["generation"])
             if gen.shape != (self.total,) or gen.dtype.kind not in "iu" or np.any(gen < 0):

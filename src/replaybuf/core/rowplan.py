@@ -10,6 +10,15 @@ conversion, a value to refuse). It never accepts what the full plan refuses.
 
 The generated source holds no user data: keys, columns, shapes and dtypes are
 bound as constants by position (``K0``, ``C0``, ...), so any key string is safe.
+
+The fast path takes only values whose write cannot lose anything nor raise,
+under any ``np.errstate``: the column's own dtype, safe casts, a single
+integer in range of a narrower integer column, Python scalars that fit their
+column exactly (a float only into a float64 or wider column, an int only into
+an int64, float32-or-wider or complex one, a str without NUL only into an
+object column). Float narrowing, text, objects and everything else go to the
+full plan, which checks them (overflow to ``inf`` refused, NUL refused) and
+casts them itself.
 """
 
 from __future__ import annotations
@@ -27,9 +36,8 @@ Plan = Callable[[Mapping[str, Any]], "list[tuple[np.ndarray, Any]] | None"]
 
 _INT64 = np.dtype(np.int64)
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
-# Column kinds a Python scalar of each type may be written into as is (ints only
-# into int64 columns here: narrower ones need the range check of the full plan).
-_SCALAR_KINDS = {float: "fcO", int: "fcO", bool: "biufcO", str: "O"}
+# Column kinds whose values the full plan always checks (text, bytes, dates, objects).
+_SLOW_KINDS = frozenset("OSUMmV")
 
 _fast_ok: dict[tuple[np.dtype, np.dtype], int] = {}
 _NO, _YES, _IF_IN_RANGE = 0, 1, 2
@@ -38,16 +46,18 @@ _NO, _YES, _IF_IN_RANGE = 0, 1, 2
 def _fast_cast(src: np.dtype, dst: np.dtype) -> int:
     """How the fast path may write ``src`` values into a ``dst`` column.
 
-    ``_YES`` for safe casts and float narrowing (a Python float into a
-    float32 column), ``_IF_IN_RANGE`` for integer narrowing of a single
-    value, ``_NO`` otherwise (the full plan decides, and explains).
+    ``_YES`` for safe casts (which never overflow, underflow or raise),
+    ``_IF_IN_RANGE`` for integer narrowing of a single value, ``_NO``
+    otherwise: float narrowing (which may overflow to ``inf``, refused, or
+    underflow, which ``np.errstate`` may turn into an error) and the rest go
+    to the full plan, which checks, casts and explains.
     """
     key = (src, dst)
     code = _fast_ok.get(key)
     if code is None:
-        if src.kind == "O" or dst.kind == "O":
+        if src.kind in _SLOW_KINDS or dst.kind in _SLOW_KINDS:
             code = _NO
-        elif np.can_cast(src, dst, "safe") or (src.kind == "f" and dst.kind == "f"):
+        elif np.can_cast(src, dst, "safe"):
             code = _YES
         elif src.kind in "iu" and dst.kind in "iu":
             code = _IF_IN_RANGE
@@ -65,6 +75,31 @@ def _cast_fits(value: np.ndarray, dtype: np.dtype, bounds: Any, rows: int | None
     return code == _IF_IN_RANGE and rows is None and bool(bounds[0] <= value <= bounds[1])
 
 
+def scalar_types(column: np.ndarray) -> frozenset[type]:
+    """The Python scalar types the fast path writes into ``column`` as they are.
+
+    Only those whose every value (ints checked against the int64 range) the
+    column holds without overflow: a float into float64 or wider (complex128
+    or wider), an int into int64, float32-or-wider or complex, a bool into
+    any number column, anything but bytes into an object column (str checked
+    for NUL). One-dimensional columns only (one scalar per row).
+    """
+    if column.ndim != 1:
+        return frozenset()
+    dtype = column.dtype
+    kind, size = dtype.kind, dtype.itemsize
+    if kind == "O":
+        return frozenset({float, int, bool, str})
+    if kind not in "biufc":
+        return frozenset()
+    out: set[type] = {bool}
+    if (kind == "f" and size >= 8) or (kind == "c" and size >= 16):
+        out.add(float)
+    if (kind == "f" and size >= 4) or kind == "c" or dtype == _INT64:
+        out.add(int)
+    return frozenset(out)
+
+
 def schema_of(node: Mapping[str, Any]) -> dict[str, Any]:
     """Per key: ``(column, row shape, dtype, scalar types, int bounds)``, or a nested schema."""
     out: dict[str, Any] = {}
@@ -72,13 +107,7 @@ def schema_of(node: Mapping[str, Any]) -> dict[str, Any]:
         if isinstance(column, dict):
             out[key] = schema_of(column)
         else:
-            scalars = frozenset(
-                t
-                for t, allowed in _SCALAR_KINDS.items()
-                if column.ndim == 1 and column.dtype.kind in allowed
-            )
-            if column.ndim == 1 and column.dtype == _INT64:
-                scalars = scalars | {int}
+            scalars = scalar_types(column)
             info = np.iinfo(column.dtype) if column.dtype.kind in "iu" else None
             bounds = (int(info.min), int(info.max)) if info is not None else None
             out[key] = (column, column.shape[1:], column.dtype, scalars, bounds)
@@ -104,7 +133,7 @@ def row_node(
                 if not shape or shape[0] != rows:
                     return -1
                 shape = shape[1:]
-            if shape != row_shape or dtype.hasobject:
+            if shape != row_shape or dtype.kind in _SLOW_KINDS:
                 return -1
             if value.dtype is not dtype and not _cast_fits(value, dtype, bounds, rows):
                 return -1
@@ -126,6 +155,7 @@ def row_node(
                 rows is not None
                 or kind not in scalars
                 or (kind is int and not _INT64_MIN <= value <= _INT64_MAX)
+                or (kind is str and "\0" in value)
             ):
                 return -1
         assign.append((column, value))
@@ -157,6 +187,7 @@ def compile_plan(
         "row_node": row_node,
         "LO": _INT64_MIN,
         "HI": _INT64_MAX,
+        "NUL": "\0",
         "ROWS": rows,
     }
     body: list[str] = []
@@ -193,7 +224,7 @@ def compile_plan(
         consts[f"S{i}"] = row_shape if rows is None else (rows, *row_shape)
         fixed += 1
         body.append("if t is nd:")
-        if dtype.hasobject:
+        if dtype.kind in _SLOW_KINDS:
             body.append("    return None")
         else:
             body += [
@@ -205,9 +236,11 @@ def compile_plan(
         if rows is None and scalars:
             consts[f"SC{i}"] = scalars
             body.append(f"elif t in SC{i}:")
-            body.append("    if t is int and not LO <= v <= HI:" if int in scalars else "    pass")
+            body.append("    pass")
             if int in scalars:
-                body.append("        return None")
+                body += ["    if t is int and not LO <= v <= HI:", "        return None"]
+            if str in scalars:
+                body += ["    if t is str and NUL in v:", "        return None"]
         body += ["else:", "    return None", f"a.append((C{i}, v))"]
     if nested:
         consts["NEED"] = leaf_count

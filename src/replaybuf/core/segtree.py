@@ -56,16 +56,19 @@ class SegmentTree:
       ``2 * bound`` (so they could live in shared memory); node ``j`` has
       children ``2j`` and ``2j + 1``, node 1 is the root, slot 0 is unused,
       leaf ``i`` is node ``bound + i``.  Padding leaves ``[bound + size,
-      2 * bound)`` stay 0 in ``_sum`` and ``+inf`` in ``_min``.
+      2 * bound)`` stay 0 in both.
     * Every leaf holds a finite value >= 0 (checked on write; -0.0 is stored
       as 0.0).
     * ``_sum[j] == _sum[2j] + _sum[2j+1]`` as one float64 addition, so sums
       are bit-identical to the reference tree's for the same leaves.  As
       sums of non-negative floats never round to 0, ``_sum[j] > 0`` exactly
       when some leaf below ``j`` is > 0; the search relies on this.
-    * (When tracked) ``_min[bound + i]`` is leaf ``i`` if it is > 0, else ``+inf``;
-      ``_min[j] == min(_min[2j], _min[2j+1])``.  So ``_min[1]`` is the
-      smallest positive priority, in O(1).
+    * (When tracked) ``_min[bound + i]`` is leaf ``i``; ``_min[j]`` is the
+      smaller *positive* one of ``_min[2j]`` and ``_min[2j+1]``, or 0 when
+      both are 0.  So ``_min[1]`` is the smallest positive priority, in O(1),
+      and 0 stands for "none" (:meth:`min` reports it as ``inf``).  An empty
+      tree is all zeros in both arrays: memory the operating system commits
+      only when it is written, so a large tree costs nothing until it is used.
 
     Parameters
     ----------
@@ -137,22 +140,22 @@ class SegmentTree:
         self._size = size
         self._bound = 1 << (size - 1).bit_length()
         nodes = 2 * self._bound
+        # Zeros on purpose (an empty min-tree is zeros too): np.zeros memory is
+        # committed page by page as it is written, not at construction.
         if backing is None:
             self._sum = np.zeros(nodes, dtype=np.float64)
-            self._min = np.full(nodes, np.inf, dtype=np.float64) if track_min else None
+            self._min = np.zeros(nodes, dtype=np.float64) if track_min else None
         else:
             self._sum = backing.allocate(f"{name}/sum", (nodes,), np.float64)
             self._min = (
-                backing.allocate(f"{name}/min", (nodes,), np.float64, fill=np.inf)
-                if track_min
-                else None
+                backing.allocate(f"{name}/min", (nodes,), np.float64) if track_min else None
             )
 
     def clear(self) -> None:
         """Set every priority to 0, in place."""
         self._sum[...] = 0.0
         if self._min is not None:
-            self._min[...] = np.inf
+            self._min[...] = 0.0
 
     def __len__(self) -> int:
         return self._size
@@ -354,11 +357,16 @@ class SegmentTree:
             positive = leaves[leaves > 0]
             return float(positive.min()) if positive.size else math.inf
         if end is None and type(start) is int and start == 0:
-            return float(self._min[1])
+            return self._root_min()
         lo, hi = self._range(start, end)
         if lo == 0 and hi == self._size:
-            return float(self._min[1])
+            return self._root_min()
         return float(_kernels().range_min(self._min, self._bound, lo, hi))
+
+    def _root_min(self) -> float:
+        assert self._min is not None
+        m = float(self._min[1])
+        return m if m > 0.0 else math.inf  # 0: no positive priority
 
     # -- search ------------------------------------------------------------
 

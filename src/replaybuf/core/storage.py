@@ -13,10 +13,35 @@ described and assigns, and cannot fail on shapes or dtypes.
 :meth:`ColumnStorage.row_plan` compiles the fast path of ``plan`` for one
 input layout: it returns the same assignments or None, never accepting what
 ``plan`` refuses.
+
+Numbers going into a column of another dtype (see :func:`_cast_to_column`):
+
+- a cast NumPy calls unsafe across kinds (float into int, ...) is refused
+  (TypeError);
+- integers must fit a narrower integer column (ValueError naming the value);
+- float narrowing (float64 into a float32 or float16 column, complex128 into
+  complex64, integers into float16) may round, and tiny values may become
+  subnormal or 0: that is accepted, as float narrowing always is; a *finite*
+  value that would overflow to ``inf`` is refused (TypeError naming the key and
+  the value). NaN and infinities are stored as given: they are representable.
+
+The plan casts every value to its column's dtype (under
+``np.errstate(all="ignore")``, after the checks above) and allocates the new
+columns, so the write phase assigns arrays of the columns' own dtypes and
+cannot raise, whatever ``np.errstate`` the caller runs under: a refused add
+changes nothing, and an accepted one is written whole.
+
+Values that a buffer file cannot hold are refused when they arrive
+(:func:`as_leaf`), naming the key: bytes, strings containing a NUL character,
+dates and times (``datetime64``/``timedelta64``) and structured (void) arrays.
+Object arrays stay accepted (they hold Python objects on purpose; saving
+refuses all but strings), except for bytes or NUL-holding string elements.
+Plain ``str`` and numbers are always accepted.
 """
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Iterator, Mapping
 from typing import Any, TypeAlias
@@ -24,6 +49,7 @@ from typing import Any, TypeAlias
 import numpy as np
 
 from replaybuf.batch import Batch
+from replaybuf.batch._convert import tensor_to_numpy
 from replaybuf.core import outpool as _outpool
 from replaybuf.core.backing import Backing
 from replaybuf.core.rowplan import Plan, compile_plan, schema_of
@@ -47,23 +73,81 @@ def _castable(src: np.dtype, dst: np.dtype) -> bool:
 
 
 def as_leaf(value: Any, path: str) -> np.ndarray:
-    """One input value as an array, or a TypeError/ValueError that names ``path``."""
+    """One input value as an array, or a TypeError/ValueError that names ``path``.
+
+    Refuses what a buffer file cannot hold (see the module docstring). A torch
+    tensor of a dtype NumPy lacks (bfloat16, float8) is widened to float32,
+    which holds it exactly (:func:`replaybuf.batch._convert.tensor_to_numpy`).
+    """
     if type(value) is np.ndarray:
+        if value.dtype.kind in _CHECKED_KINDS:
+            check_storable(value, path)
         return value
     torch = sys.modules.get("torch")
     if torch is not None and isinstance(value, torch.Tensor):
-        return value.detach().cpu().numpy()
-    if isinstance(value, _SCALARS):
+        arr = tensor_to_numpy(value, path)
+    elif type(value) is str:
+        if "\0" in value:
+            raise TypeError(_NUL.format(path))
         return np.asarray(value)
-    if isinstance(value, list | tuple):
+    elif isinstance(value, _SCALARS):
+        arr = np.asarray(value)
+    elif isinstance(value, list | tuple):
         try:
             arr = np.asarray(value)
         except ValueError as exc:
             raise ValueError(f"key '{path}': cannot store a ragged sequence ({exc})") from None
         if arr.dtype.kind == "O":
             raise TypeError(f"key '{path}': sequence of unsupported or mixed element types")
-        return arr
-    raise TypeError(f"key '{path}': cannot store a value of type {type(value).__name__}")
+    else:
+        raise TypeError(f"key '{path}': cannot store a value of type {type(value).__name__}")
+    if arr.dtype.kind in _CHECKED_KINDS:
+        check_storable(arr, path)
+    return arr
+
+
+# Kinds as_leaf looks at more closely: bytes, text, dates, times, structured, objects.
+_CHECKED_KINDS = frozenset("SUMmVO")
+_NUL = (
+    "key '{}': a string containing a NUL character ('\\0') cannot be stored "
+    "(buffer files hold text without NULs)"
+)
+_BYTES = "key '{}': bytes cannot be stored (buffer files hold text as str): decode them first"
+
+
+def check_storable(arr: np.ndarray, path: str) -> None:
+    """TypeError naming ``path`` unless a buffer file can hold ``arr``'s values.
+
+    Refused: bytes (dtype ``S``, or bytes objects in an object array), strings
+    containing a NUL character, ``datetime64``/``timedelta64`` and structured
+    (void) dtypes. Other object arrays pass (saving refuses them, explaining).
+    """
+    kind = arr.dtype.kind
+    if kind == "S":
+        raise TypeError(_BYTES.format(path))
+    if kind in "Mm":
+        raise TypeError(
+            f"key '{path}': dtype {arr.dtype} (dates and times) cannot be stored in a buffer "
+            "file: store numbers instead (e.g. .astype('int64'))"
+        )
+    if kind == "V":
+        raise TypeError(
+            f"key '{path}': structured dtype {arr.dtype} cannot be stored: store its fields "
+            "as nested keys"
+        )
+    if kind == "U":
+        # NumPy drops trailing NULs of its strings; a NUL followed by a character is inner.
+        width = arr.dtype.itemsize // 4
+        if arr.size and width > 1:
+            points = np.ascontiguousarray(arr).view(np.uint32).reshape(-1, width)
+            if ((points[:, :-1] == 0) & (points[:, 1:] != 0)).any():
+                raise TypeError(_NUL.format(path))
+    elif kind == "O":
+        for item in arr.flat:
+            if isinstance(item, bytes):
+                raise TypeError(_BYTES.format(path))
+            if isinstance(item, str) and "\0" in item:
+                raise TypeError(_NUL.format(path))
 
 
 def _children(value: Any) -> Mapping[str, Any] | None:
@@ -171,6 +255,11 @@ class ColumnStorage:
         touched = self._plan_node(self.tree, data, rows, "", plan)
         if touched < self._leaf_count:
             plan.untouched = self._untouched(plan)
+        # Allocate now, before the caller commits anything: a column too large for
+        # memory is refused here (MemoryError naming it), not half-way through a write.
+        for _, _, node in plan.new_columns:
+            if isinstance(node, NewColumn):
+                node.array = self._allocate(node)
         return plan
 
     def row_plan(
@@ -193,9 +282,8 @@ class ColumnStorage:
         if plan.new_columns:
             for parent, key, node in plan.new_columns:
                 if isinstance(node, NewColumn):
-                    node.array = self.backing.allocate(
-                        "columns/" + node.path, (self.capacity, *node.row_shape), node.dtype
-                    )
+                    if node.array is None:
+                        node.array = self._allocate(node)
                     parent[key] = node.array
                     self._leaf_count += 1
                 else:
@@ -208,33 +296,58 @@ class ColumnStorage:
             for column in plan.untouched:
                 column[slots] = None if column.dtype.kind == "O" else 0
 
-    def load_columns(self, tree: Mapping[str, Any]) -> None:
+    def _allocate(self, node: NewColumn) -> np.ndarray:
+        """The array of a new column, or a MemoryError that names it and its size."""
+        shape = (self.capacity, *node.row_shape)
+        try:
+            return self.backing.allocate("columns/" + node.path, shape, node.dtype)
+        except (MemoryError, ValueError) as exc:  # ValueError: numpy's "array is too big"
+            nbytes = math.prod(shape) * node.dtype.itemsize
+            raise MemoryError(
+                f"key '{node.path}': cannot allocate its column of {self.capacity} rows "
+                f"(shape {shape}, dtype {node.dtype}, {nbytes} bytes): {exc}"
+            ) from None
+
+    def load_columns(
+        self, tree: Mapping[str, Any], ranges: list[tuple[int, int]] | None = None
+    ) -> None:
         """Replace every column by a copy of ``tree``'s (checked, ``capacity`` rows each).
 
-        Leaves are arrays, or array sources with ``read_direct(out)`` (h5py
-        datasets), read straight into the new column. The copies are allocated
-        through the backing; the old columns are released.
+        Only the rows ``ranges`` (``[start, stop)`` pairs; default: all) are
+        copied, the others are zero (the rows of slots that hold nothing).
+        Leaves are arrays, or column sources with ``read_into(out, ranges)``
+        (a file's columns), read straight into the new column. The copies are
+        allocated through the backing; the old columns are released.
         """
+        rows = [(0, self.capacity)] if ranges is None else [(a, b) for a, b in ranges if b > a]
         for path, _ in list(self.leaves()):
             self.backing.release("columns/" + path)
-        self.tree = self._copy_node(tree, "")
+        self.tree = self._copy_node(tree, "", rows)
         self._leaf_count = sum(1 for _ in _walk(self.tree, ""))
         self._schema_changed()
 
-    def _copy_node(self, node: Mapping[str, Any], prefix: str) -> dict[str, Node]:
+    def _copy_node(
+        self, node: Mapping[str, Any], prefix: str, rows: list[tuple[int, int]]
+    ) -> dict[str, Node]:
         out: dict[str, Node] = {}
         for key, value in node.items():
             path = prefix + key
             if isinstance(value, Mapping):
-                out[key] = self._copy_node(value, path + "/")
+                out[key] = self._copy_node(value, path + "/", rows)
                 continue
             arr = self.backing.allocate("columns/" + path, tuple(value.shape), value.dtype)
             if isinstance(value, np.ndarray):
-                arr[...] = value
+                for lo, hi in rows:
+                    arr[lo:hi] = value[lo:hi]
             else:
-                value.read_direct(arr)
+                value.read_into(arr, rows)
             out[key] = arr
         return out
+
+    def clear_rows(self, lo: int = 0, hi: int | None = None) -> None:
+        """Zero rows ``[lo, hi)`` of every column (None in object columns), in place."""
+        for _, column in _walk(self.tree, ""):
+            column[lo:hi] = None if column.dtype.hasobject else 0
 
     def clear_columns(self) -> None:
         """Drop every column (the buffer is empty and forgets its keys)."""
@@ -291,7 +404,8 @@ class ColumnStorage:
                         f"key '{path}': cannot store dtype {leaf.dtype} in a column of dtype "
                         f"{column.dtype} without losing information"
                     )
-                _check_range(leaf, column.dtype, path)
+                if column.dtype.kind != "O":
+                    leaf = _cast_to_column(leaf, column.dtype, path)
             plan.assign.append((column, _for_column(leaf, column)))
             touched += 1
         return touched
@@ -322,8 +436,40 @@ def _for_column(leaf: np.ndarray, column: np.ndarray) -> Any:
     return leaf
 
 
+def _cast_to_column(leaf: np.ndarray, dtype: np.dtype, path: str) -> np.ndarray:
+    """``leaf`` (castable ``same_kind``) as an array of the column's ``dtype``, checked.
+
+    The rule for numbers (also in the module docstring): integers must fit a
+    narrower integer column (:func:`_check_range`, ValueError); float
+    narrowing may round and may turn tiny values subnormal or 0, which is
+    accepted, but a finite value that would overflow to ``inf`` is refused
+    (TypeError, as every lossy cast is). NaN and infinities stay as they are.
+    The cast runs with NumPy's floating-point errors ignored (they are the
+    checks' business), so it gives the same result under any ``np.errstate``.
+    """
+    _check_range(leaf, dtype, path)
+    with np.errstate(all="ignore"):
+        cast = leaf.astype(dtype)
+    if dtype.kind in "fc" and leaf.size:
+        overflow = np.isinf(cast)
+        if overflow.any():
+            overflow &= np.isfinite(leaf)
+            if overflow.any():
+                bad = leaf.reshape(-1)[np.flatnonzero(overflow.reshape(-1))[0]]
+                raise TypeError(
+                    f"key '{path}': value {bad.item()!r} overflows the column's dtype {dtype} "
+                    "(it would be stored as inf)"
+                )
+    return cast
+
+
 def _check_range(leaf: np.ndarray, dtype: np.dtype, path: str) -> None:
-    """Integers going into a narrower integer column must fit it."""
+    """Integers going into a narrower integer column must fit it (ValueError otherwise).
+
+    Floats are checked by :func:`_cast_to_column`: only a finite value that
+    overflows to ``inf`` is refused there; rounding and underflow (to a
+    subnormal or 0) are float narrowing, accepted.
+    """
     if dtype.kind not in "iu" or leaf.dtype.kind not in "iu" or leaf.size == 0:
         return
     info = np.iinfo(dtype)

@@ -10,8 +10,11 @@ Every kernel works on the tree's plain numpy state, described in
 * ``sums``: float64 array of length ``2 * bound``; node ``j`` has children
   ``2 * j`` and ``2 * j + 1``, the root is node 1, leaf ``i`` is node
   ``bound + i``; every internal node holds ``left + right``.
-* ``mins``: same shape; a leaf holds its priority if it is > 0 and ``+inf``
-  otherwise, every internal node holds ``min(left, right)``.
+* ``mins``: same shape; a leaf holds its priority, every internal node the
+  smallest *positive* value of its two children, or 0 when both are 0. So 0
+  means "no positive priority below": an empty tree is all zeros, which the
+  operating system hands out untouched (a large tree costs no memory until
+  it is written), and :func:`range_min` maps "none" to ``inf``.
 
 Callers pass C-contiguous float64 / int64 arrays, so each kernel is compiled
 for one signature only.  The kernels that take arrays validate them first and
@@ -59,10 +62,20 @@ def climb_sum(sums: np.ndarray, bound: int, index: int, value: float) -> None:
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _min_positive(a: float, b: float) -> float:
+    """The smaller of two min-tree values, where 0 stands for "none" (+inf)."""
+    if a == 0.0:
+        return b
+    if b == 0.0:
+        return a
+    return min(a, b)
+
+
+@njit(cache=True, nogil=True, inline="always")
 def climb_both(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: float) -> None:
-    """:func:`climb_sum` that also keeps the min-tree (a zero leaf counts as +inf there)."""
+    """:func:`climb_sum` that also keeps the min-tree (where 0 means "no positive leaf")."""
     s = value + 0.0
-    m = s if s > 0.0 else np.inf
+    m = s
     j = index + bound
     sums[j] = s
     mins[j] = m
@@ -73,7 +86,7 @@ def climb_both(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value
     while j > 1:
         sib = j ^ 1
         s = s + sums[sib]
-        m = min(m, mins[sib])
+        m = _min_positive(m, mins[sib])
         j >>= 1
         sums[j] = s
         mins[j] = m
@@ -299,14 +312,14 @@ def range_min(mins: np.ndarray, bound: int, start: int, end: int) -> float:
     """Smallest positive leaf in ``[start, end)``; ``inf`` when there is none."""
     lo = start + bound
     hi = end + bound
-    acc = np.inf
+    acc = 0.0
     while lo < hi:
         if lo & 1:
-            acc = min(acc, mins[lo])
+            acc = _min_positive(acc, mins[lo])
             lo += 1
         if hi & 1:
             hi -= 1
-            acc = min(acc, mins[hi])
+            acc = _min_positive(acc, mins[hi])
         lo >>= 1
         hi >>= 1
-    return acc
+    return acc if acc > 0.0 else np.inf

@@ -6,31 +6,39 @@ things a pickle holds (:meth:`ComposedReplayBuffer.state_dict`).
 Layout (``FORMAT_VERSION`` 2)::
 
     /            attrs: format="replaybuf-buffer", format_version, buffer_class,
-                        library_version
+                        library_version, metadata_sha256
     /config      attrs: the configuration (BufferConfig.to_attrs: stack_num, ...,
                         sampler, sampler.alpha, transforms, hindsight.horizon, ...);
                  dataset capacities (one per lane)
     /lanes/...   lane state arrays (cursor, lengths, last, ep_len, ep_start,
-                 ep_return, capacity, generation)
-    /data/...    the column tree: groups for nested keys, one dataset per column
+                 ep_return, capacity, generation); attribute writes
+    /data/...    the column tree: groups for nested keys, one chunked dataset per
+                 column of which only the stored rows are written
+    /nones/...   for a string column holding None: which rows are None
     /rng/...     MT19937 states of the sampling generators (keys, pos, gauss)
     /sampler/... the sampler's state: arrays as datasets, numbers as attributes
 
+Every dataset has a ``crc32`` attribute (of its stored rows for ``/data`` and
+``/nones``, of its whole content otherwise) and the root's ``metadata_sha256``
+covers every path, shape, dtype and attribute (:mod:`replaybuf.io.safety`), so
+a changed byte is detected rather than loaded.
+
 Format 1 (replaybuf 0.1.0) had the same ``/lanes``, ``/data`` and ``/rng``,
 the sampler settings and maximum priorities among the ``/config`` attributes
-and the priorities in ``/extra/priorities``; it is still read.
+and the priorities in ``/extra/priorities``, and no checksums; it is still read.
 
-Nothing is pickled and only plain numeric, bool and string datasets are read,
-so loading an untrusted file runs no code. Every check happens before the
-buffer object is handed out: a load either returns a whole buffer or raises
-:class:`BufferFileError`. Saves write a temporary file next to the target and
-rename it over the target, so a crash never leaves a half-written file.
+Loading runs no code from the file and never half-loads: the path must be a
+regular file; the whole structure is inventoried and checked (links, external
+or virtual storage, dtypes, attributes, declared sizes against the lanes and
+the machine's memory) before any data is read; data is read straight into the
+new buffer, which is returned only once every part and their consistency were
+checked. Anything wrong is a :class:`BufferFileError` naming what.
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
+import stat
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
@@ -39,7 +47,9 @@ import numpy as np
 
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError
+from replaybuf.io.atomic import replace_atomically
 from replaybuf.io.registry import buffer_class
+from replaybuf.io.safety import DIGEST_ATTR, Entry, crc32_of, digest, inventory, plain_attr
 
 if TYPE_CHECKING:
     from replaybuf.buffer.composed import ComposedReplayBuffer
@@ -49,6 +59,9 @@ FORMAT_VERSION = 2
 _COMPRESSIONS = (None, "gzip", "lzf")
 _STR_KIND = "str"
 _PARTS = ("lanes", "rng", "sampler")
+_CRC = "crc32"
+_TOP = frozenset({"config", "lanes", "data", "nones", "rng", "sampler"})
+_TOP_V1 = frozenset({"config", "lanes", "data", "rng", "extra"})
 
 
 # -- saving ------------------------------------------------------------------------------------
@@ -57,27 +70,27 @@ _PARTS = ("lanes", "rng", "sampler")
 def save(
     buffer: ComposedReplayBuffer, path: str | os.PathLike[str], compression: str | None
 ) -> None:
-    """Write ``buffer`` to ``path`` atomically."""
+    """Write ``buffer`` to ``path`` atomically (see :mod:`replaybuf.io.atomic`)."""
     if compression not in _COMPRESSIONS:
         raise ValueError(f"compression must be one of {_COMPRESSIONS}, got {compression!r}")
     target = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(target))
     with buffer.locked_state() as state:
         columns = _columns_to_save(state["data"])
-        fd, tmp = tempfile.mkstemp(
-            dir=folder, prefix="." + os.path.basename(target) + ".", suffix=".tmp"
-        )
-        os.close(fd)
-        try:
+        ranges = [(lo, hi) for lo, hi in _stored_ranges(state["lanes"]) if hi > lo]
+
+        def write(tmp: str) -> None:
             with h5py.File(tmp, "w") as f:
-                _write(f, type(buffer).__name__, buffer.config, state, columns, compression)
-            with open(tmp, "rb") as fh:
-                os.fsync(fh.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+                _write(f, type(buffer).__name__, buffer.config, state, columns, ranges, compression)
+
+        replace_atomically(target, write)
+
+
+def _stored_ranges(lanes: Mapping[str, Any]) -> list[tuple[int, int]]:
+    """``[start, stop)`` of each lane's stored slots, from a lane state (a lane fills from 0)."""
+    caps = np.asarray(lanes["capacity"], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(caps)[:-1]])
+    lengths = np.asarray(lanes["lengths"], dtype=np.int64)
+    return [(int(s), int(s + n)) for s, n in zip(starts, lengths, strict=True)]
 
 
 def _columns_to_save(tree: Mapping[str, Any]) -> list[tuple[str, np.ndarray, bool]]:
@@ -91,6 +104,8 @@ def _columns_to_save(tree: Mapping[str, Any]) -> list[tuple[str, np.ndarray, boo
                     f"column '{path}' holds Python objects; replaybuf files store no pickles "
                     "(store numbers, bools or strings)"
                 )
+            if any(isinstance(v, str) and "\0" in v for v in flat):
+                raise TypeError(f"column '{path}' holds a string with a NUL character")
             out.append((path, arr, True))
         elif arr.dtype.kind in "biufcSU":
             out.append((path, arr, False))
@@ -127,6 +142,7 @@ def _write(
     config: BufferConfig,
     state: Mapping[str, Any],
     columns: list[tuple[str, np.ndarray, bool]],
+    ranges: list[tuple[int, int]],
     compression: str | None,
 ) -> None:
     from replaybuf import __version__
@@ -136,36 +152,96 @@ def _write(
     f.attrs["buffer_class"] = class_name
     f.attrs["library_version"] = __version__
     group = f.create_group("config")
-    group.create_dataset("capacities", data=np.array(config.capacities, dtype=np.int64))
+    _whole_dataset(group, "capacities", np.array(config.capacities, dtype=np.int64))
     for key, value in config.to_attrs().items():
         group.attrs[key] = value
+    # Per-slot state (generations, priorities) of a buffer far from full is mostly
+    # zeros: the fast LZF filter keeps it from dominating the file; a fuller buffer's
+    # is stored plain, as it reads back faster.
+    sparse = 2 * sum(hi - lo for lo, hi in ranges) < sum(config.capacities)
+    if sparse and compression is None:
+        compression = "lzf"  # the unwritten rest of a chunk then takes no room either
     for part in _PARTS:
         group = f.create_group(part)
         for key, value in state[part].items():
             if isinstance(value, np.ndarray):
-                group.create_dataset(key, data=value)
+                _whole_dataset(group, key, value, sparse and value.nbytes >= 1 << 16)
             else:
                 group.attrs[key] = value
     data = f.create_group("data")
+    nones = f.create_group("nones")
     for path in _groups(state["data"], ""):
         data.require_group(path)
     for path, arr, is_str in columns:
         if is_str:
-            text = np.array(["" if v is None else v for v in arr.reshape(-1)], dtype=object)
-            ds = data.create_dataset(
-                path,
-                data=text.reshape(arr.shape),
-                dtype=h5py.string_dtype(),
-                compression=compression,
+            text = _column_dataset(data, path, arr.shape, h5py.string_dtype(), compression)
+            text.attrs["kind"] = _STR_KIND
+            is_none = _nones(arr)
+            _write_rows(
+                text, [_utf8(arr[lo:hi]) for lo, hi in ranges], ranges, _text_crc(arr, ranges)
             )
-            ds.attrs["kind"] = _STR_KIND
+            if is_none.any():
+                mask = _column_dataset(nones, path, arr.shape, np.dtype(bool), compression)
+                _write_rows(mask, [is_none[lo:hi] for lo, hi in ranges], ranges)
         elif arr.dtype.kind == "U":
-            ds = data.create_dataset(
-                path, data=np.char.encode(arr, "utf-8"), compression=compression
-            )
+            encoded = np.char.encode(arr, "utf-8")
+            ds = _column_dataset(data, path, arr.shape, encoded.dtype, compression)
             ds.attrs["kind"] = "unicode"
+            _write_rows(ds, [encoded[lo:hi] for lo, hi in ranges], ranges)
         else:
-            data.create_dataset(path, data=arr, compression=compression)
+            ds = _column_dataset(data, path, arr.shape, arr.dtype, compression)
+            _write_rows(ds, [arr[lo:hi] for lo, hi in ranges], ranges)
+    f.attrs[DIGEST_ATTR] = digest(inventory(f))
+
+
+def _whole_dataset(group: h5py.Group, name: str, value: np.ndarray, compress: bool = False) -> None:
+    ds = group.create_dataset(name, data=value, compression="lzf" if compress else None)
+    ds.attrs[_CRC] = crc32_of([value])
+
+
+_CHUNK_BYTES = 1 << 20
+
+
+def _column_dataset(
+    group: h5py.Group, path: str, shape: tuple[int, ...], dtype: Any, compression: str | None
+) -> h5py.Dataset:
+    # Chunked, so rows never written (slots holding nothing) take no room in the file;
+    # chunks of whole rows (about 1 MiB), so stored rows read back in big pieces.
+    row_bytes = max(1, int(np.prod(shape[1:], dtype=np.int64)) * np.dtype(dtype).itemsize)
+    rows = max(1, min(shape[0], _CHUNK_BYTES // row_bytes))
+    chunks = (rows, *shape[1:])
+    return group.create_dataset(
+        path, shape=shape, dtype=dtype, chunks=chunks, compression=compression
+    )
+
+
+def _write_rows(
+    ds: h5py.Dataset, parts: list[np.ndarray], ranges: list[tuple[int, int]], crc: int | None = None
+) -> None:
+    for part, (lo, hi) in zip(parts, ranges, strict=True):
+        ds[lo:hi] = part
+    ds.attrs[_CRC] = crc32_of(parts) if crc is None else crc
+
+
+def _nones(arr: np.ndarray) -> np.ndarray:
+    """Where an object array holds None."""
+    return np.array([v is None for v in arr.reshape(-1)], dtype=bool).reshape(arr.shape)
+
+
+def _utf8(arr: np.ndarray) -> np.ndarray:
+    return np.array(["" if v is None else v for v in arr.reshape(-1)], dtype=object).reshape(
+        arr.shape
+    )
+
+
+def _text_crc(arr: np.ndarray, ranges: list[tuple[int, int]]) -> int:
+    """CRC-32 of a string column's stored rows: each string's UTF-8 bytes, NUL-terminated."""
+    parts = [
+        ("" if v is None else v).encode("utf-8") + b"\0"
+        for lo, hi in ranges
+        for v in arr[lo:hi].reshape(-1)
+    ]
+    return crc32_of(parts)
 
 
 # -- loading -----------------------------------------------------------------------------------
@@ -175,33 +251,62 @@ def load(
     cls: type[ComposedReplayBuffer],
     path: str | os.PathLike[str],
     compute_reward_fn: Any = None,
+    max_bytes: int | None = None,
 ) -> ComposedReplayBuffer:
-    """Read a buffer written by :func:`save`; raise :class:`BufferFileError` for anything else."""
+    """Read a buffer written by :func:`save`; raise :class:`BufferFileError` for anything else.
+
+    ``max_bytes`` bounds the memory the file's columns may claim (default:
+    this machine's physical memory).
+    """
     target = os.fspath(path)
-    if not os.path.exists(target):
-        raise BufferFileNotFoundError(f"no buffer file at {target}")
+    _check_regular(target)
     try:
         f = h5py.File(target, "r")
     except OSError as exc:
         raise BufferFileError(f"{target} is not a readable HDF5 file ({exc})") from None
     with f:
         try:
-            file_cls, config, state = _read(cls, f, target, compute_reward_fn)
-        except BufferFileError:
-            raise
+            file_cls, config, state = _read(cls, f, target, compute_reward_fn, max_bytes)
+        except BufferFileError as exc:
+            raise BufferFileError(f"{target}: {exc}") from None
         except (KeyError, OSError, ValueError, TypeError, RuntimeError, AttributeError) as exc:
             raise BufferFileError(f"{target} is damaged or incomplete: {exc}") from None
         try:
-            # Numeric columns are still datasets: they are read into the new buffer here.
+            # Columns are still sources: they are read into the new buffer here.
             return file_cls.from_state(config, state)
+        except BufferFileError as exc:
+            raise BufferFileError(f"{target}: {exc}") from None
         except OSError as exc:
             raise BufferFileError(f"{target} is damaged or incomplete: {exc}") from None
         except (ValueError, TypeError, KeyError) as exc:
             raise BufferFileError(f"{target} holds an inconsistent buffer: {exc}") from None
 
 
+def _check_regular(target: str) -> None:
+    """Refuse anything but a regular file before HDF5 opens it (a FIFO would hang it)."""
+    try:
+        info = os.stat(target)
+    except FileNotFoundError:
+        raise BufferFileNotFoundError(f"no buffer file at {target}") from None
+    except OSError as exc:
+        raise BufferFileError(f"{target} cannot be read ({exc})") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise BufferFileError(f"{target} is not a regular file")
+
+
+def _memory_limit() -> int:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 2**40
+
+
 def _read(
-    cls: type[ComposedReplayBuffer], f: h5py.File, target: str, compute_reward_fn: Any
+    cls: type[ComposedReplayBuffer],
+    f: h5py.File,
+    target: str,
+    compute_reward_fn: Any,
+    max_bytes: int | None,
 ) -> tuple[type[ComposedReplayBuffer], BufferConfig, dict[str, Any]]:
     if f.attrs.get("format") != FORMAT:
         raise BufferFileError(f"{target} is not a replaybuf buffer file (no '{FORMAT}' marker)")
@@ -209,37 +314,196 @@ def _read(
     if isinstance(version, np.generic):
         version = version.item()
     if isinstance(version, bool) or not isinstance(version, int):
-        raise BufferFileError(f"{target} has an invalid format version {version!r}")
+        raise BufferFileError(f"invalid format version {version!r}")
     if version > FORMAT_VERSION:
         raise BufferFileError(
-            f"{target} uses format {version}; this replaybuf reads up to {FORMAT_VERSION}: upgrade"
+            f"uses format {version}; this replaybuf reads up to {FORMAT_VERSION}: upgrade"
         )
     if version < 1:
-        raise BufferFileError(f"{target} has an invalid format version {version}")
-    name = _text(f.attrs.get("buffer_class"))
-    file_cls = buffer_class(name)
+        raise BufferFileError(f"invalid format version {version}")
+    entries = {e.path: e for e in inventory(f)}
+    tops = {path.split("/")[1] for path in entries if path != "/"}
+    unknown = sorted(tops - (_TOP_V1 if version == 1 else _TOP))
+    if unknown:
+        raise BufferFileError(f"holds objects a buffer file does not have: {unknown}")
+    if version >= 2:
+        stored = plain_attr(f.attrs.get(DIGEST_ATTR, ""), DIGEST_ATTR)
+        if stored != digest(entries.values()):
+            raise BufferFileError("its structure or settings do not match their checksum")
+    name = plain_attr(f.attrs.get("buffer_class", ""), "buffer_class")
+    file_cls = buffer_class(name) if isinstance(name, str) else None
     if file_cls is None:
-        raise BufferFileError(f"{target} holds an unknown buffer class {name!r}")
+        raise BufferFileError(f"holds an unknown buffer class {name!r}")
     if not issubclass(file_cls, cls):
-        raise BufferFileError(f"{target} holds a {name}, which is not a {cls.__name__}")
-    config_group = _group(f, "config")
-    attrs = {k: _plain(v) for k, v in config_group.attrs.items()}
-    capacities = _numeric(config_group.get("capacities"), "config/capacities", "iu")
+        raise BufferFileError(f"holds a {name}, which is not a {cls.__name__}")
+    reader = _Reader(f, entries, version)
+    capacities = reader.array("config/capacities", "iu", limit=1 << 20)
     if capacities.ndim != 1 or capacities.size == 0 or (capacities < 1).any():
-        raise BufferFileError(f"{target}: lane capacities {capacities.tolist()} are invalid")
+        raise BufferFileError(f"lane capacities {capacities.tolist()[:8]} are invalid")
+    if capacities.max() > 2**48 or capacities.sum() > 2**48:
+        raise BufferFileError("lane capacities are beyond any buffer's size")
     maxsize = int(capacities.sum())
+    lanes_limit = 8 * (maxsize + capacities.size) + 4096
+    attrs = reader.attrs("config")
     state: dict[str, Any] = {
-        "lanes": _part(_group(f, "lanes"), "lanes", "biuf"),
-        "data": _read_tree(_group(f, "data"), maxsize, ""),
-        "rng": _part(_group(f, "rng"), "rng", "uif"),
+        "lanes": reader.part("lanes", "biuf", lanes_limit),
+        "rng": reader.part("rng", "iuf", 2 * 626 * (capacities.size + 2)),
     }
     code = {"hindsight": {"compute_reward_fn": compute_reward_fn}}
     if version == 1:
-        config, state["sampler"] = _config_v1(name, capacities, attrs, f, code)
+        config, state["sampler"] = _config_v1(name, capacities, attrs, reader, lanes_limit, code)
     else:
         config = BufferConfig.from_attrs(capacities.tolist(), attrs, code)
-        state["sampler"] = _part(_group(f, "sampler"), "sampler", "biuf")
+        state["sampler"] = reader.part("sampler", "biuf", lanes_limit)
+    budget = _memory_limit() if max_bytes is None else max_bytes
+    state["data"] = reader.columns(maxsize, budget)
     return file_cls, config, state
+
+
+class _Reader:
+    """Reads checked parts of an inventoried file."""
+
+    def __init__(self, f: h5py.File, entries: dict[str, Entry], version: int) -> None:
+        self.f, self.entries, self.version = f, entries, version
+
+    def _entry(self, path: str, group: bool) -> Entry:
+        entry = self.entries.get("/" + path)
+        if entry is None:
+            raise KeyError(f"'{path}' is missing")
+        if entry.is_group != group:
+            raise BufferFileError(f"'{path}' should be a {'group' if group else 'dataset'}")
+        return entry
+
+    def attrs(self, path: str) -> dict[str, Any]:
+        return dict(self._entry(path, True).attrs)
+
+    def array(self, path: str, kinds: str, limit: int) -> np.ndarray:
+        """A whole small dataset, its size and dtype checked first, its checksum after."""
+        entry = self._entry(path, False)
+        if entry.dtype == "str" or np.dtype(entry.dtype).kind not in kinds:
+            raise BufferFileError(f"'{path}' has unsupported dtype {entry.dtype}")
+        if entry.size > limit:
+            raise BufferFileError(f"'{path}' declares {entry.size} values, more than it can hold")
+        value = np.asarray(self.f[path][()])
+        if self.version >= 2:
+            crc = dict(entry.attrs).get(_CRC)
+            if crc != crc32_of([value]):
+                raise BufferFileError(f"'{path}' does not match its checksum")
+        return value
+
+    def part(self, path: str, kinds: str, limit: int) -> dict[str, Any]:
+        """A state part: its numbers from the attributes, its arrays from the datasets."""
+        part: dict[str, Any] = dict(self._entry(path, True).attrs)
+        for key in self.f[path]:
+            part[key] = self.array(f"{path}/{key}", kinds, limit)
+        return part
+
+    def columns(self, rows: int, budget: int) -> dict[str, Any]:
+        """The column tree as sources; declared sizes checked against ``rows`` and ``budget``."""
+        self._entry("data", True)
+        total = 0
+        tree: dict[str, Any] = {}
+        for path, entry in self.entries.items():
+            if not path.startswith("/data/") or entry.is_group:
+                continue
+            key = path[len("/data/") :]
+            if len(entry.shape) == 0 or entry.shape[0] != rows:
+                raise BufferFileError(f"column '{key}' has {entry.shape[:1]} rows, expected {rows}")
+            kind = dict(entry.attrs).get("kind", "")
+            if kind == _STR_KIND:
+                if entry.dtype != "str":
+                    raise BufferFileError(f"column '{key}' claims strings but is {entry.dtype}")
+                itemsize = 8
+            elif kind == "unicode":
+                if not entry.dtype.startswith("|S"):
+                    raise BufferFileError(f"column '{key}' claims text but is {entry.dtype}")
+                itemsize = 4 * np.dtype(entry.dtype).itemsize
+            elif entry.dtype == "str" or np.dtype(entry.dtype).kind not in "biufc":
+                raise BufferFileError(f"column '{key}' has unsupported dtype {entry.dtype}")
+            else:
+                itemsize = np.dtype(entry.dtype).itemsize
+            total += entry.size * itemsize
+            if total > budget:
+                raise BufferFileError(
+                    f"its columns need more than {budget / 2**30:.1f} GiB of memory "
+                    "(pass max_bytes= to load_hdf5 to allow more)"
+                )
+            node = tree
+            *parents, leaf = key.split("/")
+            for part in parents:
+                node = node.setdefault(part, {})
+            none_entry = self.entries.get("/nones/" + key)
+            node[leaf] = _ColumnSource(self.f, key, entry, kind, none_entry, self.version)
+        for path, entry in self.entries.items():  # empty nested groups (info with no keys)
+            if path.startswith("/data/") and entry.is_group:
+                node = tree
+                for part in path[len("/data/") :].split("/"):
+                    node = node.setdefault(part, {})
+                if not isinstance(node, dict):
+                    raise BufferFileError(f"'{path}' is both a column and a group")
+        return tree
+
+
+class _ColumnSource:
+    """One column of a file, read (stored rows only) straight into the buffer's array."""
+
+    def __init__(
+        self,
+        f: h5py.File,
+        key: str,
+        entry: Entry,
+        kind: str,
+        nones: Entry | None,
+        version: int,
+    ) -> None:
+        self.f, self.key, self.entry, self.kind, self.nones, self.version = (
+            f,
+            key,
+            entry,
+            kind,
+            nones,
+            version,
+        )
+        self.shape = entry.shape
+        if kind == _STR_KIND:
+            self.dtype = np.dtype(object)
+        elif kind == "unicode":
+            self.dtype = np.dtype(f"<U{np.dtype(entry.dtype).itemsize}")
+        else:
+            self.dtype = np.dtype(entry.dtype)
+        if nones is not None and (nones.shape != entry.shape or nones.dtype != "|b1"):
+            raise BufferFileError(f"'nones/{key}' does not fit column '{key}'")
+
+    def read_into(self, out: np.ndarray, ranges: list[tuple[int, int]]) -> None:
+        """Fill the rows ``ranges`` of ``out``; BufferFileError if they fail their checksum."""
+        ds = self.f["data/" + self.key]
+        ranges = [(lo, hi) for lo, hi in ranges if hi > lo]
+        if self.kind == _STR_KIND:
+            mask = self.f["nones/" + self.key] if self.nones is not None else None
+            for lo, hi in ranges:
+                raw = ds.asstr()[lo:hi]
+                out[lo:hi] = raw
+                if mask is not None:
+                    out[lo:hi][mask[lo:hi]] = None
+            crc = _text_crc(out, ranges)
+        elif self.kind == "unicode":
+            parts = []
+            for lo, hi in ranges:
+                raw = ds[lo:hi]
+                parts.append(raw)
+                out[lo:hi] = np.char.decode(raw, "utf-8")
+            crc = crc32_of(parts)
+        else:
+            for lo, hi in ranges:
+                ds.read_direct(out, np.s_[lo:hi], np.s_[lo:hi])
+            crc = crc32_of([out[lo:hi] for lo, hi in ranges])
+        if self.version >= 2:
+            if crc != dict(self.entry.attrs).get(_CRC):
+                raise BufferFileError(f"column '{self.key}' does not match its checksum")
+            if self.nones is not None:
+                mask_parts = [_nones(out[lo:hi]) for lo, hi in ranges]
+                if crc32_of(mask_parts) != dict(self.nones.attrs).get(_CRC):
+                    raise BufferFileError(f"'nones/{self.key}' does not match its checksum")
 
 
 # Format 1 named the layout by class; these took one row per lane.
@@ -258,7 +522,8 @@ def _config_v1(
     name: str,
     capacities: np.ndarray,
     attrs: dict[str, Any],
-    f: h5py.File,
+    reader: _Reader,
+    limit: int,
     code: Mapping[str, Mapping[str, Any]],
 ) -> tuple[BufferConfig, dict[str, Any]]:
     """Configuration and sampler state of a format-1 file."""
@@ -280,9 +545,8 @@ def _config_v1(
             sampler="prioritized",
             **{f"sampler.{k}": attrs[k] for k in ("alpha", "beta", "weight_norm")},
         )
-        extra = _group(f, "extra")
         sampler = {k: attrs[k] for k in ("beta", "max_prio", "min_prio")}
-        sampler["priorities"] = _numeric(extra.get("priorities"), "extra/priorities", "biuf")
+        sampler["priorities"] = reader.array("extra/priorities", "biuf", limit)
     else:
         plain["sampler"] = "uniform"
     if "horizon" in attrs:
@@ -290,73 +554,3 @@ def _config_v1(
             f"hindsight.{k}": attrs[k] for k in ("horizon", "future_k")
         })  # fmt: skip
     return BufferConfig.from_attrs(capacities.tolist(), plain, code), sampler
-
-
-def _group(parent: h5py.Group, name: str) -> h5py.Group:
-    item = parent.get(name, getlink=True)
-    if item is None:
-        raise KeyError(f"'{name}' is missing")
-    if not isinstance(item, h5py.HardLink):
-        raise BufferFileError(f"'{name}' is a link; buffer files hold only data")
-    group = parent[name]
-    if not isinstance(group, h5py.Group):
-        raise BufferFileError(f"'{name}' should be a group")
-    return group
-
-
-def _part(group: h5py.Group, where: str, kinds: str) -> dict[str, Any]:
-    """A state part: its numbers from the attributes, its arrays from the datasets."""
-    part: dict[str, Any] = {k: _plain(v) for k, v in group.attrs.items()}
-    part.update((key, _numeric(group.get(key), f"{where}/{key}", kinds)) for key in group)
-    return part
-
-
-def _read_tree(group: h5py.Group, rows: int, prefix: str) -> dict[str, Any]:
-    tree: dict[str, Any] = {}
-    for key in group:
-        path = prefix + key
-        if not isinstance(group.get(key, getlink=True), h5py.HardLink):
-            # Soft links may dangle; external links would read another file.
-            raise BufferFileError(f"'data/{path}' is a link; buffer files hold only data")
-        item = group[key]
-        if isinstance(item, h5py.Group):
-            tree[key] = _read_tree(item, rows, path + "/")
-            continue
-        kind = _text(item.attrs.get("kind", ""))
-        if kind == _STR_KIND:
-            if not h5py.check_string_dtype(item.dtype):
-                raise BufferFileError(f"column '{path}' claims strings but is {item.dtype}")
-            raw = item.asstr()[()]
-            arr = np.empty(np.shape(raw), dtype=object)
-            arr[...] = raw
-        elif kind == "unicode":
-            arr = np.char.decode(_numeric(item, path, "S"), "utf-8")
-        else:
-            if item.dtype.kind not in "biufc":
-                raise BufferFileError(f"'{path}' has unsupported dtype {item.dtype}")
-            arr = item  # read later, straight into the buffer's column
-        if len(arr.shape) == 0 or arr.shape[0] != rows:
-            raise BufferFileError(f"column '{path}' has {arr.shape[:1]} rows, expected {rows}")
-        tree[key] = arr
-    return tree
-
-
-def _numeric(ds: Any, path: str, kinds: str) -> np.ndarray:
-    if not isinstance(ds, h5py.Dataset):
-        raise BufferFileError(f"'{path}' should be a dataset")
-    if ds.dtype.kind not in kinds:
-        raise BufferFileError(f"'{path}' has unsupported dtype {ds.dtype}")
-    return np.asarray(ds[()])
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, bytes):
-        return value.decode("utf-8")
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-def _text(value: Any) -> str:
-    value = _plain(value)
-    return value if isinstance(value, str) else ""

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from replaybuf.batch._convert import tensor_to_numpy
 from replaybuf.core.segtree import SegmentTree
 from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec, empty_slots
 from replaybuf.sampling.stamps import stamp_of, stamped
@@ -35,6 +36,7 @@ from replaybuf.sampling.stamps import stamp_of, stamped
 __all__ = ["Prioritized", "PrioritizedSampler"]
 
 _EPS = float(np.finfo(np.float32).eps)
+_FLOAT_MAX = float(np.finfo(np.float64).max)
 _NO_MINS = np.zeros(0)  # "this tree keeps no min-tree"
 _NO_GENERATIONS = np.zeros(0, dtype=np.int64)
 _kernels: ModuleType | None = None
@@ -54,6 +56,18 @@ def check_number(name: str, value: Any) -> float:
     if not math.isfinite(value):
         raise ValueError(f"{name} must be finite, got {value}")
     return float(value)
+
+
+def _real_numbers(value: Any, name: str) -> np.ndarray:
+    """``value`` (array, list, torch tensor) as flat float64, or TypeError naming ``name``."""
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(value, torch.Tensor):
+        value = tensor_to_numpy(value, name)
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "biuf" and arr.size:
+        raise TypeError(f"{name} must hold real numbers, got dtype {arr.dtype}")
+    with np.errstate(all="ignore"):  # a longdouble beyond float64 becomes inf: refused later
+        return np.ascontiguousarray(arr, dtype=np.float64).reshape(-1)
 
 
 def check_beta(beta: Any) -> float:
@@ -190,18 +204,22 @@ class PrioritizedSampler(Sampler):
         is skipped (and counted in ``stale_updates``); the generations come
         from ``generation`` when given (as the buffer's ``generations`` gave
         them), else from the very indices array ``sample`` returned. Other
-        indices are applied as they are. Indices must hold transitions and the
-        values must be finite; nothing changes if either check fails.
+        indices are applied as they are. Indices must hold transitions, the
+        values must be finite and so must the resulting priorities: each must
+        be > 0 (a large ``alpha`` can underflow a tiny one to 0, and a slot of
+        priority 0 is never sampled) and at most :attr:`priority_limit`, so that
+        the priority new transitions get (``max_prio ** alpha``) and the tree
+        total stay finite. Nothing changes if any check fails (IndexError,
+        TypeError or ValueError naming the position). No indices: nothing to do.
         """
         idx = index if type(index) is np.ndarray else np.asarray(index)
         if idx.dtype.kind not in "iu":
-            raise TypeError(f"index must hold integers, got dtype {idx.dtype}")
+            if idx.size:
+                raise TypeError(f"index must hold integers, got dtype {idx.dtype}")
+            idx = idx.astype(np.int64)  # e.g. ``[]``, which numpy makes float64
         stamp = stamp_of(index) if generation is None else None
         idx = np.ascontiguousarray(idx, dtype=np.int64).reshape(-1)
-        torch = sys.modules.get("torch")
-        if torch is not None and isinstance(new_weight, torch.Tensor):
-            new_weight = new_weight.detach().cpu().numpy()
-        error = np.ascontiguousarray(new_weight, dtype=np.float64).reshape(-1)
+        error = _real_numbers(new_weight, "new_weight")
         if error.shape != idx.shape:
             raise ValueError(f"got {error.size} weights for {idx.size} indices")
         known = _NO_GENERATIONS
@@ -215,7 +233,8 @@ class PrioritizedSampler(Sampler):
             lanes, tree = self.ctx.lanes, self.weight
             if stamp is not None and stamp.clock != lanes.clock[0]:
                 known = stamp.generation  # something was written since the sample: check
-            status, bad, largest, smallest, stale = _prio().update_priorities(
+            kernels = _prio()
+            status, bad, largest, smallest, stale = kernels.update_priorities(
                 tree._sum,
                 _NO_MINS if tree._min is None else tree._min,
                 tree._bound,
@@ -224,18 +243,56 @@ class PrioritizedSampler(Sampler):
                 known,
                 self.alpha,
                 _EPS,
+                self.priority_limit,
                 lanes.edges,
                 lanes.table,
                 lanes.generation,
             )
-            if status == 1:
-                raise IndexError(f"index {int(idx[bad])} holds no transition")
-            if status == 2:
-                raise ValueError(f"new_weight holds a NaN or infinite value at position {bad}")
+            if status != 0:
+                self._refuse_update(kernels, status, bad, idx, error, largest)
             self.stale_updates += stale
             if largest > 0:
                 self.max_prio = max(self.max_prio, largest)
                 self.min_prio = min(self.min_prio, smallest)
+
+    @property
+    def priority_limit(self) -> float:
+        """The largest priority (``(|td| + eps) ** alpha``) an update may set.
+
+        Every slot at this priority still sums to a finite total (with room
+        for rounding), so neither the total nor the priority of new
+        transitions can overflow.
+        """
+        return _FLOAT_MAX / (2 * self.weight._bound)
+
+    def _refuse_update(
+        self,
+        kernels: ModuleType,
+        status: int,
+        bad: int,
+        idx: np.ndarray,
+        error: np.ndarray,
+        value: float,
+    ) -> None:
+        """Raise the error for a refused update (the kernel changed nothing)."""
+        if status == kernels.NO_TRANSITION:
+            raise IndexError(f"index {int(idx[bad])} holds no transition")
+        if status == kernels.NOT_FINITE:
+            raise ValueError(f"new_weight holds a NaN or infinite value at position {bad}")
+        what = (
+            f"new_weight at position {bad} (index {int(idx[bad])}, value {float(error[bad])!r}) "
+            f"gives the priority (|new_weight| + eps) ** alpha = {value!r} with alpha={self.alpha}"
+        )
+        if status == kernels.UNDERFLOW:
+            raise ValueError(
+                f"{what}, which underflows to 0: a transition of priority 0 is never sampled"
+            )
+        if status == kernels.TOO_LARGE:
+            raise ValueError(
+                f"{what}, above {self.priority_limit!r}, the largest priority whose total over "
+                f"this buffer's {self.ctx.maxsize} slots stays finite"
+            )
+        raise ValueError(f"{what}: with it the total priority would overflow to inf")
 
     def set_beta(self, beta: float) -> None:
         """Set the importance-sampling exponent (also shown in ``options['beta']``)."""
@@ -244,9 +301,26 @@ class PrioritizedSampler(Sampler):
             self.beta = beta
 
     def init_weight(self, index: int | np.ndarray) -> None:
-        """Give ``index`` the current maximum priority (what new transitions get)."""
+        """Give ``index`` the current maximum priority (what new transitions get).
+
+        The indices must be integers naming stored transitions (IndexError,
+        TypeError otherwise; nothing changes then): a slot that holds nothing
+        keeps priority 0, so it is never sampled.
+        """
+        slots = np.atleast_1d(np.asarray(index))
+        if slots.dtype.kind not in "iu":
+            if slots.size:
+                raise TypeError(f"index must hold integers, got dtype {slots.dtype}")
+            return
+        slots = np.ascontiguousarray(slots, dtype=np.int64).reshape(-1)
         with self.ctx.lock:
-            slots = np.atleast_1d(np.asarray(index, dtype=np.int64))
+            lanes = self.ctx.lanes
+            outside = (slots < 0) | (slots >= self.ctx.maxsize)
+            if outside.any():
+                raise IndexError(f"index {int(slots[np.argmax(outside)])} holds no transition")
+            empty = ~lanes.is_stored(slots)
+            if empty.any():
+                raise IndexError(f"index {int(slots[np.argmax(empty)])} holds no transition")
             self.weight[slots] = self.max_prio**self.alpha
 
     def get_weight(self, index: int | np.ndarray) -> Any:
