@@ -128,7 +128,9 @@ def _rows(draw: Any, n: int, usual: dict[str, Any]) -> dict[str, Any]:
         obs = np.ones((rows, 2), obs_dtype) * draw(st.integers(-3, 3))
         if obs.dtype.kind == "f":
             obs = obs * np.array(scale, obs_dtype)
-        rew = np.ones(rows, rew_dtype) * (draw(st.sampled_from([1, *_EDGE_FLOATS])) if rew_dtype != np.int64 else 1)
+        rew = np.ones(rows, rew_dtype) * (
+            draw(st.sampled_from([1, *_EDGE_FLOATS])) if rew_dtype != np.int64 else 1
+        )
     data: dict[str, Any] = {
         "obs": obs,
         "act": np.arange(rows, dtype=draw(st.sampled_from([np.int64, np.int32, np.float64]))),

@@ -519,3 +519,12 @@ def test_a_sparse_buffer_saves_a_small_file(tmp_path: Path) -> None:
     assert path.stat().st_size < 2_000_000  # the full columns would be 2e6 * 90 bytes
     loaded = ReplayBuffer.load_hdf5(str(path))
     assert_states_equal(loaded.state_dict(), buf.state_dict())
+
+
+def test_none_in_a_string_column_round_trips(tmp_path: Path) -> None:
+    buf = ReplayBuffer(4)
+    for tag in ("a", None, "", "é"):
+        buf.add(dict(obs=0, act=0, rew=0.0, terminated=False, truncated=False, info={"tag": tag}))
+    path = tmp_path / "tags.h5"
+    buf.save_hdf5(str(path))
+    assert ReplayBuffer.load_hdf5(str(path)).info.tag.tolist() == ["a", None, "", "é"]

@@ -108,7 +108,9 @@ def test_update_weight_never_leaves_a_priority_that_breaks_sampling(
         buf.add(step(act=t))
     n = len(buf)
     for tds in updates:
-        idx = np.array(data.draw(st.lists(st.integers(0, n - 1), min_size=len(tds), max_size=len(tds))))
+        idx = np.array(
+            data.draw(st.lists(st.integers(0, n - 1), min_size=len(tds), max_size=len(tds)))
+        )
         td = np.array(tds)
         before, trees, max_prio = buf.state_dict(), tree_arrays(buf), buf.sampler.max_prio
         with np.errstate(all="ignore"):
@@ -346,10 +348,17 @@ def an_add(draw: Any, face: str, narrow: Any) -> tuple[dict[str, Any], Any]:
     x = np.array([draw(edge) for _ in range(n)])
     term = np.array([draw(st.booleans()) for _ in range(n)])
     data = dict(
-        obs=obs, act=np.arange(n), rew=rew, terminated=term, truncated=np.zeros(n, bool), info={"x": x}
+        obs=obs,
+        act=np.arange(n),
+        rew=rew,
+        terminated=term,
+        truncated=np.zeros(n, bool),
+        info={"x": x},
     )
     if ids is None and not many:
-        data = {k: (v[0] if isinstance(v, np.ndarray) else {"x": v["x"][0]}) for k, v in data.items()}
+        data = {
+            k: (v[0] if isinstance(v, np.ndarray) else {"x": v["x"][0]}) for k, v in data.items()
+        }
         if draw(st.booleans()):  # Python scalars, the fast path's favourite form
             data["rew"] = float(data["rew"])
             data["terminated"] = bool(data["terminated"])
@@ -400,7 +409,7 @@ def test_update_and_set_batch_under_raise() -> None:
     dst = ReplayBuffer(4)
     dst.add(step(obs=np.zeros(2, np.float32)))
     before = dst.state_dict()
-    with np.errstate(all="raise"), pytest.raises(TypeError, match="key 'obs'.*overflows"):
+    with np.errstate(all="raise"), pytest.raises(TypeError, match=r"key 'obs'.*overflows"):
         dst.update(src)
     assert_unchanged(dst, before)
     small = ReplayBuffer(4)
@@ -431,7 +440,9 @@ def set_batch_input(draw: Any, n: int) -> dict[str, Any]:
             "short": bits[: max(n - 1, 1)] if n > 1 else bits[:, None],
         }[kind]
 
-    obs_kind = draw(st.sampled_from(["f32", "f64", "int", "str", "dict", "obj"] * 3 + ["nul", "bytes"]))
+    obs_kind = draw(
+        st.sampled_from(["f32", "f64", "int", "str", "dict", "obj"] * 3 + ["nul", "bytes"])
+    )
     obs: Any = {
         "f32": np.arange(n * 2, dtype=np.float32).reshape(n, 2),
         "f64": np.linspace(-1e300, 1e300, n),
@@ -447,7 +458,9 @@ def set_batch_input(draw: Any, n: int) -> dict[str, Any]:
     elif obs_kind == "obj" and draw(st.booleans()):
         obs = np.empty(n, dtype=object)
         obs[:] = [(i,) for i in range(n)]
-    rew_dtype = draw(st.sampled_from([np.float64, np.float32, np.float16] * 3 + [np.int64, np.complex64]))
+    rew_dtype = draw(
+        st.sampled_from([np.float64, np.float32, np.float16] * 3 + [np.int64, np.complex64])
+    )
     rew_shape = draw(st.sampled_from([(n,), (n,), (n, 2)]))
     batch: dict[str, Any] = {
         "obs": obs,
@@ -567,12 +580,12 @@ def test_a_tensor_numpy_cannot_hold_is_refused_naming_the_key() -> None:
     buf = ReplayBuffer(4)
     buf.add(step())
     before = buf.state_dict()
-    with pytest.raises(TypeError, match="key 'info/deep/x'.*bits8"):
+    with pytest.raises(TypeError, match=r"key 'info/deep/x'.*bits8"):
         buf.add(step(info={"deep": {"x": bad}}))
-    with pytest.raises(TypeError, match="key 'obs'.*bits8"):
+    with pytest.raises(TypeError, match=r"key 'obs'.*bits8"):
         buf.add(step(obs=bad))
     assert_unchanged(buf, before)
-    with pytest.raises(TypeError, match="key 'a.b'"):
+    with pytest.raises(TypeError, match=r"key 'a\.b'"):
         Batch(a={"b": bad}).to_numpy()
 
 
@@ -610,7 +623,7 @@ def test_an_allocation_that_fails_names_the_size() -> None:
     buf.add(step())
     before = buf.state_dict()
     # A column of 2**24 rows of 2**24 bytes: 256 TiB, more than any address space.
-    with pytest.raises(MemoryError, match="key 'info/huge'.*16777216 rows"):
+    with pytest.raises(MemoryError, match=r"key 'info/huge'.*16777216 rows"):
         buf.add(step(info={"huge": np.zeros(2**24, np.uint8)}))
     assert_unchanged(buf, before)  # refused before any slot was claimed
 

@@ -176,8 +176,8 @@ class ComposedReplayBuffer:
             self._assemble(config, ctx)
         except MemoryError as exc:
             raise MemoryError(
-                f"cannot allocate a buffer of {config.maxsize} transitions in "
-                f"{config.lanes} lane(s) (size asked for: {config.maxsize}): {exc}"
+                f"cannot allocate a buffer of size {config.maxsize} (transitions, in "
+                f"{config.lanes} lane(s)): {exc}"
             ) from None
 
     def _assemble(self, config: BufferConfig, ctx: SamplerContext) -> None:

@@ -147,9 +147,7 @@ class SegmentTree:
             self._min = np.zeros(nodes, dtype=np.float64) if track_min else None
         else:
             self._sum = backing.allocate(f"{name}/sum", (nodes,), np.float64)
-            self._min = (
-                backing.allocate(f"{name}/min", (nodes,), np.float64) if track_min else None
-            )
+            self._min = backing.allocate(f"{name}/min", (nodes,), np.float64) if track_min else None
 
     def clear(self) -> None:
         """Set every priority to 0, in place."""

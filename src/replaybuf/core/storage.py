@@ -90,6 +90,8 @@ def as_leaf(value: Any, path: str) -> np.ndarray:
         if "\0" in value:
             raise TypeError(_NUL.format(path))
         return np.asarray(value)
+    elif value is None:
+        return np.array(None, dtype=object)  # "no value": an object column keeps it
     elif isinstance(value, _SCALARS):
         arr = np.asarray(value)
     elif isinstance(value, list | tuple):

@@ -75,10 +75,11 @@ def _min_positive(a: float, b: float) -> float:
 def climb_both(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value: float) -> None:
     """:func:`climb_sum` that also keeps the min-tree (where 0 means "no positive leaf")."""
     s = value + 0.0
-    m = s
     j = index + bound
     sums[j] = s
-    mins[j] = m
+    mins[j] = s
+    # In registers "none" is +inf (so a plain min combines), in memory it is 0.
+    m = s if s > 0.0 else np.inf
     # Carry the new subtree values up in registers: the sibling loads of one
     # path do not depend on each other, so the CPU can overlap their misses.
     # IEEE addition is commutative, so ``s + sibling`` gives the same bits as
@@ -86,10 +87,11 @@ def climb_both(sums: np.ndarray, mins: np.ndarray, bound: int, index: int, value
     while j > 1:
         sib = j ^ 1
         s = s + sums[sib]
-        m = _min_positive(m, mins[sib])
+        b = mins[sib]
+        m = min(m, b if b > 0.0 else np.inf)
         j >>= 1
         sums[j] = s
-        mins[j] = m
+        mins[j] = m if m < np.inf else 0.0
 
 
 @njit(cache=True)

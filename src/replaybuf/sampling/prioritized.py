@@ -7,7 +7,10 @@ and "vector" combine as configuration.
 
 Invariants: ``tree[s] > 0`` iff slot ``s`` holds a transition;
 ``tree[s] == (|td_s| + eps) ** alpha`` after an applied update, and
-``max_prio ** alpha`` for a transition added since.
+``max_prio ** alpha`` for a transition added since. An update sets no
+priority that underflows to 0 or exceeds :attr:`PrioritizedSampler.priority_limit`
+(``float64 max / (2 * tree bound)``), so ``max_prio ** alpha`` and the tree
+total, even with every slot at the limit, stay finite.
 
 Stale updates: ``sample`` stamps its indices with the generations of their
 slots (:mod:`replaybuf.sampling.stamps`); an update through those indices
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import numbers
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -37,6 +41,7 @@ __all__ = ["Prioritized", "PrioritizedSampler"]
 
 _EPS = float(np.finfo(np.float32).eps)
 _FLOAT_MAX = float(np.finfo(np.float64).max)
+_F64 = np.dtype(np.float64)
 _NO_MINS = np.zeros(0)  # "this tree keeps no min-tree"
 _NO_GENERATIONS = np.zeros(0, dtype=np.int64)
 _kernels: ModuleType | None = None
@@ -63,11 +68,21 @@ def _real_numbers(value: Any, name: str) -> np.ndarray:
     torch = sys.modules.get("torch")
     if torch is not None and isinstance(value, torch.Tensor):
         value = tensor_to_numpy(value, name)
-    arr = np.asarray(value)
-    if arr.dtype.kind not in "biuf" and arr.size:
-        raise TypeError(f"{name} must hold real numbers, got dtype {arr.dtype}")
-    with np.errstate(all="ignore"):  # a longdouble beyond float64 becomes inf: refused later
-        return np.ascontiguousarray(arr, dtype=np.float64).reshape(-1)
+    arr = value if type(value) is np.ndarray else np.asarray(value)
+    dtype = arr.dtype
+    if dtype == _F64:
+        return arr.reshape(-1) if arr.flags.c_contiguous else np.ascontiguousarray(arr).reshape(-1)
+    if dtype.kind not in "biuf":
+        if arr.size and dtype.kind != "O":
+            raise TypeError(f"{name} must hold real numbers, got dtype {dtype}")
+        for item in arr.flat:  # an object array of numbers (or an empty one) is fine
+            if not isinstance(item, numbers.Real):
+                raise TypeError(f"{name} must hold real numbers, got {type(item).__name__}")
+        arr = np.asarray(arr, dtype=np.float64) if arr.size else np.zeros(0)
+    elif dtype.itemsize > 8 and dtype.kind == "f":
+        with np.errstate(all="ignore"):  # a longdouble beyond float64 becomes inf: refused
+            arr = arr.astype(np.float64)
+    return np.ascontiguousarray(arr, dtype=np.float64).reshape(-1)
 
 
 def check_beta(beta: Any) -> float:
