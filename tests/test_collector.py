@@ -371,10 +371,11 @@ def test_reset_and_reset_env() -> None:
     buf = ReplayBuffer(50)
     collector = Collector(CyclingPolicy(), env, buf)
     collector.collect(n_step=2)
-    with pytest.warns(RuntimeWarning, match="cuts off"):
-        collector.reset_env()
+    collector.reset_env()  # cuts the episode: the buffer ends it there, truncated
+    assert buf.truncated[1] and buf.done[1] and not buf.truncated[0]
     stats = collector.collect(n_step=5)  # a fresh episode: counted from its reset
     np.testing.assert_array_equal(stats.lens, [5])
+    assert buf.next(1) == 1  # the two episodes are not joined
     collector.reset(seed=3)
     assert len(buf) == 0 and collector.collect_step == 0
     with warnings.catch_warnings():
@@ -408,8 +409,9 @@ def test_interrupted_n_episode_collection_resets_next_time() -> None:
     # Lane 0 finished its quota, then stepped unstored; lane 1 holds 4 steps of an episode.
     assert len(lane_rows(buf, 0)) == 2 and len(lane_rows(buf, 1)) == 4
     collector.policy = CyclingPolicy()
-    with pytest.warns(RuntimeWarning, match=r"lanes \[1\]"):
-        collector.collect(n_step=2)  # resets first: only lane 1 is cut off
+    stats = collector.collect(n_step=2)  # resets first: only lane 1 is cut off
+    assert stats.cut_lanes == (1,)
+    assert lane_rows(buf, 1).truncated[3]  # ended there, not joined to the next episode
     assert lane_rows(buf, 0).obs[-1, 0] % 1000 == 0
 
 

@@ -77,7 +77,11 @@ def check_after(
     for j, log in enumerate(logs):
         stored, logged = snap[j]
         rows = lane_rows(buf, j)
-        assert_matches_log(rows[:stored], log[:stored])
+        before = list(log[:stored])
+        if before and not (before[-1]["terminated"] or before[-1]["truncated"]):
+            # The reset cut this episode: the buffer ended it there, as truncated.
+            before[-1] = {**before[-1], "truncated": True}
+        assert_matches_log(rows[:stored], before)
         new = rows[stored:]
         if whole:
             assert len(new) == len(log) - logged
@@ -132,7 +136,7 @@ def test_single_env_failure_then_a_fresh_start(how: str, fault: str) -> None:
     assert cut_lanes(buf, snap) == (0,)
     assert (collector.collect_step, collector.collect_episode) == (7, 1)
 
-    with pytest.warns(RuntimeWarning, match=r"after the exception.*lanes \[0\]"):
+    with no_warnings():
         stats = collect(collector, how, 10 if how == "n_step" else 2)
     assert stats.cut_lanes == (0,)
     episodes = check_after(buf, [env.log], snap, whole=True)
@@ -178,8 +182,7 @@ def test_vector_env_failure_then_a_fresh_start(
     cut = cut_lanes(buf, snap)
     assert collector.collect_step == sum(stored for stored, _ in snap)
 
-    ctx = pytest.warns(RuntimeWarning, match="after the exception") if cut else no_warnings()
-    with ctx:
+    with no_warnings():
         stats = collect(collector, how, 24 if how == "n_step" else 6)
     assert stats.cut_lanes == cut
     episodes = check_after(buf, logs, snap, whole=how == "n_step")
@@ -206,7 +209,7 @@ def test_vector_step_the_buffer_refuses(how: str, mode: AutoresetMode, kind: str
     # One real step each, not stored (none for a lane whose NEXT_STEP autoreset it was).
     lost = [logged - stored for stored, logged in snap]
     assert lost == ([1, 0, 1] if mode == AutoresetMode.NEXT_STEP else [1, 1, 1])
-    with pytest.warns(RuntimeWarning, match="after the exception"):
+    with no_warnings():
         stats = collect(collector, how, 24 if how == "n_step" else 6)
     episodes = check_after(buf, logs, snap, whole=how == "n_step")
     got = sorted(zip(stats.returns.tolist(), stats.lens.tolist(), strict=True))
@@ -225,7 +228,7 @@ def test_pending_autoreset_does_not_leak_past_a_failure() -> None:
         collector.collect(n_step=20)
     snap = snapshot(buf, logs)
     assert snap == [(2, 2), (2, 2)]
-    with pytest.warns(RuntimeWarning, match=r"lanes \[1\]"):  # lane 0 ended its episode
+    with no_warnings():  # lane 0 ended its episode
         stats = collector.collect(n_step=2)
     assert stats.cut_lanes == (1,)
     check_after(buf, logs, snap, whole=True)
@@ -273,7 +276,7 @@ def test_policy_failure_in_n_step_resets_next_time(error: type[BaseException]) -
         collector.collect(n_step=40)
     snap = snapshot(buf, logs)
     assert snap == [(4, 4), (4, 4)]
-    with pytest.warns(RuntimeWarning, match=r"lanes \[0, 1\]"):
+    with no_warnings():
         stats = collector.collect(n_step=12)
     assert stats.cut_lanes == (0, 1)
     episodes = check_after(buf, logs, snap, whole=True)
@@ -289,7 +292,7 @@ def test_reset_that_fails_is_tried_again() -> None:
         collector.collect(n_step=10)
     snap = snapshot(buf, [env.log])
     assert snap == [(3, 4)]
-    with pytest.warns(RuntimeWarning, match=r"lanes \[0\]"), pytest.raises(RuntimeError):
+    with no_warnings(), pytest.raises(RuntimeError):
         collector.collect(n_step=10)
     assert len(buf) == 3
     with no_warnings():  # the cut was reported once, by the failed reset
@@ -309,7 +312,7 @@ def test_failure_in_disabled_mode_partial_reset() -> None:
         collector.collect(n_step=20)
     snap = snapshot(buf, logs)
     assert snap == [(2, 2), (2, 2)]  # the step was stored; the reset after it failed
-    with pytest.warns(RuntimeWarning, match=r"lanes \[1\]"):
+    with no_warnings():
         stats = collector.collect(n_step=8)
     check_after(buf, logs, snap, whole=True)
     assert sorted(stats.lens.tolist()) == [2, 2, 4]
@@ -329,10 +332,10 @@ def test_invalid_arguments_need_no_reset() -> None:
     assert_matches_log(buf[:], env.log)
 
 
-def test_the_buffer_joins_a_cut_episode_as_documented() -> None:
-    # What the module documents under "Failures": the buffer has no way to end a lane's
-    # episode without storing a transition, so its own episode bookkeeping runs the cut
-    # episode into the next one; the collector's statistics count from the reset.
+def test_the_buffer_ends_a_cut_episode_as_documented() -> None:
+    # What the module documents under "Failures": the reset ends the cut episode in the
+    # buffer too (its newest transition truncated), so the buffer's own episode
+    # bookkeeping and navigation start afresh, as the collector's statistics do.
     env = FaultyCounterEnv(5, faults={3: "raise"})
     buf = ReplayBuffer(100)
     seen: list[tuple[int, float]] = []
@@ -348,11 +351,12 @@ def test_the_buffer_joins_a_cut_episode_as_documented() -> None:
     with pytest.raises(RuntimeError):
         collector.collect(n_step=10)
     assert len(buf) == 2
-    with pytest.warns(RuntimeWarning, match="cuts off"):
+    with no_warnings():
         stats = collector.collect(n_step=5)
     (ret, n), *_ = episodes_of(env.log[2:])
     np.testing.assert_array_equal(stats.lens, [n])
     np.testing.assert_allclose(stats.returns, [ret])
-    assert seen[-1][0] == 2 + 5  # the buffer's length includes the 2 cut steps
-    assert buf.next(1) == 2 and buf.prev(2) == 1  # and navigation joins them
+    assert seen[-1][0] == 5  # the buffer counts the new episode from its reset
+    assert bool(buf.truncated[1]) and bool(buf.done[1])  # the cut one ends at its 2nd step
+    assert buf.next(1) == 1 and buf.prev(2) == 2  # navigation does not join them
     assert buf.unfinished_index().size == 0

@@ -202,3 +202,34 @@ def test_plain_buffers_have_no_priority_methods() -> None:
     assert not hasattr(ReplayBuffer(4), "update_weight")
     assert not hasattr(VectorReplayBuffer(4, 2), "weight")
     assert hasattr(PrioritizedReplayBuffer(4, alpha=0.5, beta=0.5), "update_weight")
+
+
+def test_end_episodes_truncates_the_newest_transitions_and_starts_afresh() -> None:
+    buf = VectorReplayBuffer(12, 3, stack_num=2)
+    buf.add(_step(0, 3))
+    buf.add(_step(1, 3))  # lanes: t = 0, 1 (no episode has ended: ts % 5 == 4 only later)
+    before = buf.state_dict()
+    with pytest.raises(ValueError, match="out of range"):
+        buf.end_episodes([3])
+    with pytest.raises(ValueError, match="more than once"):
+        buf.end_episodes([1, 1])
+    assert_states_equal(buf.state_dict(), before)  # refused: nothing changed
+    marked = buf.end_episodes([0, 2])
+    assert marked.tolist() == [1, 9] and buf.end_episodes([0]).tolist() == [-1]
+    assert buf.truncated[[1, 9]].all() and not buf.truncated[5]
+    _, ep_rew, ep_len, ep_start = buf.add(_step(2, 3))
+    assert ep_len.tolist() == [0, 0, 0] and ep_start.tolist() == [2, 4, 10]
+    assert buf.prev(2) == 2 and buf.prev(6) == 5  # a new episode in lanes 0 and 2 only
+    np.testing.assert_array_equal(buf.get(2, "obs")[:, 0], [2, 2])  # no stack across it
+
+
+def test_end_episodes_of_a_cached_buffer_commits_them() -> None:
+    from replaybuf import CachedReplayBuffer
+
+    buf = CachedReplayBuffer(ReplayBuffer(10), cached_buffer_num=2, max_episode_length=5)
+    buf.add(_step(0, 2), buffer_ids=[0, 1])
+    buf.add(_step(1, 2), buffer_ids=[0, 1])
+    committed = buf.end_episodes([1])
+    assert committed.tolist() == [1] and len(buf.main_buffer) == 2
+    assert buf.main_buffer[:].act.tolist() == [100, 101] and buf.truncated[1]
+    assert len(buf.cached_buffers[1]) == 0 and len(buf.cached_buffers[0]) == 2

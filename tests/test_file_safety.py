@@ -285,6 +285,7 @@ CONTRADICTIONS = {
     "infinite priority": _set("sampler/priorities", np.full(12, np.inf)),
     "zero priority for a stored slot": _set("sampler/priorities", np.zeros(12)),
     "priority for an empty slot": _set("sampler/priorities", np.ones(12)),
+    "priorities whose total overflows": _set("sampler/priorities", np.full(12, 1e308)),
     "maximum priority infinite": _set_attr("sampler", "max_prio", np.inf),
     "writes negative": _set_attr("lanes", "writes", -3),
     "stack_num huge": _set_attr("config", "stack_num", 10**9),
@@ -302,6 +303,18 @@ def test_contradictory_state_is_refused(tmp_path: Path, case: str) -> None:
     with pytest.raises(BufferFileError) as info:
         ReplayBuffer.load_hdf5(str(path))
     assert "checksum" not in str(info.value)  # the state check, not the seal, refused it
+
+
+def test_a_maximum_priority_that_overflows_for_new_transitions_is_refused(tmp_path: Path) -> None:
+    buf = PrioritizedVectorReplayBuffer(6, 2, alpha=2.0, beta=0.4)
+    buf.add(
+        Batch(obs=np.zeros((2, 1)), act=np.zeros(2, int), rew=np.zeros(2),
+              terminated=np.zeros(2, bool), truncated=np.zeros(2, bool))
+    )  # fmt: skip
+    path = tmp_path / "max.h5"
+    buf.save_hdf5(str(path))
+    _edit(path, _set_attr("sampler", "max_prio", 1e200))  # 1e200 ** 2 is inf
+    _refused(path, "max_prio")
 
 
 # -- corruption ------------------------------------------------------------------------------------

@@ -157,15 +157,18 @@ def test_update_weight_names_the_position_and_the_value(alpha: float, td: float,
     assert_unchanged(buf, before, trees)
 
 
-def test_the_tree_total_is_checked_exactly_after_a_loaded_state() -> None:
-    # Priorities above the update limit can only come from a loaded state; an update
-    # is then refused exactly when the total it leads to overflows.
+def test_the_tree_total_is_checked_exactly_after_direct_tree_writes() -> None:
+    # Priorities above the update limit can only come from writing the live tree
+    # (buf.weight) directly (a state holding them does not load); an update is then
+    # refused exactly when the total it leads to overflows.
     buf = PrioritizedReplayBuffer(4, alpha=1.0, beta=0.4, weight_norm=False)
     for _ in range(3):
         buf.add(step())
     state = buf.state_dict()
     state["sampler"]["priorities"] = np.array([8e307, 8e307, 1.0, 0.0])
-    buf.load_state_dict(state)
+    with pytest.raises(ValueError, match="at most"):
+        buf.load_state_dict(state)
+    buf.weight[np.arange(3)] = np.array([8e307, 8e307, 1.0])
     big = buf.sampler.priority_limit * 0.9  # allowed per entry
     before, trees = buf.state_dict(), tree_arrays(buf)
     with pytest.raises(ValueError, match="overflow to inf"):

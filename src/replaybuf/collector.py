@@ -124,15 +124,14 @@ Failures.
       and ``collect_time`` its time; the episodes that ended in the failed
       call before the exception are stored but reported in no
       :class:`CollectStats` (the call returned none);
-    - the buffer is append-only: the last stored transition of an episode cut
-      by the exception stays not done, and the buffer has no way to end a
-      lane's episode without storing a transition. So in the buffer, a cut
-      episode runs on into the episode that follows in its lane
-      (``next()``/``prev()``, frame stacks and the episode return and length
-      that ``add`` returns join them), exactly as after :meth:`Collector.
-      reset_env` in the middle of an episode. The collector says which lanes
-      were cut: a ``RuntimeWarning`` and :attr:`CollectStats.cut_lanes` of the
-      call that resets.
+    - in the buffer, an episode cut by the reset ends there: the collector
+      calls ``buffer.end_episodes(lanes)``, which marks the newest stored
+      transition of each cut lane ``truncated`` and starts the lane's running
+      episode again, so ``next()``/``prev()``, frame stacks, hindsight and the
+      episode statistics ``add`` returns never join it to the episode that
+      follows (the same happens on :meth:`Collector.reset_env` in the middle
+      of an episode). :attr:`CollectStats.cut_lanes` of the call that resets
+      names the lanes.
 
     Invalid arguments to ``collect()`` are refused before anything happens and
     need no reset.
@@ -375,38 +374,18 @@ class Collector:
         options:
             Options for the environments' ``reset``.
 
-        Warns
-        -----
-        RuntimeWarning
-            When an episode is under way in the buffer: its last stored
-            transition is not marked done, so the buffer will join it to the
-            episode that follows in the same lane.
+        An episode under way in the buffer ends there: its newest stored
+        transition is marked truncated (``buffer.end_episodes``).
         """
-        self._reset_envs(seed, options, "reset_env()")
+        self._reset_envs(seed, options)
 
-    def _reset_envs(
-        self,
-        seed: int | None,
-        options: dict[str, Any] | None,
-        cause: str,
-        advise: bool = True,
-    ) -> tuple[int, ...]:
-        """Reset the environments and every per-environment state; return the lanes cut off.
-
-        ``cause`` starts the warning about cut episodes (``advise``: with what
-        to do instead), which points at the caller of the public method that
-        called this one.
-        """
+    def _reset_envs(self, seed: int | None, options: dict[str, Any] | None) -> tuple[int, ...]:
+        """Reset the environments and every per-environment state; return the lanes cut off."""
         cut = tuple(int(j) for j in np.flatnonzero(self._ep_len > 0))
         if cut:
-            advice = " (reset the buffer too, or finish the episodes first)" if advise else ""
-            warnings.warn(
-                f"{cause} cuts off the episodes under way in lanes {list(cut)}: their last "
-                "stored transitions are not marked done, so the buffer joins them to the "
-                f"episodes that follow{advice}",
-                RuntimeWarning,
-                stacklevel=3,
-            )
+            # The reset ends those episodes: say so in the buffer (their newest stored
+            # transitions become truncated), so they are not joined to the next ones.
+            self.buffer.end_episodes(list(cut))
         # Forgotten before the reset: a reset that raises must not leave them for later
         # (nor report the same cut twice). Until it succeeds, the envs are in no known state.
         self._needs_reset = True
@@ -462,10 +441,9 @@ class Collector:
         Warns
         -----
         RuntimeWarning
-            When the reset this call begins with cuts off episodes under way in
-            the buffer (their lanes are also in ``CollectStats.cut_lanes``), or
-            when the buffer refused a step's info and the step was stored
-            without it.
+            When the buffer refused a step's info and the step was stored
+            without it. (Episodes cut by the reset this call begins with are
+            ended as truncated and named in ``CollectStats.cut_lanes``.)
         """
         if (n_step is None) == (n_episode is None):
             raise ValueError(
@@ -481,16 +459,8 @@ class Collector:
         tally = _Tally()
         cut: tuple[int, ...] = ()
         try:
-            if self._needs_reset:
-                cut = self._reset_envs(
-                    None,
-                    None,
-                    "collect() resets the environments after the exception that interrupted "
-                    "the previous collection, which",
-                    advise=False,
-                )
-            elif reset_before_collect:
-                cut = self._reset_envs(None, None, "collect(reset_before_collect=True)")
+            if self._needs_reset or reset_before_collect:
+                cut = self._reset_envs(None, None)
             if n_step is not None:
                 self._run(int(n_step), None, random, bar, tally)
             else:

@@ -327,6 +327,29 @@ class ComposedReplayBuffer:
         with self._lock:
             return self._writer.add(data, buffer_ids)
 
+    def end_episodes(self, buffer_ids: Any = None) -> np.ndarray:
+        """End the episodes under way in the lanes ``buffer_ids`` (default: all) as truncated.
+
+        For an environment reset in the middle of an episode (a collector
+        recovering from a failure, say): the newest stored transition of each
+        such lane is marked ``truncated`` (so ``done``), and the lane's running
+        episode return and length start again, so the episode cut short is not
+        joined to the one that follows. ``buffer_ids`` are the ids ``add``
+        takes (cache ids for a cached buffer, whose ended episodes are then
+        committed). Returns, per id, the slot marked (in the main lane for a
+        cached buffer), or -1 where no episode was under way.
+
+        Examples
+        --------
+        >>> buf = VectorReplayBuffer(8, 2)
+        >>> _ = buf.add(Batch(obs=np.zeros((2, 1)), act=[0, 0], rew=[1.0, 1.0],
+        ...                   terminated=[False, True], truncated=[False, False]))
+        >>> buf.end_episodes().tolist(), bool(buf.truncated[0])
+        ([0, -1], True)
+        """
+        with self._lock:
+            return self._writer.end_episodes(buffer_ids)
+
     # -- navigating ---------------------------------------------------------------------------
 
     def prev(self, index: int | np.ndarray | Sequence[int]) -> Any:

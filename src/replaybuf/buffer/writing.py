@@ -316,6 +316,46 @@ class LaneWriter:
 
     # -- rows ---------------------------------------------------------------------------------
 
+    def end_episodes(self, buffer_ids: Any) -> np.ndarray:
+        """End each lane's running episode as truncated; the slot marked, or -1, per lane.
+
+        The newest stored transition of a lane whose episode goes on gets
+        ``truncated = done = True`` and the lane's running episode is closed,
+        so the next add starts a new one.
+        """
+        lanes = self.all_lanes if buffer_ids is None else self._ids(buffer_ids, "a lane")
+        return self._end(lanes)
+
+    def _ids(self, buffer_ids: Any, what: str, num: int | None = None) -> np.ndarray:
+        """``buffer_ids`` as distinct ints in ``[0, num)`` (default: the lanes)."""
+        num = self.lanes.num if num is None else num
+        given = np.asarray(buffer_ids)
+        if given.ndim != 1 or (given.size and given.dtype.kind not in "iu"):
+            raise ValueError(f"buffer_ids must be a 1-d sequence of ints, got {buffer_ids!r}")
+        ids = given.astype(np.int64)
+        status = kernels().check_lane_ids(ids, num) if ids.size else 0
+        if status == 1:
+            raise ValueError(f"buffer_ids {given.tolist()} out of range [0, {num})")
+        if status == 2:
+            raise ValueError(f"buffer_ids {given.tolist()} name {what} more than once")
+        return ids
+
+    def _end(self, lanes: np.ndarray) -> np.ndarray:
+        state = self.lanes
+        tree = self.storage.tree
+        done, trunc = tree.get("done"), tree.get("truncated")
+        marked = np.full(lanes.size, -1, dtype=np.int64)
+        for k, j in enumerate(lanes.tolist()):
+            if state.lengths[j] and isinstance(done, np.ndarray):
+                slot = int(state.offset[j] + state.last[j])
+                if not done[slot]:
+                    trunc[slot] = done[slot] = True  # type: ignore[index]
+                    marked[k] = slot
+            state.ep_len[j] = 0
+            state.returns[j] = 0.0
+            state.ep_start[j] = state.cursor[j]
+        return marked
+
     def check_ids(self, buffer_ids: Any, data: Mapping[str, Any]) -> np.ndarray:
         """``buffer_ids`` as distinct lane ids in range, one per row of ``data``."""
         num = self.lanes.num
@@ -563,6 +603,22 @@ class EpisodeCacheWriter(LaneWriter):
             idx[row] = moved[-1] if moved.size else -1
             ep_start[row] = moved[0] if moved.size else -1
         return idx, ep_rew, ep_len, ep_start
+
+    def end_episodes(self, buffer_ids: Any) -> np.ndarray:
+        """As for any lanes, on cache ids; an ended cache episode is committed to lane 0.
+
+        Returns, per cache, the slot of the committed episode's last transition
+        in lane 0, or -1.
+        """
+        if buffer_ids is None:
+            caches = np.arange(self.caches, dtype=np.int64)
+        else:
+            caches = self._ids(buffer_ids, "a cache", self.caches)
+        marked = self._end(caches + 1)
+        for k in np.flatnonzero(marked >= 0):
+            moved = self._commit_episode(int(caches[k]) + 1)
+            marked[k] = moved[-1] if moved.size else -1
+        return marked
 
     def _commit_episode(self, lane: int) -> np.ndarray:
         """Copy cache ``lane``'s transitions to the end of lane 0; empty the cache."""

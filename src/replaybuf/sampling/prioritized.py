@@ -386,6 +386,18 @@ class PrioritizedSampler(Sampler):
             raise ValueError(f"sampler 'priorities' must be {self.ctx.maxsize} numbers")
         if not np.isfinite(prio).all() or (prio < 0).any():
             raise ValueError("sampler 'priorities' must be finite and non-negative")
+        limit = self.priority_limit
+        if prio.size and prio.max() > limit:
+            raise ValueError(f"sampler 'priorities' must be at most {limit:.3g} each")
+        try:  # Python floats raise on overflow where numpy's would give inf
+            new = float(state["max_prio"]) ** self.alpha
+        except OverflowError:
+            new = math.inf
+        if not 0 < new <= limit:
+            raise ValueError(
+                f"sampler 'max_prio' gives new transitions the priority {new!r} "
+                f"(max_prio ** alpha must be positive and at most {limit:.3g})"
+            )
         stale = state.get("stale_updates", 0)
         if isinstance(stale, bool) or not isinstance(stale, int | np.integer) or stale < 0:
             raise ValueError(f"sampler 'stale_updates' must be a count, got {stale!r}")
