@@ -217,7 +217,7 @@ def test_end_episodes_truncates_the_newest_transitions_and_starts_afresh() -> No
     marked = buf.end_episodes([0, 2])
     assert marked.tolist() == [1, 9] and buf.end_episodes([0]).tolist() == [-1]
     assert buf.truncated[[1, 9]].all() and not buf.truncated[5]
-    _, ep_rew, ep_len, ep_start = buf.add(_step(2, 3))
+    _, _, ep_len, ep_start = buf.add(_step(2, 3))
     assert ep_len.tolist() == [0, 0, 0] and ep_start.tolist() == [2, 4, 10]
     assert buf.prev(2) == 2 and buf.prev(6) == 5  # a new episode in lanes 0 and 2 only
     np.testing.assert_array_equal(buf.get(2, "obs")[:, 0], [2, 2])  # no stack across it
