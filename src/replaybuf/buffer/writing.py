@@ -349,7 +349,8 @@ class LaneWriter:
             if state.lengths[j] and isinstance(done, np.ndarray):
                 slot = int(state.offset[j] + state.last[j])
                 if not done[slot]:
-                    trunc[slot] = done[slot] = True  # type: ignore[index]
+                    done[slot] = True
+                    trunc[slot] = True  # type: ignore[index,assignment]
                     marked[k] = slot
             state.ep_len[j] = 0
             state.returns[j] = 0.0

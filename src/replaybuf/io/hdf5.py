@@ -5,8 +5,9 @@ things a pickle holds (:meth:`ComposedReplayBuffer.state_dict`).
 
 Layout (``FORMAT_VERSION`` 2)::
 
+    (header)     512 bytes: "REPLAYBUF", the length and CRC-32 of the rest
     /            attrs: format="replaybuf-buffer", format_version, buffer_class,
-                        library_version, metadata_sha256
+                        library_version
     /config      attrs: the configuration (BufferConfig.to_attrs: stack_num, ...,
                         sampler, sampler.alpha, transforms, hindsight.horizon, ...);
                  dataset capacities (one per lane)
@@ -18,19 +19,21 @@ Layout (``FORMAT_VERSION`` 2)::
     /rng/...     MT19937 states of the sampling generators (keys, pos, gauss)
     /sampler/... the sampler's state: arrays as datasets, numbers as attributes
 
-Every dataset has a ``crc32`` attribute (of its stored rows for ``/data`` and
-``/nones``, of its whole content otherwise) and the root's ``metadata_sha256``
-covers every path, shape, dtype and attribute (:mod:`replaybuf.io.safety`), so
-a changed byte is detected rather than loaded.
+The file begins with a 512-byte header outside HDF5's own structures (an HDF5
+user block) that holds the length and CRC-32 of everything after it
+(:func:`replaybuf.io.safety.seal`): a changed byte anywhere is detected before
+HDF5 parses the file, so corrupted internal structures never reach libhdf5
+(which hangs or crashes on some).
 
 Format 1 (replaybuf 0.1.0) had the same ``/lanes``, ``/data`` and ``/rng``,
 the sampler settings and maximum priorities among the ``/config`` attributes
-and the priorities in ``/extra/priorities``, and no checksums; it is still read.
+and the priorities in ``/extra/priorities``, and no header; it is still read.
 
 Loading runs no code from the file and never half-loads: the path must be a
-regular file; the whole structure is inventoried and checked (links, external
-or virtual storage, dtypes, attributes, declared sizes against the lanes and
-the machine's memory) before any data is read; data is read straight into the
+regular file; the header's checksum must hold; the whole structure is
+inventoried and checked (links, external or virtual storage, dtypes,
+attributes, declared sizes against the lanes and the machine's memory) before
+any data is read; data is read straight into the
 new buffer, which is returned only once every part and their consistency were
 checked. Anything wrong is a :class:`BufferFileError` naming what.
 """
@@ -49,7 +52,7 @@ from replaybuf.buffer.config import BufferConfig
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError
 from replaybuf.io.atomic import replace_atomically
 from replaybuf.io.registry import buffer_class
-from replaybuf.io.safety import DIGEST_ATTR, Entry, crc32_of, digest, inventory, plain_attr
+from replaybuf.io.safety import SEAL_BYTES, Entry, check_seal, inventory, plain_attr, seal
 
 if TYPE_CHECKING:
     from replaybuf.buffer.composed import ComposedReplayBuffer
@@ -59,7 +62,6 @@ FORMAT_VERSION = 2
 _COMPRESSIONS = (None, "gzip", "lzf")
 _STR_KIND = "str"
 _PARTS = ("lanes", "rng", "sampler")
-_CRC = "crc32"
 _TOP = frozenset({"config", "lanes", "data", "nones", "rng", "sampler"})
 _TOP_V1 = frozenset({"config", "lanes", "data", "rng", "extra"})
 
@@ -79,8 +81,9 @@ def save(
         ranges = [(lo, hi) for lo, hi in _stored_ranges(state["lanes"]) if hi > lo]
 
         def write(tmp: str) -> None:
-            with h5py.File(tmp, "w") as f:
+            with h5py.File(tmp, "w", userblock_size=SEAL_BYTES) as f:
                 _write(f, type(buffer).__name__, buffer.config, state, columns, ranges, compression)
+            seal(tmp)
 
         replace_atomically(target, write)
 
@@ -177,9 +180,7 @@ def _write(
             text = _column_dataset(data, path, arr.shape, h5py.string_dtype(), compression)
             text.attrs["kind"] = _STR_KIND
             is_none = _nones(arr)
-            _write_rows(
-                text, [_utf8(arr[lo:hi]) for lo, hi in ranges], ranges, _text_crc(arr, ranges)
-            )
+            _write_rows(text, [_utf8(arr[lo:hi]) for lo, hi in ranges], ranges)
             if is_none.any():
                 mask = _column_dataset(nones, path, arr.shape, np.dtype(bool), compression)
                 _write_rows(mask, [is_none[lo:hi] for lo, hi in ranges], ranges)
@@ -191,12 +192,10 @@ def _write(
         else:
             ds = _column_dataset(data, path, arr.shape, arr.dtype, compression)
             _write_rows(ds, [arr[lo:hi] for lo, hi in ranges], ranges)
-    f.attrs[DIGEST_ATTR] = digest(inventory(f))
 
 
 def _whole_dataset(group: h5py.Group, name: str, value: np.ndarray, compress: bool = False) -> None:
-    ds = group.create_dataset(name, data=value, compression="lzf" if compress else None)
-    ds.attrs[_CRC] = crc32_of([value])
+    group.create_dataset(name, data=value, compression="lzf" if compress else None)
 
 
 _CHUNK_BYTES = 1 << 20
@@ -215,12 +214,9 @@ def _column_dataset(
     )
 
 
-def _write_rows(
-    ds: h5py.Dataset, parts: list[np.ndarray], ranges: list[tuple[int, int]], crc: int | None = None
-) -> None:
+def _write_rows(ds: h5py.Dataset, parts: list[np.ndarray], ranges: list[tuple[int, int]]) -> None:
     for part, (lo, hi) in zip(parts, ranges, strict=True):
         ds[lo:hi] = part
-    ds.attrs[_CRC] = crc32_of(parts) if crc is None else crc
 
 
 def _nones(arr: np.ndarray) -> np.ndarray:
@@ -232,16 +228,6 @@ def _utf8(arr: np.ndarray) -> np.ndarray:
     return np.array(["" if v is None else v for v in arr.reshape(-1)], dtype=object).reshape(
         arr.shape
     )
-
-
-def _text_crc(arr: np.ndarray, ranges: list[tuple[int, int]]) -> int:
-    """CRC-32 of a string column's stored rows: each string's UTF-8 bytes, NUL-terminated."""
-    parts = [
-        ("" if v is None else v).encode("utf-8") + b"\0"
-        for lo, hi in ranges
-        for v in arr[lo:hi].reshape(-1)
-    ]
-    return crc32_of(parts)
 
 
 # -- loading -----------------------------------------------------------------------------------
@@ -261,12 +247,16 @@ def load(
     target = os.fspath(path)
     _check_regular(target)
     try:
+        sealed = check_seal(target)  # before HDF5 parses a byte of the file
+    except BufferFileError as exc:
+        raise BufferFileError(f"{target}: {exc}") from None
+    try:
         f = h5py.File(target, "r")
     except OSError as exc:
         raise BufferFileError(f"{target} is not a readable HDF5 file ({exc})") from None
     with f:
         try:
-            file_cls, config, state = _read(cls, f, target, compute_reward_fn, max_bytes)
+            file_cls, config, state = _read(cls, f, target, compute_reward_fn, max_bytes, sealed)
         except BufferFileError as exc:
             raise BufferFileError(f"{target}: {exc}") from None
         except (KeyError, OSError, ValueError, TypeError, RuntimeError, AttributeError) as exc:
@@ -307,6 +297,7 @@ def _read(
     target: str,
     compute_reward_fn: Any,
     max_bytes: int | None,
+    sealed: bool,
 ) -> tuple[type[ComposedReplayBuffer], BufferConfig, dict[str, Any]]:
     if f.attrs.get("format") != FORMAT:
         raise BufferFileError(f"{target} is not a replaybuf buffer file (no '{FORMAT}' marker)")
@@ -326,10 +317,8 @@ def _read(
     unknown = sorted(tops - (_TOP_V1 if version == 1 else _TOP))
     if unknown:
         raise BufferFileError(f"holds objects a buffer file does not have: {unknown}")
-    if version >= 2:
-        stored = plain_attr(f.attrs.get(DIGEST_ATTR, ""), DIGEST_ATTR)
-        if stored != digest(entries.values()):
-            raise BufferFileError("its structure or settings do not match their checksum")
+    if version >= 2 and not sealed:
+        raise BufferFileError("has no checksum header (format 2 files are sealed when saved)")
     name = plain_attr(f.attrs.get("buffer_class", ""), "buffer_class")
     file_cls = buffer_class(name) if isinstance(name, str) else None
     if file_cls is None:
@@ -378,18 +367,13 @@ class _Reader:
         return dict(self._entry(path, True).attrs)
 
     def array(self, path: str, kinds: str, limit: int) -> np.ndarray:
-        """A whole small dataset, its size and dtype checked first, its checksum after."""
+        """A whole small dataset, its size and dtype checked before it is read."""
         entry = self._entry(path, False)
         if entry.dtype == "str" or np.dtype(entry.dtype).kind not in kinds:
             raise BufferFileError(f"'{path}' has unsupported dtype {entry.dtype}")
         if entry.size > limit:
             raise BufferFileError(f"'{path}' declares {entry.size} values, more than it can hold")
-        value = np.asarray(self.f[path][()])
-        if self.version >= 2:
-            crc = dict(entry.attrs).get(_CRC)
-            if crc != crc32_of([value]):
-                raise BufferFileError(f"'{path}' does not match its checksum")
-        return value
+        return np.asarray(self.f[path][()])
 
     def part(self, path: str, kinds: str, limit: int) -> dict[str, Any]:
         """A state part: its numbers from the attributes, its arrays from the datasets."""
@@ -475,35 +459,21 @@ class _ColumnSource:
             raise BufferFileError(f"'nones/{key}' does not fit column '{key}'")
 
     def read_into(self, out: np.ndarray, ranges: list[tuple[int, int]]) -> None:
-        """Fill the rows ``ranges`` of ``out``; BufferFileError if they fail their checksum."""
+        """Fill the rows ``ranges`` of ``out`` from the file."""
         ds = self.f["data/" + self.key]
         ranges = [(lo, hi) for lo, hi in ranges if hi > lo]
         if self.kind == _STR_KIND:
             mask = self.f["nones/" + self.key] if self.nones is not None else None
             for lo, hi in ranges:
-                raw = ds.asstr()[lo:hi]
-                out[lo:hi] = raw
+                out[lo:hi] = ds.asstr()[lo:hi]
                 if mask is not None:
                     out[lo:hi][mask[lo:hi]] = None
-            crc = _text_crc(out, ranges)
         elif self.kind == "unicode":
-            parts = []
             for lo, hi in ranges:
-                raw = ds[lo:hi]
-                parts.append(raw)
-                out[lo:hi] = np.char.decode(raw, "utf-8")
-            crc = crc32_of(parts)
+                out[lo:hi] = np.char.decode(ds[lo:hi], "utf-8")
         else:
             for lo, hi in ranges:
                 ds.read_direct(out, np.s_[lo:hi], np.s_[lo:hi])
-            crc = crc32_of([out[lo:hi] for lo, hi in ranges])
-        if self.version >= 2:
-            if crc != dict(self.entry.attrs).get(_CRC):
-                raise BufferFileError(f"column '{self.key}' does not match its checksum")
-            if self.nones is not None:
-                mask_parts = [_nones(out[lo:hi]) for lo, hi in ranges]
-                if crc32_of(mask_parts) != dict(self.nones.attrs).get(_CRC):
-                    raise BufferFileError(f"'nones/{self.key}' does not match its checksum")
 
 
 # Format 1 named the layout by class; these took one row per lane.

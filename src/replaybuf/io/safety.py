@@ -8,19 +8,18 @@ bytes and UTF-8 strings, and attributes other than plain scalars. Each object
 it lists comes with its declared shape and dtype, so sizes can be checked
 before anything is allocated.
 
-:func:`digest` is the SHA-256 of that inventory (paths, kinds, shapes, dtypes
-and every attribute, in a canonical order): stored in the file's root as
-``metadata_sha256``, it detects any change to the file's structure or
-settings. Dataset contents carry their own ``crc32`` attribute.
+:func:`seal` writes, into the first 512 bytes that HDF5 leaves to the user,
+a header with the length and CRC-32 of the rest of the file; :func:`check_seal`
+verifies it before HDF5 opens the file, so a changed byte is detected before
+libhdf5 parses structures it could hang or crash on.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
+import os
 import zlib
-from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,9 +28,10 @@ import numpy as np
 
 from replaybuf.errors import BufferFileError
 
-__all__ = ["Entry", "crc32_of", "digest", "inventory", "plain_attr"]
+__all__ = ["SEAL_BYTES", "Entry", "check_seal", "inventory", "plain_attr", "seal"]
 
-DIGEST_ATTR = "metadata_sha256"
+SEAL_BYTES = 512  # the HDF5 user block that holds the header
+_MAGIC = b"REPLAYBUF "
 _NUMERIC = "biufc"
 
 
@@ -122,36 +122,50 @@ def inventory(f: h5py.File) -> list[Entry]:
 def _attrs(obj: h5py.HLObject, path: str) -> tuple[tuple[str, Any], ...]:
     out = []
     for key in sorted(obj.attrs):
-        if path == "/" and key == DIGEST_ATTR:
-            continue
         out.append((key, plain_attr(obj.attrs[key], f"{path}@{key}")))
     return tuple(out)
 
 
-def digest(entries: Iterable[Entry]) -> str:
-    """SHA-256 of the inventory in a canonical text form."""
-    rows = [
-        [e.path, e.is_group, list(e.shape), e.dtype, [[k, _canonical(v)] for k, v in e.attrs]]
-        for e in entries
-    ]
-    text = json.dumps(rows, separators=(",", ":"), ensure_ascii=True)
-    return hashlib.sha256(text.encode("ascii")).hexdigest()
+def _crc_of_file(fh: Any, start: int) -> tuple[int, int]:
+    fh.seek(start)
+    crc, size = 0, 0
+    while chunk := fh.read(1 << 22):
+        crc = zlib.crc32(chunk, crc)
+        size += len(chunk)
+    return crc, size
 
 
-def _canonical(value: Any) -> Any:
-    # Tag floats so 1 and 1.0 (and NaN) differ and survive JSON exactly.
-    if isinstance(value, float):
-        return ["float", value.hex()]
-    if isinstance(value, bool):
-        return ["bool", value]
-    return value
+def seal(path: str) -> None:
+    """Write the header into the user block of the HDF5 file at ``path`` (made with
+    ``userblock_size=SEAL_BYTES``)."""
+    with open(path, "r+b") as fh:
+        crc, size = _crc_of_file(fh, SEAL_BYTES)
+        header = _MAGIC + json.dumps({"bytes": size, "crc32": crc}).encode("ascii") + b"\n"
+        fh.seek(0)
+        fh.write(header.ljust(SEAL_BYTES, b"\0"))
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
-def crc32_of(parts: Iterable[Any], crc: int = 0) -> int:
-    """CRC-32 of the bytes of ``parts`` (C-contiguous arrays or bytes), in order."""
-    for part in parts:
-        if isinstance(part, np.ndarray):
-            crc = zlib.crc32(np.ascontiguousarray(part).reshape(-1).view(np.uint8).data, crc)
-        else:
-            crc = zlib.crc32(part, crc)
-    return crc
+def check_seal(path: str) -> bool:
+    """Verify the header of the file at ``path``: True if it holds, False if the file
+    has none (format 1), BufferFileError if it does not hold."""
+    with open(path, "rb") as fh:
+        head = fh.read(SEAL_BYTES)
+        if not head.startswith(_MAGIC):
+            return False
+        line = head[len(_MAGIC) :].split(b"\n", 1)[0]
+        try:
+            fields = json.loads(line.decode("ascii"))
+            size, crc = int(fields["bytes"]), int(fields["crc32"])
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+            raise BufferFileError("its checksum header is damaged") from None
+        actual_crc, actual_size = _crc_of_file(fh, SEAL_BYTES)
+    if actual_size != size:
+        raise BufferFileError(
+            f"does not match its checksum header: {actual_size} bytes follow it, "
+            f"not {size} (truncated or changed)"
+        )
+    if actual_crc != crc:
+        raise BufferFileError("does not match its checksum: it was changed or damaged")
+    return True
