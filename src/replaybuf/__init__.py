@@ -37,6 +37,11 @@ def __getattr__(name: str) -> object:
         from replaybuf import collector
 
         return getattr(collector, name)
+    # Minari is imported when these are called, not when they are looked up.
+    if name in ("from_minari", "to_minari"):
+        from replaybuf.io import minari
+
+        return getattr(minari, name)
     raise AttributeError(f"module 'replaybuf' has no attribute {name!r}")
 
 
@@ -61,4 +66,6 @@ __all__ = [
     "SegmentTree",
     "VectorReplayBuffer",
     "__version__",
+    "from_minari",
+    "to_minari",
 ]

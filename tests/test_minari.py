@@ -1,0 +1,326 @@
+"""Minari datasets in and out of buffers (``replaybuf.from_minari`` / ``replaybuf.to_minari``).
+
+Datasets are recorded here with Minari's own ``DataCollector`` into a
+temporary ``MINARI_DATASETS_PATH``; nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import replaybuf
+from replaybuf import (
+    Batch,
+    CachedReplayBuffer,
+    PrioritizedReplayBuffer,
+    ReplayBuffer,
+    VectorReplayBuffer,
+)
+
+minari = pytest.importorskip("minari", reason="the minari extra is not installed")
+gym = pytest.importorskip("gymnasium")
+pytest.importorskip("jax", reason="Minari's DataCollector needs jax (minari[create])")
+
+# Minari's reminders about metadata a test dataset does not need.
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:`eval_env` is set to None:UserWarning"),
+    pytest.mark.filterwarnings("ignore:env_spec is None:UserWarning"),
+]
+
+_META = {
+    "algorithm_name": "random",
+    "author": "replaybuf tests",
+    "author_email": "tests@example.org",
+    "code_permalink": "https://example.org",
+    "description": "recorded by tests/test_minari.py",
+}
+
+
+class GoalWalk(gym.Env):
+    """A small goal-conditioned env: dict observations, infos of two kinds, random ends."""
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Dict(
+            {
+                "observation": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32),
+                "desired_goal": gym.spaces.Box(-1.0, 1.0, (2,), np.float32),
+            }
+        )
+        self.action_space = gym.spaces.Discrete(4)
+        self._t = 0
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {
+            "observation": self.np_random.normal(size=3).astype(np.float32),
+            "desired_goal": self.np_random.uniform(-1, 1, size=2).astype(np.float32),
+        }
+
+    def _info(self) -> dict[str, Any]:
+        return {"t": np.int64(self._t), "dist": np.float64(self.np_random.uniform())}
+
+    def reset(self, *, seed: int | None = None, options: Any = None) -> Any:
+        super().reset(seed=seed)
+        self._t = 0
+        return self._obs(), self._info()
+
+    def step(self, action: Any) -> Any:
+        self._t += 1
+        terminated = bool(self.np_random.uniform() < 0.15)
+        reward = float(action) - 1.5
+        return self._obs(), reward, terminated, False, self._info()
+
+
+def _record(dataset_id: str, env: Any, steps: int, cut_at: int | None = None) -> Any:
+    """Step ``env`` under a DataCollector; reset mid-episode at step ``cut_at``."""
+    collector = minari.DataCollector(env, record_infos=True)
+    collector.reset(seed=3)
+    collector.action_space.seed(5)
+    for t in range(steps):
+        _, _, term, trunc, _ = collector.step(collector.action_space.sample())
+        if term or trunc or t == cut_at:
+            collector.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        dataset = collector.create_dataset(dataset_id, **_META)
+    collector.close()
+    return dataset
+
+
+@pytest.fixture(scope="module")
+def minari_home(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    home = tmp_path_factory.mktemp("minari")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(home))
+        # The goal walk ends at random and after 7 steps; step 40 resets mid-episode,
+        # which the collector records as a truncation; the last episode is cut short.
+        _record("walk/random-v0", gym.wrappers.TimeLimit(GoalWalk(), 7), 150, cut_at=40)
+        _record("cartpole/random-v0", gym.make("CartPole-v1", max_episode_steps=25), 120)
+        yield home
+
+
+def _episodes(dataset_id: str) -> list[Any]:
+    return list(minari.load_dataset(dataset_id).iterate_episodes())
+
+
+def _leaf_equal(got: Any, want: Any) -> bool:
+    if isinstance(want, dict):
+        return isinstance(got, Batch) and all(_leaf_equal(got[k], want[k]) for k in want)
+    return np.array_equal(np.asarray(got), np.asarray(want))
+
+
+def _rows(tree: Any, index: Any) -> Any:
+    if isinstance(tree, dict):
+        return {k: _rows(v, index) for k, v in tree.items()}
+    return np.asarray(tree)[index]
+
+
+def _episode_slots(buf: Any) -> list[np.ndarray]:
+    """Slots of each stored episode, lane by lane, oldest first."""
+    order = buf.stored_indices()
+    edges = buf.subbuffer_edges
+    out = []
+    for lane in range(buf.buffer_num):
+        slots = order[(order >= edges[lane]) & (order < edges[lane + 1])]
+        ends = np.flatnonzero(buf.done[slots])
+        starts = np.concatenate(([0], ends + 1))[: ends.size]
+        out += [slots[a : b + 1] for a, b in zip(starts, ends, strict=True)]
+    return out
+
+
+def _check_episode(buf: Any, slots: np.ndarray, ep: Any, obs_next: bool = True) -> None:
+    batch = buf[slots]
+    n = len(ep)
+    assert slots.size == n
+    assert _leaf_equal(batch.obs, _rows(ep.observations, slice(0, n)))
+    if obs_next:
+        assert _leaf_equal(batch.obs_next, _rows(ep.observations, slice(1, n + 1)))
+    assert np.array_equal(batch.act, ep.actions)
+    assert np.array_equal(batch.rew, ep.rewards)
+    assert np.array_equal(batch.terminated, ep.terminations)
+    assert np.array_equal(batch.truncated, ep.truncations)
+    # A step's info is the one that step returned: rows 1.. of Minari's T + 1.
+    assert _leaf_equal(batch.info, _rows(ep.infos, slice(1, n + 1)))
+
+
+def test_every_transition_is_the_datasets(minari_home: Path) -> None:
+    episodes = _episodes("walk/random-v0")
+    truncated = [bool(ep.truncations[-1]) for ep in episodes]
+    assert any(truncated) and not all(truncated)  # the data has both kinds of ends
+    buf = replaybuf.from_minari("walk/random-v0")
+    assert type(buf) is ReplayBuffer
+    assert len(buf) == buf.maxsize == sum(len(ep) for ep in episodes)
+    got = _episode_slots(buf)
+    assert len(got) == len(episodes)
+    for slots, ep in zip(got, episodes, strict=True):
+        _check_episode(buf, slots, ep)
+    # Episodes are whole: navigation stops at their edges.
+    first, last = got[1][0], got[1][-1]
+    assert buf.prev(first) == first and buf.next(last) == last
+    # Running statistics start afresh: the next add begins an episode at the cursor.
+    step = buf[0]
+    _, ep_rew, ep_len, ep_start = buf.add(
+        Batch(obs=step.obs, act=1, rew=2.0, terminated=True, truncated=False, info=step.info)
+    )
+    assert (ep_rew.tolist(), ep_len.tolist(), ep_start.tolist()) == ([2.0], [1], [0])
+
+
+def test_matches_adding_the_steps_one_by_one(minari_home: Path) -> None:
+    # A capacity smaller than the data keeps the newest steps, as add does.
+    episodes = _episodes("cartpole/random-v0")
+    loaded = replaybuf.from_minari("cartpole/random-v0", size=50, stack_num=2)
+    added = ReplayBuffer(50, stack_num=2)
+    for ep in episodes:
+        for t in range(len(ep)):
+            added.add(
+                Batch(
+                    obs=ep.observations[t], act=ep.actions[t], rew=ep.rewards[t],
+                    terminated=ep.terminations[t], truncated=ep.truncations[t],
+                    obs_next=ep.observations[t + 1],
+                )
+            )  # fmt: skip
+    want, got = added.state_dict(), loaded.state_dict()
+    for key in ("cursor", "lengths", "last", "ep_len", "ep_start", "ep_return"):
+        assert np.array_equal(got["lanes"][key], want["lanes"][key]), key
+    for key in ("obs", "obs_next", "act", "rew", "terminated", "truncated", "done"):
+        assert np.array_equal(got["data"][key], want["data"][key]), key
+    indices = np.arange(50)
+    assert np.array_equal(loaded[indices].obs, added[indices].obs)  # stacked frames
+
+
+def test_ignore_obs_next_stores_each_observation_once(minari_home: Path) -> None:
+    episodes = _episodes("walk/random-v0")
+    buf = replaybuf.from_minari("walk/random-v0", PrioritizedReplayBuffer, alpha=0.6, beta=0.4,
+                                ignore_obs_next=True)  # fmt: skip
+    assert not any(path.startswith("obs_next") for path, _ in buf.columns())
+    obs_bytes = sum(col.nbytes for path, col in buf.columns() if path.startswith("obs/"))
+    assert obs_bytes == sum(len(ep) for ep in episodes) * (3 + 2) * 4
+    for slots, ep in zip(_episode_slots(buf), episodes, strict=True):
+        _check_episode(buf, slots, ep, obs_next=False)
+        n = len(ep)
+        # obs_next is the next step's obs; at the episode's end, its own obs.
+        rebuilt = buf[slots].obs_next
+        assert _leaf_equal(rebuilt[: n - 1], _rows(ep.observations, slice(1, n)))
+        assert _leaf_equal(rebuilt[n - 1 :], _rows(ep.observations, slice(n - 1, n)))
+    # Every loaded step has the initial priority, and sampling works as after adds.
+    batch, indices = buf.sample(64)
+    assert np.allclose(batch.weight, 1.0)
+    buf.update_weight(indices, np.full(64, 3.0))
+    assert buf.weight[indices].min() > 1.0
+
+
+def test_lanes_take_whole_episodes(minari_home: Path) -> None:
+    episodes = _episodes("walk/random-v0")
+    buf = replaybuf.from_minari("walk/random-v0", VectorReplayBuffer, buffer_num=3)
+    lengths = [len(ep) for ep in episodes]
+    # Each episode went to the lane with the fewest steps so far; none was overwritten.
+    load, lane_of = [0, 0, 0], []
+    for n in lengths:
+        lane_of.append(int(np.argmin(load)))
+        load[lane_of[-1]] += n
+    assert buf.maxsize == 3 * max(load) and len(buf) == sum(lengths)
+    slots = _episode_slots(buf)
+    by_lane = [k for lane in range(3) for k, j in enumerate(lane_of) if j == lane]
+    for k, ep_slots in zip(by_lane, slots, strict=True):
+        lane = np.searchsorted(buf.subbuffer_edges, ep_slots, side="right") - 1
+        assert set(lane.tolist()) == {lane_of[k]}
+        _check_episode(buf, ep_slots, episodes[k])
+
+
+def test_cached_buffer_gets_episodes_in_its_main_lane(minari_home: Path) -> None:
+    episodes = _episodes("cartpole/random-v0")
+    buf = replaybuf.from_minari(
+        "cartpole/random-v0", CachedReplayBuffer, main_buffer=ReplayBuffer(500),
+        cached_buffer_num=2, max_episode_length=30,
+    )  # fmt: skip
+    assert len(buf.main_buffer) == len(buf) == sum(len(ep) for ep in episodes)
+    for slots, ep in zip(_episode_slots(buf), episodes, strict=True):
+        assert slots.max() < 500
+        _check_episode(buf, slots, ep)
+
+
+def test_round_trip_through_minari(minari_home: Path) -> None:
+    original = _episodes("walk/random-v0")
+    buf = replaybuf.from_minari("walk/random-v0")
+    dataset = replaybuf.to_minari(buf, "walk/roundtrip-v0", **_META)
+    assert isinstance(dataset, minari.MinariDataset)
+    loaded = minari.load_dataset("walk/roundtrip-v0")  # Minari reads what was written
+    assert loaded.observation_space["observation"].shape == (3,)
+    assert loaded.action_space == gym.spaces.Discrete(4)
+    assert loaded.total_steps == len(buf)
+    back = list(loaded.iterate_episodes())
+    assert len(back) == len(original)
+    for a, b in zip(original, back, strict=True):
+        assert _leaf_equal(Batch(b.observations), a.observations)
+        for key in ("actions", "rewards", "terminations", "truncations"):
+            assert np.array_equal(getattr(a, key), getattr(b, key)), key
+        # The buffer keeps no reset info: its row is written as zeros.
+        for key in ("t", "dist"):
+            assert np.array_equal(b.infos[key][1:], a.infos[key][1:])
+            assert b.infos[key][0] == 0
+    again = replaybuf.from_minari(loaded)
+    assert np.array_equal(again.obs.observation, buf.obs.observation)
+    assert np.array_equal(again.info.dist, buf.info.dist)
+
+
+def test_to_minari_writes_only_complete_episodes(minari_home: Path) -> None:
+    buf = VectorReplayBuffer(16, 2)
+    rng = np.random.default_rng(0)
+    for t in range(20):
+        # Lane 0 gets every step (8 slots: it overwrites); lane 1 only the first 6.
+        lanes = np.array([0, 1] if t < 6 else [0])
+        buf.add(
+            Batch(obs=rng.normal(size=(lanes.size, 2)), act=np.full(lanes.size, t),
+                  rew=np.ones(lanes.size),
+                  terminated=np.array([t in (3, 9, 12, 14), t == 4][: lanes.size]),
+                  truncated=np.array([t == 17, False][: lanes.size])),
+            buffer_ids=lanes,
+        )  # fmt: skip
+    # Lane 0 holds steps 12..19: 12 ends a cut episode, 13-14 is whole, 15-17 is
+    # whole (truncated), 18-19 runs on. Lane 1 holds steps 0..5: 0-4 is whole.
+    dataset = replaybuf.to_minari(buf, "toy/complete-v0", **_META)
+    back = list(dataset.iterate_episodes())
+    assert [ep.actions.tolist() for ep in back] == [[13, 14], [15, 16, 17], [0, 1, 2, 3, 4]]
+    assert [ep.truncations[-1] for ep in back] == [False, True, False]
+    assert back[0].observations.shape == (3, 2)
+    # Without obs_next the last observation is the last step's obs.
+    assert np.array_equal(back[0].observations[-1], back[0].observations[-2])
+    assert dataset.action_space == gym.spaces.Discrete(18)
+
+
+def test_bad_input_is_refused(minari_home: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="no/such-v0"):
+        replaybuf.from_minari("no/such-v0")
+    with pytest.raises(TypeError, match="MinariDataset or a dataset id"):
+        replaybuf.from_minari(42)
+    with pytest.raises(TypeError, match="buffer class"):
+        replaybuf.from_minari("walk/random-v0", dict)
+    with pytest.raises(ValueError, match="no complete episode"):
+        replaybuf.to_minari(ReplayBuffer(4), "toy/empty-v0")
+    buf = replaybuf.from_minari("cartpole/random-v0")
+    with pytest.raises(ValueError, match="already exists"):
+        replaybuf.to_minari(buf, "cartpole/random-v0")
+    assert minari.load_dataset("cartpole/random-v0").total_steps == len(buf)  # untouched
+    with pytest.raises(ValueError, match="does not hold"):
+        replaybuf.to_minari(buf, "toy/wrong-v0", observation_space=gym.spaces.Discrete(2))
+    assert not os.path.exists(minari_home / "toy" / "wrong-v0")  # nothing left behind
+
+
+def test_import_replaybuf_does_not_import_minari() -> None:
+    code = (
+        "import sys, replaybuf\n"
+        "f = replaybuf.from_minari, replaybuf.to_minari\n"
+        "assert 'minari' not in sys.modules and 'gymnasium' not in sys.modules\n"
+    )
+    src = str(Path(replaybuf.__file__).parent.parent)
+    env = dict(os.environ, PYTHONPATH=src)
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
