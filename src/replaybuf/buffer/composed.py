@@ -496,17 +496,119 @@ class ComposedReplayBuffer:
         """
         size = _batch_size(batch_size)
         with self._lock:
-            if size is not None and size > 0:
-                indices, extras = self.sampler.draw(size)
-            else:
-                indices = self._indices(size)
-                extras = self.sampler.extras(indices)
+            indices, extras = self._draw(size)
             batch = reading.batch_at(self._ctx, indices)
             if extras:
                 batch.__dict__.update(extras)
             for transform in self._transforms:
                 transform.apply(batch, indices)
             return batch, indices
+
+    def _draw(self, size: int | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Indices as ``sample_indices`` gives them, with the sampler's per-row extras."""
+        if size is not None and size > 0:
+            return self.sampler.draw(size)
+        indices = self._indices(size)
+        return indices, self.sampler.extras(indices)
+
+    def sample_nstep(
+        self, batch_size: int | None, n_step: int, gamma: float
+    ) -> tuple[Batch, np.ndarray]:
+        """``(batch, indices)``: a sample with n-step returns computed now, from the stored rewards.
+
+        ``batch`` has the keys of :meth:`sample` (``weight`` too when
+        prioritized), with ``obs_next`` the observation to bootstrap from, plus
+        ``returns`` (the discounted sum of the up to ``n_step`` rewards from
+        each index that stay in its episode) and ``bootstrap_discount``
+        (``gamma ** m`` for a window of ``m`` steps, or 0 when it ends in a
+        termination). A truncation, or the newest transition of an unfinished
+        episode, ends the window early and bootstraps. ``batch_size`` is as
+        for :meth:`sample`. See :mod:`replaybuf.sampling.nstep`.
+
+        Examples
+        --------
+        >>> buf = ReplayBuffer(8)
+        >>> for t in range(3):
+        ...     _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=t == 2, truncated=False,
+        ...                       obs_next=t + 1))
+        >>> batch, idx = buf.sample_nstep(0, n_step=2, gamma=0.5)
+        >>> batch.returns.tolist(), batch.bootstrap_discount.tolist(), batch.obs_next.tolist()
+        ([1.5, 1.5, 1.0], [0.25, 0.0, 0.0], [2, 3, 3])
+        """
+        from replaybuf.buffer import windowed
+
+        return windowed.sample_nstep(self, batch_size, n_step, gamma)
+
+    def sample_sequences(
+        self, batch_size: int, length: int, burn_in: int = 0, pad: bool = True
+    ) -> tuple[Batch, np.ndarray]:
+        """``(seq, starts)``: ``batch_size`` sequences of ``length`` consecutive steps.
+
+        Every leaf of ``seq`` has shape ``(batch_size, length, ...)``
+        (stacked frames and rebuilt ``obs_next`` included). A sequence never
+        crosses an episode start: with ``pad=True`` any stored transition may
+        start one, and the steps past its episode's end (or past the newest
+        transition of an unfinished one) are padding, zero in every leaf and
+        False in ``seq.mask``; with ``pad=False`` only starts with ``length``
+        steps left in their episode are drawn (none if there is no such
+        start). ``seq.burn_in`` marks the first ``burn_in`` steps, the prefix
+        a recurrent model only warms its state on. With priorities, starts are
+        drawn by priority, ``seq.weight`` has one weight per sequence, and
+        ``update_weight(starts, td)`` takes TD errors of shape
+        ``(batch_size, length)`` (R2D2's mix, see ``update_weight``).
+
+        Examples
+        --------
+        >>> buf = ReplayBuffer(8)
+        >>> for t in range(5):
+        ...     _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=t == 2, truncated=False))
+        >>> seq, starts = buf.sample_sequences(2, length=3, pad=False)
+        >>> seq.obs.shape, seq.mask.all()
+        ((2, 3), True)
+        """
+        from replaybuf.buffer import windowed
+
+        return windowed.sample_sequences(self, batch_size, length, burn_in, pad)
+
+    def iter_batches(
+        self,
+        batch_size: int,
+        shuffle: bool = True,
+        drop_last: bool = False,
+        *,
+        n_step: int | None = None,
+        gamma: float = 0.99,
+        length: int | None = None,
+        burn_in: int = 0,
+        pad: bool = True,
+        stride: int | None = None,
+    ) -> Iterator[tuple[Batch, np.ndarray]]:
+        """One epoch: ``(batch, indices)`` pairs that visit every sampleable transition once.
+
+        The order is a permutation from the buffer's generator (so it
+        reproduces from ``random_seed``), or insertion order with
+        ``shuffle=False``; the last batch is smaller unless ``drop_last``.
+        With ``n_step`` (and ``gamma``) the batches are those of
+        :meth:`sample_nstep`. With ``length`` they are sequences as
+        :meth:`sample_sequences` gives them, starting every ``stride`` steps
+        of each episode (default ``length``: with ``pad=True`` every
+        transition is then a real step of exactly one sequence). The epoch
+        covers what was stored when it began: a write to the buffer during it
+        makes the next step raise RuntimeError.
+
+        Examples
+        --------
+        >>> buf = ReplayBuffer(8)
+        >>> for t in range(5):
+        ...     _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=False, truncated=False))
+        >>> sorted(int(i) for _, idx in buf.iter_batches(2) for i in idx)
+        [0, 1, 2, 3, 4]
+        """
+        from replaybuf.buffer import windowed
+
+        return windowed.iter_batches(
+            self, batch_size, shuffle, drop_last, n_step, gamma, length, burn_in, pad, stride
+        )
 
     # -- whole-buffer operations ----------------------------------------------------------------
 

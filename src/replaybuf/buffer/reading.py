@@ -31,8 +31,12 @@ RESERVED_KEYS = (
 NESTED_DEFAULTS = ("info", "policy")
 
 
-def batch_at(ctx: SamplerContext, slots: Any) -> Batch:
-    """The Batch of transitions at already-validated ``slots`` (an int or an int array)."""
+def batch_at(ctx: SamplerContext, slots: Any, next_slots: np.ndarray | None = None) -> Batch:
+    """The Batch of transitions at already-validated ``slots`` (an int or an int array).
+
+    With ``next_slots`` (an array shaped like ``slots``), ``obs_next`` is read
+    at those slots instead: the observation an n-step window bootstraps from.
+    """
     storage = ctx.storage
     tree = storage.tree
     out: dict[str, Any] = {}
@@ -42,7 +46,9 @@ def batch_at(ctx: SamplerContext, slots: Any) -> Batch:
     stacked = ctx.stack_num > 1
     matrix = stack_slots(ctx, slots, ctx.stack_num) if stacked and "obs" in tree else None
     for key in RESERVED_KEYS:
-        if key == "obs_next" and not ctx.save_obs_next:
+        if key == "obs_next" and next_slots is not None:
+            out[key] = obs_next_at(ctx, next_slots)
+        elif key == "obs_next" and not ctx.save_obs_next:
             if "obs" not in tree:
                 out[key] = Batch()
             elif matrix is not None and np.ndim(slots) == 1 and type(out["obs"]) is np.ndarray:
@@ -64,6 +70,18 @@ def batch_at(ctx: SamplerContext, slots: Any) -> Batch:
         if key not in out:
             out[key] = storage.gather(key, slots)
     return Batch._from_dict(out)
+
+
+def obs_next_at(ctx: SamplerContext, slots: np.ndarray) -> Any:
+    """``obs_next`` of the transitions at ``slots`` (stacked, rebuilt when not stored)."""
+    tree = ctx.storage.tree
+    if not ctx.save_obs_next:
+        return rebuilt_obs_next(ctx, slots) if "obs" in tree else Batch()
+    if "obs_next" not in tree:
+        return Batch()
+    if ctx.stack_num > 1:
+        return ctx.storage.gather("obs_next", stack_slots(ctx, slots, ctx.stack_num))
+    return ctx.storage.gather("obs_next", slots)
 
 
 def stack_slots(ctx: SamplerContext, slots: Any, stack_num: int) -> np.ndarray:

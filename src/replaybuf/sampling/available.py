@@ -114,10 +114,11 @@ class StackAvailable(Sampler):
         slots = self.inner.draw_slots(batch_size)
         if slots.size == 0:
             return slots
-        for _ in range(_REDRAWS):
+        for attempt in range(_REDRAWS):
             bad = np.flatnonzero(~self.contains(slots))
             if bad.size == 0:
-                return slots
+                # Redrawn rows changed slots: stamp them again with their generations.
+                return slots if attempt == 0 else self.inner.stamp(slots)
             slots[bad] = self.inner.draw_slots(bad.size)
         # Rarely reached (almost all the weight sits on incomplete stacks): draw the
         # rest exactly, by the inner sampler's weights over the available slots.
@@ -133,7 +134,10 @@ class StackAvailable(Sampler):
             cdf = np.cumsum(weights)
             pick = np.searchsorted(cdf, u * cdf[-1], side="right")
             slots[bad] = pool[np.minimum(pick, pool.size - 1)]
-        return slots
+        return self.inner.stamp(slots)
+
+    def stamp(self, slots: np.ndarray) -> np.ndarray:
+        return self.inner.stamp(slots)
 
     def draw(self, batch_size: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         slots = self.draw_slots(batch_size)

@@ -123,6 +123,15 @@ class Sampler(ABC):
         slots = self.draw_slots(batch_size)
         return slots, self.extras(slots)
 
+    def stamp(self, slots: np.ndarray) -> np.ndarray:
+        """``slots`` as indices this sampler's updates recognise (see :mod:`.stamps`).
+
+        For slots gathered outside :meth:`draw` (a filter's redraws, a
+        sequence sampler's accepted starts); a sampler without updates
+        returns them as they are.
+        """
+        return slots
+
     def candidates(self) -> np.ndarray:
         """Every slot this sampler can draw, lane by lane, oldest first."""
         return self.ctx.lanes.stored_in_order()

@@ -35,6 +35,7 @@ import numpy as np
 from replaybuf.batch._convert import tensor_to_numpy
 from replaybuf.core.segtree import SegmentTree
 from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec, empty_slots
+from replaybuf.sampling.sequences import sequence_priorities
 from replaybuf.sampling.stamps import stamp_of, stamped
 
 __all__ = ["Prioritized", "PrioritizedSampler"]
@@ -186,6 +187,9 @@ class PrioritizedSampler(Sampler):
         slots = self.weight.sample_proportional(self.ctx.streams.uniform(batch_size, stream=0))
         return self._stamp(slots)
 
+    def stamp(self, slots: np.ndarray) -> np.ndarray:
+        return self._stamp(np.ascontiguousarray(slots, dtype=np.int64).reshape(-1))
+
     def _stamp(self, slots: np.ndarray) -> np.ndarray:
         indices, generations = stamped(slots.shape[0], int(self.ctx.lanes.clock[0]))
         _prio().stamp(slots, self.ctx.lanes.generation, indices, generations)
@@ -211,11 +215,16 @@ class PrioritizedSampler(Sampler):
 
     # -- the buffer's priority methods ----------------------------------------------------------
 
-    def update_weight(self, index: Any, new_weight: Any, generation: Any = None) -> None:
+    def update_weight(
+        self, index: Any, new_weight: Any, generation: Any = None, eta: float = 0.9
+    ) -> None:
         """Set the priorities of ``index`` from new TD errors: ``(|new_weight| + eps) ** alpha``.
 
         ``new_weight`` may be a numpy array, a list or a torch tensor with one
-        value per index. An entry whose slot was rewritten since it was sampled
+        value per index. For sequences (``sample_sequences``), it may hold one
+        row of TD errors per start, shape ``(len(index), length)``: each start
+        then gets R2D2's ``eta * max|td| + (1 - eta) * mean|td|`` over the
+        sequence's real steps. An entry whose slot was rewritten since it was sampled
         is skipped (and counted in ``stale_updates``); the generations come
         from ``generation`` when given (as the buffer's ``generations`` gave
         them), else from the very indices array ``sample`` returned. Other
@@ -234,7 +243,7 @@ class PrioritizedSampler(Sampler):
             idx = idx.astype(np.int64)  # e.g. ``[]``, which numpy makes float64
         stamp = stamp_of(index) if generation is None else None
         idx = np.ascontiguousarray(idx, dtype=np.int64).reshape(-1)
-        error = _real_numbers(new_weight, "new_weight")
+        error = self._errors(idx, new_weight, eta)
         if error.shape != idx.shape:
             raise ValueError(f"got {error.size} weights for {idx.size} indices")
         known = _NO_GENERATIONS
@@ -269,6 +278,22 @@ class PrioritizedSampler(Sampler):
             if largest > 0:
                 self.max_prio = max(self.max_prio, largest)
                 self.min_prio = min(self.min_prio, smallest)
+
+    def _errors(self, idx: np.ndarray, new_weight: Any, eta: float) -> np.ndarray:
+        """One TD error per index: ``new_weight`` itself, or its sequences' R2D2 mix."""
+        torch = sys.modules.get("torch")
+        if torch is not None and isinstance(new_weight, torch.Tensor):
+            new_weight = tensor_to_numpy(new_weight, "new_weight")
+        if np.ndim(new_weight) != 2:
+            return _real_numbers(new_weight, "new_weight")
+        td = _real_numbers(new_weight, "new_weight").reshape(np.shape(new_weight))
+        if td.shape[0] != idx.size or td.shape[1] == 0:
+            raise ValueError(
+                f"got TD errors of shape {td.shape} for {idx.size} sequence starts "
+                "(one row of at least one step per start)"
+            )
+        with self.ctx.lock:
+            return sequence_priorities(self.ctx, idx, td, eta)
 
     @property
     def priority_limit(self) -> float:
