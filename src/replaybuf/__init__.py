@@ -13,6 +13,7 @@ and transforms.
 from replaybuf.batch import Batch
 from replaybuf.buffer.composed import ComposedReplayBuffer
 from replaybuf.buffer.config import BufferConfig
+from replaybuf.buffer.mixed import MixedReplay
 from replaybuf.buffer.presets import (
     CachedReplayBuffer,
     HERReplayBuffer,
@@ -57,6 +58,7 @@ __all__ = [
     "HERReplayBuffer",
     "HERReplayBufferManager",
     "HERVectorReplayBuffer",
+    "MixedReplay",
     "PrioritizedReplayBuffer",
     "PrioritizedReplayBufferManager",
     "PrioritizedVectorReplayBuffer",
