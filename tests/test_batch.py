@@ -273,35 +273,35 @@ def test_object_array_not_of_dicts_is_kept() -> None:
     assert Batch(a=arr0).a is arr0
 
 
-def test_ragged_list_raises_value_error_naming_key() -> None:
-    with pytest.raises(ValueError, match="'ragged'"):
-        Batch(ragged=[np.zeros(2), np.zeros(3)])
-    with pytest.raises(ValueError, match="'ragged'"):
-        Batch({"ragged": [[1], [2, 3]]})
+def test_ragged_list_becomes_object_rows_as_in_the_reference() -> None:
+    b = Batch(ragged=[np.zeros(2), np.zeros(3)])
+    assert b.ragged.dtype == object and b.ragged.shape == (2,)
+    assert b.ragged[1].shape == (3,)
+    b2 = Batch({"ragged": [[1], [2, 3]]})
+    assert b2.ragged.tolist() == [[1], [2, 3]]
+    assert b2[1].ragged == [2, 3]
 
 
-def test_object_list_raises_type_error_naming_key() -> None:
-    with pytest.raises(TypeError, match=r"'mixed'.*dtype=object"):
-        Batch(mixed=[1, None])
-    with pytest.raises(TypeError, match="'mixed'"):
-        Batch(mixed=[{"a": 1}, 2])
+def test_object_list_becomes_object_array() -> None:
+    b = Batch(mixed=[1, None])
+    assert b.mixed.dtype == object and b.mixed.tolist() == [1, None]
+    b2 = Batch(mixed=[{"a": 1}, 2])
+    assert b2.mixed.dtype == object and b2.mixed[1] == 2
 
 
-@pytest.mark.parametrize(
-    ("value", "type_name"),
-    [
-        ({1, 2}, "set"),
-        ((i for i in range(2)), "generator"),
-        (len, "builtin_function"),
-        (object(), "object"),
-    ],
-)
-def test_unsupported_values_raise_type_error(value: object, type_name: str) -> None:
-    with pytest.raises(TypeError, match=rf"'weird'.*{type_name}"):
-        Batch(weird=value)
-    b = Batch()
-    with pytest.raises(TypeError, match="'weird'"):
-        b.weird = value
+class _Env:
+    """Stands for an environment object users put in ``info``."""
+
+
+@pytest.mark.parametrize("value", [{1, 2}, len, object(), _Env()])
+def test_arbitrary_objects_are_kept_as_they_are(value: object) -> None:
+    b = Batch(weird=value)
+    assert b.weird is value
+    b2 = Batch()
+    b2.weird = value
+    assert b2.weird is value
+    rows = Batch.stack([Batch(x=0, weird=value), Batch(x=1, weird=value)])
+    assert rows.weird.dtype == object and rows.weird[1] is value and rows[0].weird is value
 
 
 @pytest.mark.parametrize(

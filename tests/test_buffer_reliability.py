@@ -141,7 +141,7 @@ def _set(key: str, plain: Any, vector: Any) -> Callable[[dict[str, Any], str], N
 def _new_columns_then_bad(data: dict[str, Any], kind: str) -> None:
     # New columns (info/new, policy/logits) come before the bad value: none may be allocated.
     rows = (2,) if is_vector(kind) else ()
-    data["info"] = {"t": data["info"]["t"], "new": np.ones(rows), "bad": object()}
+    data["info"] = {"t": data["info"]["t"], "new": np.ones(rows), "bad": b"bytes"}
     data["policy"] = {"logits": np.zeros((*rows, 3))}
 
 
@@ -212,7 +212,7 @@ BAD_EDITS: dict[str, tuple[Callable[[dict[str, Any], str], None], Any, str]] = {
     ),
     "ragged obs": (
         _set("obs", [[1.0, 2.0], [3.0]], [[[1.0, 2.0], [3.0]], [[1.0, 2.0], [3.0, 4.0]]]),
-        ValueError,
+        (TypeError, ValueError),  # kept as objects, which a float column cannot take
         "obs",
     ),
     "nested info object": (_new_columns_then_bad, TypeError, "info"),
@@ -387,8 +387,7 @@ def test_failed_add_into_an_empty_buffer_allocates_nothing() -> None:
 # -- constructors ------------------------------------------------------------------------------
 
 CTOR_CASES: list[tuple[Callable[[], Any], str]] = [
-    (lambda: ReplayBuffer(0), "size"),
-    (lambda: ReplayBuffer(-1), "size"),
+    (lambda: ReplayBuffer(-1), "size"),  # ReplayBuffer(0) exists, as in the reference
     (lambda: ReplayBuffer(2.5), "size"),  # type: ignore[arg-type]
     (lambda: ReplayBuffer(True), "size"),
     (lambda: ReplayBuffer("3"), "size"),  # type: ignore[arg-type]

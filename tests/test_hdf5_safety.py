@@ -699,7 +699,7 @@ def test_saving_python_objects_is_refused_before_touching_the_target(
 ) -> None:
     buf = ReplayBuffer(4)
     objects = np.empty(1, dtype=object)
-    objects[0] = {"a": 1}
+    objects[0] = {"a": 1, "opaque": object()}  # plain data would be saved as JSON
     for _ in range(2):
         buf.add(
             dict(

@@ -340,7 +340,7 @@ def test_search_errors() -> None:
     with pytest.raises(ValueError, match="all 0"):
         tree.sample_proportional(np.array([0.0]))
     tree[np.arange(4)] = 1.0
-    for bad in (-1e-300, -1.0, 4.0, 5.0, math.nan, math.inf):
+    for bad in (-1e-300, -1.0, float(np.nextafter(4.0, 5.0)), 5.0, math.nan, math.inf):
         with pytest.raises(ValueError, match="outside"):
             tree.get_prefix_sum_idx(bad)
         with pytest.raises(ValueError, match="outside"):
@@ -398,3 +398,15 @@ def test_untracked_min_agrees_with_tracked(size: int, writes: list[tuple[int, fl
     with pytest.raises(ValueError):
         untracked[np.array([0])] = np.array([-1.0])
     assert untracked.reduce() == before
+
+
+def test_search_at_exactly_the_total_gives_the_last_positive_leaf() -> None:
+    # The documented rule (smallest i with v <= prefix sum) holds at v == total too.
+    tree = SegmentTree(6)
+    tree[np.arange(6)] = np.array([1.0, 0.0, 2.0, 3.0, 0.0, 0.0])
+    assert tree.get_prefix_sum_idx(6.0) == 3
+    assert tree.get_prefix_sum_idx(np.array([0.0, 6.0, 5.5])).tolist() == [0, 3, 3]
+    tree[np.arange(6)] = np.array([0.1, 0.2, 0.0, 0.0, 0.0, 0.7])
+    total = tree.reduce()
+    assert tree.get_prefix_sum_idx(total) == 5
+    assert tree.get_prefix_sum_idx(np.array([total])).tolist() == [5]

@@ -26,6 +26,7 @@ from replaybuf.buffer.presets import (
     ReplayBufferManager,
     VectorReplayBuffer,
 )
+from replaybuf.converters import to_numpy, to_torch, to_torch_as
 from replaybuf.core.segtree import SegmentTree
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError, ReplayBufError
 
@@ -70,4 +71,7 @@ __all__ = [
     "__version__",
     "from_minari",
     "to_minari",
+    "to_numpy",
+    "to_torch",
+    "to_torch_as",
 ]

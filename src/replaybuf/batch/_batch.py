@@ -19,6 +19,8 @@ import inspect
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
+import numpy as np
+
 from replaybuf.batch import _convert as _conv
 from replaybuf.batch import _core, _ops, _tree
 from replaybuf.batch._core import (
@@ -340,6 +342,84 @@ class Batch(BatchBase):
     def apply_values_transform(self: _B, values_transform: Any, inplace: bool = False) -> _B | None:
         """Apply ``values_transform`` to every leaf; a new tree unless ``inplace``."""
         return _tree.apply_values(Batch, self, values_transform, inplace)
+
+    def set_array_at_key(
+        self,
+        arr: Any,
+        key: str,
+        index: IndexType | None = None,
+        default_value: float | None = None,
+    ) -> None:
+        """Set ``arr`` as the values of ``key``, at the rows ``index`` if given.
+
+        Without ``index``, ``arr`` must have one row per row of the batch. With
+        ``index`` and a new ``key``, the other rows get ``default_value`` cast to
+        ``arr``'s dtype (``None`` gives NaN in a float array).
+
+        Examples
+        --------
+        >>> b = Batch(a=np.arange(3))
+        >>> b.set_array_at_key(np.array([1.5, 2.5]), "c", index=[0, 2])
+        >>> b.c.tolist()
+        [1.5, nan, 2.5]
+        """
+        arr = np.asarray(arr)
+        if index is None:
+            if arr.ndim == 0 or len(arr) != len(self):
+                raise ValueError(
+                    f"set_array_at_key: {key!r} needs {len(self)} rows, got shape {arr.shape}; "
+                    "pass index= to set some rows and fill the rest"
+                )
+            self[key] = arr
+            return
+        if key in self.__dict__:
+            existing = self.__dict__[key]
+            if isinstance(existing, Batch):
+                raise ValueError(f"set_array_at_key: {key!r} holds a nested Batch, not an array")
+            existing[index] = arr
+            return
+        try:
+            column = np.array([default_value] * len(self), dtype=arr.dtype)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(
+                f"set_array_at_key: cannot fill an array of dtype {arr.dtype} with "
+                f"default_value={default_value!r}; pass another default or dtype"
+            ) from exc
+        if arr.ndim > 1:
+            column = np.broadcast_to(
+                column.reshape(-1, *(1,) * (arr.ndim - 1)), (len(self), *arr.shape[1:])
+            ).copy()
+        column[index] = arr
+        self[key] = column
+
+    def to_at_least_2d(self: _B) -> _B:
+        """A new Batch whose arrays have at least 2 dimensions (``np.atleast_2d`` on each leaf).
+
+        Examples
+        --------
+        >>> Batch(a=np.arange(3)).to_at_least_2d().a.shape
+        (1, 3)
+        """
+        out = self.apply_values_transform(np.atleast_2d)
+        assert out is not None
+        return out
+
+    def replace_empty_batches_by_none(self) -> None:
+        """Replace every empty nested Batch by None, in place (recursively).
+
+        Examples
+        --------
+        >>> b = Batch(a=1, info=Batch(), n={"x": Batch()})
+        >>> b.replace_empty_batches_by_none()
+        >>> b.info is None, b.n.x is None
+        (True, True)
+        """
+        for key, value in list(self.__dict__.items()):
+            if isinstance(value, Batch):
+                if not value.__dict__:
+                    self.__dict__[key] = None
+                else:
+                    value.replace_empty_batches_by_none()
 
     def empty_(self: _B, index: IndexType | None = None) -> _B:
         """Zero the rows ``index`` (all rows if None) of every leaf in place; returns self."""

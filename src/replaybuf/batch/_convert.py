@@ -138,25 +138,31 @@ def convert(batch_cls: type[Batch], key: str, value: Any, copy: bool) -> Any:
     if isinstance(value, list | tuple):
         if value and all_mappings(value):
             return batch_cls.stack(value)
-        try:
-            arr = np.array(value)
-        except ValueError as exc:
-            raise ValueError(
-                f"Batch key {key!r}: cannot make an array of this {type(value).__name__} "
-                f"(ragged nested sequence?): {exc}"
-            ) from exc
-        if arr.dtype.kind == "O":
-            raise TypeError(
-                f"Batch key {key!r}: the {type(value).__name__} holds elements NumPy can only "
-                "store as objects; pass an explicit np.array(..., dtype=object) if intended"
-            )
-        return arr
+        arr = object_rows(value)
+        return _copy.deepcopy(arr) if copy and arr.dtype.kind == "O" else arr
     if is_tensor(value):
         return value.clone() if copy else value
-    raise TypeError(
-        f"Batch key {key!r}: unsupported value of type {type(value).__name__}; "
-        "use an array, a scalar, a list, a dict or a Batch"
-    )
+    # Any other Python object (an environment, a custom class in ``info``) is kept
+    # as it is, as the reference keeps it; saving refuses it, naming the key.
+    return _copy.deepcopy(value) if copy else value
+
+
+def object_rows(value: list[Any] | tuple[Any, ...]) -> np.ndarray:
+    """A list as an array: numeric when NumPy can, else a 1-d object array of its items.
+
+    Ragged nested lists and lists of mixed objects become one object entry per
+    item, as the reference stores them.
+    """
+    try:
+        arr = np.array(value)
+    except ValueError:  # ragged: NumPy refuses to guess
+        arr = None
+    if arr is not None and arr.dtype.kind != "O":
+        return arr
+    rows = np.empty(len(value), dtype=object)
+    for i, item in enumerate(value):
+        rows[i] = item
+    return rows
 
 
 def has_data(batches: Any) -> bool:

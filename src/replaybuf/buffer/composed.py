@@ -40,7 +40,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from replaybuf.batch import Batch
-from replaybuf.buffer import indexing, reading, whole
+from replaybuf.buffer import columnops, indexing, reading, whole
 from replaybuf.buffer.config import BufferConfig, capacity, positive_int
 from replaybuf.buffer.writing import AddResult, EpisodeCacheWriter, LaneWriter
 from replaybuf.core.backing import make_backing
@@ -341,6 +341,7 @@ class ComposedReplayBuffer:
 
         Examples
         --------
+        >>> from replaybuf import VectorReplayBuffer
         >>> buf = VectorReplayBuffer(8, 2)
         >>> _ = buf.add(Batch(obs=np.zeros((2, 1)), act=[0, 0], rew=[1.0, 1.0],
         ...                   terminated=[False, True], truncated=[False, False]))
@@ -444,6 +445,35 @@ class ComposedReplayBuffer:
                 return storage.gather(key, slots)
             return storage.gather(key, reading.stack_slots(self._ctx, slots, n))
 
+    def isnull(self) -> Batch:
+        """Masks of the nulls (NaN, None) of ``self[:]``, as the reference's ``isnull``."""
+        return columnops.isnull(self)
+
+    def hasnull(self) -> bool:
+        """Whether any stored transition holds a null (NaN, None)."""
+        return columnops.hasnull(self)
+
+    def dropnull(self) -> None:
+        """Drop the stored transitions that hold a null (see :func:`columnops.dropnull`)."""
+        columnops.dropnull(self)
+
+    def set_array_at_key(
+        self, seq: Any, key: str, index: Any = None, default_value: float | None = None
+    ) -> None:
+        """Write ``seq`` into column ``key`` at slots ``index`` (see :mod:`.columnops`).
+
+        Examples
+        --------
+        >>> from replaybuf import ReplayBuffer
+        >>> buf = ReplayBuffer(4)
+        >>> for i in range(3):
+        ...     _ = buf.add(Batch(obs=i, act=0, rew=1.0, terminated=i == 2, truncated=False))
+        >>> buf.set_array_at_key(np.array([3.0, 2.0, 1.0]), "ret", index=[0, 1, 2])
+        >>> buf.ret[:4].tolist()
+        [3.0, 2.0, 1.0, nan]
+        """
+        columnops.set_array_at_key(self, seq, key, index, default_value)
+
     def stored_indices(self) -> np.ndarray:
         """Slots of every stored transition, lane by lane, oldest first."""
         with self._lock:
@@ -527,6 +557,7 @@ class ComposedReplayBuffer:
 
         Examples
         --------
+        >>> from replaybuf import ReplayBuffer
         >>> buf = ReplayBuffer(8)
         >>> for t in range(3):
         ...     _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=t == 2, truncated=False,
@@ -559,12 +590,13 @@ class ComposedReplayBuffer:
 
         Examples
         --------
+        >>> from replaybuf import ReplayBuffer
         >>> buf = ReplayBuffer(8)
         >>> for t in range(5):
         ...     _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=t == 2, truncated=False))
         >>> seq, starts = buf.sample_sequences(2, length=3, pad=False)
-        >>> seq.obs.shape, seq.mask.all()
-        ((2, 3), True)
+        >>> seq.obs.shape, starts.tolist(), seq.obs[0].tolist()
+        ((2, 3), [0, 0], [0, 1, 2])
         """
         from replaybuf.buffer import windowed
 
@@ -598,6 +630,7 @@ class ComposedReplayBuffer:
 
         Examples
         --------
+        >>> from replaybuf import ReplayBuffer
         >>> buf = ReplayBuffer(8)
         >>> for t in range(5):
         ...     _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=False, truncated=False))

@@ -97,7 +97,9 @@ class BufferConfig:
             raise TypeError(f"capacities must be a sequence of ints, got {caps!r}")
         if len(caps) > MAX_LANES:
             raise ValueError(f"a buffer has at most {MAX_LANES} lanes, got {len(caps)}")
-        caps = tuple(capacity(c, "a lane capacity") for c in caps)
+        # One lane of 0 is the reference's ReplayBuffer(0): it holds nothing, and add refuses.
+        empty = tuple(caps) == (0,) and not isinstance(caps[0], bool)
+        caps = (0,) if empty else tuple(capacity(c, "a lane capacity") for c in caps)
         if not caps:
             raise ValueError("capacities is empty: a buffer needs at least one lane")
         if sum(caps) > MAX_SLOTS:
@@ -107,7 +109,7 @@ class BufferConfig:
             )
         object.__setattr__(self, "capacities", caps)
         stack_num = positive_int(self.stack_num, "stack_num")
-        if stack_num > min(caps):
+        if stack_num > min(caps) and not empty:
             lane = caps.index(min(caps))
             raise ValueError(
                 f"stack_num ({stack_num}) must not exceed the smallest lane capacity "

@@ -14,6 +14,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from replaybuf.buffer.composed import ComposedReplayBuffer
 from replaybuf.buffer.config import MAX_LANES, MAX_SLOTS, BufferConfig, capacity, positive_int
 from replaybuf.sampling import Hindsight, Prioritized
@@ -41,6 +43,11 @@ def _settings(face: str, kwargs: dict[str, Any]) -> dict[str, Any]:
     if unknown:
         raise TypeError(f"{face}() got unexpected keyword arguments {unknown}")
     return kwargs
+
+
+def _is_zero(size: Any) -> bool:
+    """``ReplayBuffer(0)``: the reference builds it (it holds nothing; add refuses)."""
+    return isinstance(size, int | np.integer) and not isinstance(size, bool) and size == 0
 
 
 def _lanes(total_size: int, buffer_num: int) -> tuple[int, ...]:
@@ -119,7 +126,7 @@ class ReplayBuffer(ComposedReplayBuffer):
     ) -> None:
         ComposedReplayBuffer.__init__(
             self,
-            (capacity(size, "size"),),
+            (0 if _is_zero(size) else capacity(size, "size"),),
             stack_num=stack_num,
             ignore_obs_next=ignore_obs_next,
             save_only_last_obs=save_only_last_obs,

@@ -117,6 +117,12 @@ def _leading_dim(value: Any, key: str) -> int:
     return int(shape[0])
 
 
+def _one_row(data: Mapping[str, Any]) -> bool:
+    """Whether ``data`` is one stacked row: flags of shape ``(1,)``."""
+    term = data.get("terminated")
+    return term is not None and not isinstance(term, Mapping | Batch) and np.shape(term) == (1,)
+
+
 def _require(data: Mapping[str, Any]) -> None:
     """ValueError unless ``data`` has the keys every transition needs."""
     if not _REQUIRED <= data.keys():
@@ -210,6 +216,8 @@ class LaneWriter:
 
     def add(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult:
         """Add one transition (``buffer_ids`` None, one-transition layout) or one row per lane."""
+        if not self.lanes.total:
+            raise ValueError("this buffer has size 0: it cannot hold a transition")
         if self.checks:
             for check in self.checks:
                 check(data)
@@ -218,6 +226,11 @@ class LaneWriter:
                 result = self._add_one_fast(data)
                 if result is not None:
                     return result
+            if _one_row(data):
+                # A batch of one stacked row (flags of shape (1,)) without buffer_ids:
+                # the reference stores it, so take it as buffer_ids=[0] does.
+                _require(data)
+                return self._add_rows(data, self.check_ids(_LANE_0, data))
             return self.add_one(data)
         if self.fast:
             result = self._add_rows_fast(data, buffer_ids)

@@ -145,6 +145,10 @@ class LaneState:
         lengths, cursor = np.asarray(state["lengths"]), np.asarray(state["cursor"])
         if np.any(lengths < 0) or np.any(lengths > self.capacity):
             raise ValueError("lane lengths out of range")
+        if self.total == 0:  # ReplayBuffer(0): nothing but zeros to check
+            if any(np.asarray(state[name]).any() for name in (*STATE_COLUMNS, "ep_return")):
+                raise ValueError("a buffer of size 0 has a lane state of zeros")
+            return
         if np.any(cursor < 0) or np.any(cursor >= self.capacity):
             raise ValueError("lane cursors out of range")
         not_full = lengths < self.capacity

@@ -386,7 +386,9 @@ class SegmentTree:
           (with priorities ``[1, 1]``, ``v = 1.0`` gives 0);
         * ``v == 0`` gives the first positive leaf (the reference gives 0
           even when ``tree[0] == 0``);
-        * ``v`` must satisfy ``0 <= v < total`` (``ValueError`` otherwise,
+        * ``v == total`` gives the last positive leaf, the smallest ``i`` the
+          definition above names (the reference fails an assertion there);
+        * ``v`` must satisfy ``0 <= v <= total`` (``ValueError`` otherwise,
           NaN included; the reference fails an assertion), so a tree whose
           priorities are all 0 cannot be searched.
 
@@ -418,10 +420,20 @@ class SegmentTree:
         if isinstance(value, (int, float, np.integer, np.floating)):
             v = float(value)
             self._check_total(total)
-            if not (v >= 0.0 and v < total):
-                raise ValueError(f"value {v!r} is outside [0, total={total!r})")
+            if not (v >= 0.0 and v <= total):
+                raise ValueError(f"value {v!r} is outside [0, total={total!r}]")
             return int(_kernels().search_one(self._sum, self._bound, v))
-        return self._search(np.asarray(value, dtype=np.float64), total, 1.0, "value")
+        # The kernel takes values below its limit: the float just above the total
+        # lets the total itself through.
+        above = float(np.nextafter(total, math.inf))
+        x = np.asarray(value, dtype=np.float64)
+        flat = np.ascontiguousarray(x).reshape(-1)
+        out = np.empty(flat.shape[0], dtype=np.int64)
+        status = _kernels().search(self._sum, self._bound, flat, above, 1.0, out)
+        if status != -1:
+            self._check_total(total)
+            raise ValueError(f"value {float(flat[status])!r} is outside [0, total={total!r}]")
+        return out.reshape(x.shape)
 
     def sample_proportional(self, uniform_u: np.ndarray) -> np.ndarray:
         """Map uniforms in ``[0, 1)`` to leaves, with probability proportional to priority.

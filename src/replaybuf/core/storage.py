@@ -34,8 +34,10 @@ changes nothing, and an accepted one is written whole.
 Values that a buffer file cannot hold are refused when they arrive
 (:func:`as_leaf`), naming the key: bytes, strings containing a NUL character,
 dates and times (``datetime64``/``timedelta64``) and structured (void) arrays.
-Object arrays stay accepted (they hold Python objects on purpose; saving
-refuses all but strings), except for bytes or NUL-holding string elements.
+Any other Python object is kept in an object column, as the reference keeps
+it (a ragged list becomes one object per row), except for bytes or
+NUL-holding string elements; saving refuses objects that are not plain data
+(None, bools, numbers, strings, lists and dicts of these).
 Plain ``str`` and numbers are always accepted.
 """
 
@@ -49,7 +51,7 @@ from typing import Any, TypeAlias
 import numpy as np
 
 from replaybuf.batch import Batch
-from replaybuf.batch._convert import tensor_to_numpy
+from replaybuf.batch._convert import object_rows, tensor_to_numpy
 from replaybuf.core import outpool as _outpool
 from replaybuf.core.backing import Backing
 from replaybuf.core.rowplan import Plan, compile_plan, schema_of
@@ -95,14 +97,14 @@ def as_leaf(value: Any, path: str) -> np.ndarray:
     elif isinstance(value, _SCALARS):
         arr = np.asarray(value)
     elif isinstance(value, list | tuple):
-        try:
-            arr = np.asarray(value)
-        except ValueError as exc:
-            raise ValueError(f"key '{path}': cannot store a ragged sequence ({exc})") from None
-        if arr.dtype.kind == "O":
-            raise TypeError(f"key '{path}': sequence of unsupported or mixed element types")
+        arr = object_rows(value)
+    elif isinstance(value, Mapping | Batch):
+        raise TypeError(f"key '{path}': a nested value where a column holds leaves")
     else:
-        raise TypeError(f"key '{path}': cannot store a value of type {type(value).__name__}")
+        # Any other object goes into an object column, as the reference keeps it;
+        # saving refuses it unless it is plain data (see replaybuf.io.plain).
+        arr = np.empty((), dtype=object)
+        arr[()] = value
     if arr.dtype.kind in _CHECKED_KINDS:
         check_storable(arr, path)
     return arr
@@ -297,6 +299,18 @@ class ColumnStorage:
         if plan.untouched:
             for column in plan.untouched:
                 column[slots] = None if column.dtype.kind == "O" else 0
+
+    def add_column(self, key: str, row_shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+        """Allocate a new top-level column of zeros (strings go to an object column)."""
+        if key in self.tree:
+            raise ValueError(f"key '{key}' is already stored")
+        if dtype.kind in "US":
+            dtype = np.dtype(object)
+        array = self._allocate(NewColumn(key, tuple(row_shape), np.dtype(dtype)))
+        self.tree[key] = array
+        self._leaf_count += 1
+        self._schema_changed()
+        return array
 
     def _allocate(self, node: NewColumn) -> np.ndarray:
         """The array of a new column, or a MemoryError that names it and its size."""

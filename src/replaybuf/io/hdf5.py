@@ -3,7 +3,7 @@
 A file holds a buffer's configuration and its whole state, the same two
 things a pickle holds (:meth:`ComposedReplayBuffer.state_dict`).
 
-Layout (``FORMAT_VERSION`` 2)::
+Layout (``FORMAT_VERSION`` 3)::
 
     (header)     512 bytes: "REPLAYBUF", the length and CRC-32 of the rest
     /            attrs: format="replaybuf-buffer", format_version, buffer_class,
@@ -14,7 +14,9 @@ Layout (``FORMAT_VERSION`` 2)::
     /lanes/...   lane state arrays (cursor, lengths, last, ep_len, ep_start,
                  ep_return, capacity, generation); attribute writes
     /data/...    the column tree: groups for nested keys, one chunked dataset per
-                 column of which only the stored rows are written
+                 column of which only the stored rows are written; an object
+                 column of strings has kind "str", one of other plain data
+                 (:mod:`replaybuf.io.plain`) kind "json", a JSON text per row
     /nones/...   for a string column holding None: which rows are None
     /rng/...     MT19937 states of the sampling generators (keys, pos, gauss)
     /sampler/... the sampler's state: arrays as datasets, numbers as attributes
@@ -25,7 +27,8 @@ user block) that holds the length and CRC-32 of everything after it
 HDF5 parses the file, so corrupted internal structures never reach libhdf5
 (which hangs or crashes on some).
 
-Format 1 (replaybuf 0.1.0) had the same ``/lanes``, ``/data`` and ``/rng``,
+Format 2 is format 3 without "json" columns (it is read as such). Format 1
+(replaybuf 0.1.0) had the same ``/lanes``, ``/data`` and ``/rng``,
 the sampler settings and maximum priorities among the ``/config`` attributes
 and the priorities in ``/extra/priorities``, and no header; it is still read.
 
@@ -50,6 +53,7 @@ import numpy as np
 
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError
+from replaybuf.io import plain
 from replaybuf.io.atomic import replace_atomically
 from replaybuf.io.registry import buffer_class
 from replaybuf.io.safety import SEAL_BYTES, Entry, check_seal, inventory, plain_attr, seal
@@ -58,9 +62,10 @@ if TYPE_CHECKING:
     from replaybuf.buffer.composed import ComposedReplayBuffer
 
 FORMAT = "replaybuf-buffer"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 _COMPRESSIONS = (None, "gzip", "lzf")
 _STR_KIND = "str"
+_JSON_KIND = "json"
 _PARTS = ("lanes", "rng", "sampler")
 _TOP = frozenset({"config", "lanes", "data", "nones", "rng", "sampler"})
 _TOP_V1 = frozenset({"config", "lanes", "data", "rng", "extra"})
@@ -96,22 +101,32 @@ def _stored_ranges(lanes: Mapping[str, Any]) -> list[tuple[int, int]]:
     return [(int(s), int(s + n)) for s, n in zip(starts, lengths, strict=True)]
 
 
-def _columns_to_save(tree: Mapping[str, Any]) -> list[tuple[str, np.ndarray, bool]]:
-    """``(path, array, is_str)`` per column; refuses what HDF5 cannot hold without pickling."""
+def _columns_to_save(tree: Mapping[str, Any]) -> list[tuple[str, np.ndarray, str]]:
+    """``(path, array, kind)`` per column; refuses what HDF5 cannot hold without pickling.
+
+    ``kind`` is "" (a numeric or text array), "str" (objects: strings and None)
+    or "json" (objects: other plain data).
+    """
     out = []
     for path, arr in _leaves(tree, ""):
         if arr.dtype.kind == "O":
             flat = arr.reshape(-1)
-            if not all(isinstance(v, str) or v is None for v in flat):
-                raise TypeError(
-                    f"column '{path}' holds Python objects; replaybuf files store no pickles "
-                    "(store numbers, bools or strings)"
-                )
-            if any(isinstance(v, str) and "\0" in v for v in flat):
-                raise TypeError(f"column '{path}' holds a string with a NUL character")
-            out.append((path, arr, True))
+            if all(isinstance(v, str) or v is None for v in flat):
+                if any(isinstance(v, str) and "\0" in v for v in flat):
+                    raise TypeError(f"column '{path}' holds a string with a NUL character")
+                out.append((path, arr, _STR_KIND))
+                continue
+            for v in flat:
+                bad = plain.first_unplain(v)
+                if bad is not plain.PLAIN:
+                    raise TypeError(
+                        f"column '{path}' holds an object of type {type(bad).__name__}; "
+                        "replaybuf files store no pickles, only plain data (None, bools, numbers, "
+                        "strings, lists and dicts of these): drop the key or store its fields"
+                    )
+            out.append((path, arr, _JSON_KIND))
         elif arr.dtype.kind in "biufcSU":
-            out.append((path, arr, False))
+            out.append((path, arr, ""))
         else:
             raise TypeError(f"column '{path}' has dtype {arr.dtype}, which cannot be saved")
     return out
@@ -144,7 +159,7 @@ def _write(
     class_name: str,
     config: BufferConfig,
     state: Mapping[str, Any],
-    columns: list[tuple[str, np.ndarray, bool]],
+    columns: list[tuple[str, np.ndarray, str]],
     ranges: list[tuple[int, int]],
     compression: str | None,
 ) -> None:
@@ -175,8 +190,12 @@ def _write(
     nones = f.create_group("nones")
     for path in _groups(state["data"], ""):
         data.require_group(path)
-    for path, arr, is_str in columns:
-        if is_str:
+    for path, arr, kind in columns:
+        if kind == _JSON_KIND:
+            text = _column_dataset(data, path, arr.shape, h5py.string_dtype(), compression)
+            text.attrs["kind"] = _JSON_KIND
+            _write_rows(text, [_json_rows(arr[lo:hi]) for lo, hi in ranges], ranges)
+        elif kind == _STR_KIND:
             text = _column_dataset(data, path, arr.shape, h5py.string_dtype(), compression)
             text.attrs["kind"] = _STR_KIND
             is_none = _nones(arr)
@@ -222,6 +241,10 @@ def _write_rows(ds: h5py.Dataset, parts: list[np.ndarray], ranges: list[tuple[in
 def _nones(arr: np.ndarray) -> np.ndarray:
     """Where an object array holds None."""
     return np.array([v is None for v in arr.reshape(-1)], dtype=bool).reshape(arr.shape)
+
+
+def _json_rows(arr: np.ndarray) -> np.ndarray:
+    return np.array([plain.encode(v) for v in arr.reshape(-1)], dtype=object).reshape(arr.shape)
 
 
 def _utf8(arr: np.ndarray) -> np.ndarray:
@@ -318,7 +341,9 @@ def _read(
     if unknown:
         raise BufferFileError(f"holds objects a buffer file does not have: {unknown}")
     if version >= 2 and not sealed:
-        raise BufferFileError("has no checksum header (format 2 files are sealed when saved)")
+        raise BufferFileError(
+            "has no checksum header (files of format 2 and later are sealed when saved)"
+        )
     name = plain_attr(f.attrs.get("buffer_class", ""), "buffer_class")
     file_cls = buffer_class(name) if isinstance(name, str) else None
     if file_cls is None:
@@ -327,7 +352,8 @@ def _read(
         raise BufferFileError(f"holds a {name}, which is not a {cls.__name__}")
     reader = _Reader(f, entries, version)
     capacities = reader.array("config/capacities", "iu", limit=1 << 20)
-    if capacities.ndim != 1 or capacities.size == 0 or (capacities < 1).any():
+    empty = capacities.tolist() == [0]  # ReplayBuffer(0)
+    if capacities.ndim != 1 or capacities.size == 0 or ((capacities < 1).any() and not empty):
         raise BufferFileError(f"lane capacities {capacities.tolist()[:8]} are invalid")
     if capacities.max() > 2**48 or capacities.sum() > 2**48:
         raise BufferFileError("lane capacities are beyond any buffer's size")
@@ -394,7 +420,9 @@ class _Reader:
             if len(entry.shape) == 0 or entry.shape[0] != rows:
                 raise BufferFileError(f"column '{key}' has {entry.shape[:1]} rows, expected {rows}")
             kind = dict(entry.attrs).get("kind", "")
-            if kind == _STR_KIND:
+            if kind in (_STR_KIND, _JSON_KIND):
+                if kind == _JSON_KIND and self.version < 3:
+                    raise BufferFileError(f"column '{key}': JSON columns need format 3")
                 if entry.dtype != "str":
                     raise BufferFileError(f"column '{key}' claims strings but is {entry.dtype}")
                 itemsize = 8
@@ -449,7 +477,7 @@ class _ColumnSource:
             version,
         )
         self.shape = entry.shape
-        if kind == _STR_KIND:
+        if kind in (_STR_KIND, _JSON_KIND):
             self.dtype = np.dtype(object)
         elif kind == "unicode":
             self.dtype = np.dtype(f"<U{np.dtype(entry.dtype).itemsize}")
@@ -468,6 +496,17 @@ class _ColumnSource:
                 out[lo:hi] = ds.asstr()[lo:hi]
                 if mask is not None:
                     out[lo:hi][mask[lo:hi]] = None
+        elif self.kind == _JSON_KIND:
+            for lo, hi in ranges:
+                rows = ds.asstr()[lo:hi]
+                try:
+                    values = [plain.decode(t) for t in rows.reshape(-1)]
+                except ValueError as exc:
+                    raise BufferFileError(f"column '{self.key}' holds bad JSON: {exc}") from None
+                block = np.empty(len(values), dtype=object)
+                for i, v in enumerate(values):
+                    block[i] = v
+                out[lo:hi] = block.reshape(rows.shape)
         elif self.kind == "unicode":
             for lo, hi in ranges:
                 out[lo:hi] = np.char.decode(ds[lo:hi], "utf-8")
