@@ -119,31 +119,43 @@ def from_minari(dataset: Any, buffer_cls: type | None = None, **buffer_kwargs: A
     for what, space in (("observation", ds.observation_space), ("action", ds.action_space)):
         _check_space(space, what)
     indices = np.asarray(ds.episode_indices, dtype=np.int64)
-    lengths = np.array(
-        [int(m["total_steps"]) for m in ds.storage.get_episode_metadata(indices)], dtype=np.int64
-    )
+    total = int(ds.total_steps)
+    # Episode lengths (from the episodes' metadata) are read only to deal them to lanes.
+    lengths: np.ndarray | None = None
     kwargs = dict(buffer_kwargs)
     params = inspect.signature(cls.__init__).parameters
     if "buffer_num" in params and "total_size" in params and "total_size" not in kwargs:
         num = kwargs.get("buffer_num")
         if isinstance(num, int | np.integer) and num > 0:
+            lengths = _lengths(ds, indices)
             loads = np.bincount(_deal(lengths, int(num)), weights=lengths, minlength=int(num))
             kwargs["total_size"] = int(num) * max(int(loads.max()), 1)
     elif "size" in params and "size" not in kwargs:
-        kwargs["size"] = max(int(lengths.sum()), 1)
+        kwargs["size"] = max(total, 1)
     elif "capacities" in params and "capacities" not in kwargs:
-        kwargs["capacities"] = max(int(lengths.sum()), 1)
+        kwargs["capacities"] = max(total, 1)
     buf = cls(**kwargs)
     lanes = [0] if buf.config.cached else list(range(buf.buffer_num))
-    lane_of = np.asarray(lanes, dtype=np.int64)[_deal(lengths, len(lanes))]
+    if len(lanes) > 1 and lengths is None:
+        lengths = _lengths(ds, indices)
+    lane_of = None if lengths is None else _deal(lengths, len(lanes))
     save_obs_next = not buf.config.ignore_obs_next
     feeds = {lane: _LaneFeed(buf, lane) for lane in lanes}
-    episodes = ds.iterate_episodes(indices)
-    for k, episode in enumerate(episodes):
-        if lengths[k] == 0:
-            continue
-        rows = _transitions(episode, int(lengths[k]), save_obs_next)
-        feeds[int(lane_of[k])].push(rows, int(lengths[k]))
+    seen = 0
+    for k, episode in enumerate(ds.iterate_episodes(indices)):
+        steps = len(episode.rewards)
+        if lengths is not None and steps != lengths[k]:
+            raise ValueError(
+                f"episode {episode.id} has {steps} steps but its metadata says {lengths[k]}"
+            )
+        seen += steps
+        if steps:
+            rows = _transitions(episode, steps, save_obs_next)
+            feeds[lanes[0] if lane_of is None else int(lane_of[k])].push(rows, steps)
+    if seen != total:
+        raise ValueError(
+            f"the dataset's metadata counts {total} steps but its episodes hold {seen}"
+        )
     for feed in feeds.values():
         feed.flush()
     return buf
@@ -173,6 +185,11 @@ def _check_space(space: Any, what: str) -> None:
         )
 
 
+def _lengths(ds: Any, indices: np.ndarray) -> np.ndarray:
+    metadata = ds.storage.get_episode_metadata(indices)
+    return np.array([int(m["total_steps"]) for m in metadata], dtype=np.int64)
+
+
 def _deal(lengths: np.ndarray, lanes: int) -> np.ndarray:
     """The lane of each episode: the one with the fewest steps so far (ties: the lowest)."""
     out = np.zeros(lengths.shape[0], dtype=np.int64)
@@ -189,10 +206,6 @@ def _deal(lengths: np.ndarray, lanes: int) -> np.ndarray:
 def _transitions(episode: Any, steps: int, save_obs_next: bool) -> dict[str, Any]:
     """The buffer rows of one Minari episode (views of its arrays where possible)."""
     where = f"episode {episode.id}"
-    if len(episode.rewards) != steps:
-        raise ValueError(
-            f"{where} has {len(episode.rewards)} steps but the dataset's metadata says {steps}"
-        )
     observations = _tree(episode.observations, steps + 1, f"{where}: observations")
     rows: dict[str, Any] = {"obs": _rows(observations, slice(0, steps))}
     if save_obs_next:
@@ -270,11 +283,14 @@ class _LaneFeed:
         self.lane = lane
         self.capacity = int(buf.subbuffer_edges[lane + 1] - buf.subbuffer_edges[lane])
         self.parts: list[dict[str, Any]] = []
+        self.layout: Any = None
         self.rows = 0
 
     def push(self, rows: dict[str, Any], n: int) -> None:
-        if self.parts and _layout(self.parts[0]) != _layout(rows):
+        layout = _layout(rows)
+        if self.parts and layout != self.layout:
             self.flush()  # keys differ (infos of one episode only): write what came before
+        self.layout = layout
         self.parts.append(rows)
         self.rows += n
         if self.rows >= _CHUNK_ROWS:
