@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -44,12 +45,31 @@ def test_demo_prints_a_summary(demo_file: tuple[Path, str]) -> None:
     assert "Traceback" not in out
 
 
-def test_demo_in_process_with_temporary_file(capsys: pytest.CaptureFixture[str]) -> None:
+def png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def test_demo_writes_to_the_working_folder_and_says_how_to_look(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     pytest.importorskip("gymnasium")
+    pytest.importorskip("matplotlib")
+    monkeypatch.chdir(tmp_path)
     code = main(["demo", "--steps", "800", "--envs", "2", "--rounds", "10", "--no-progress"])
     out = capsys.readouterr().out
-    assert code == 0
-    assert "a temporary file" in out and "check          OK" in out
+    assert code == 0 and "check          OK" in out
+    assert re.search(r"^saved\s+replaybuf-demo\.h5 \(", out, re.M)
+    assert (tmp_path / "replaybuf-demo.h5").is_file()
+    last = out.strip().splitlines()[-1]
+    assert last == "look inside    replaybuf inspect replaybuf-demo.h5 --plot"
+    # The command it prints works, and draws next to the file.
+    command = shlex.split(last.split(None, 2)[2])
+    assert command[0] == "replaybuf"
+    assert main(command[1:]) == 0
+    assert "plot         replaybuf-demo.png" in capsys.readouterr().out
+    assert png_size(tmp_path / "replaybuf-demo.png")[1] > 0
 
 
 def test_demo_with_compression_and_a_small_buffer(
@@ -113,13 +133,34 @@ def test_inspect_the_demo_file(demo_file: tuple[Path, str]) -> None:
     file_eps = int(re.search(r"episodes\s+(\d+) complete", out).group(1))  # type: ignore[union-attr]
     assert file_eps == demo_eps
     assert re.search(r"^return\s+\d", out, re.M) and re.search(r"^length\s+\d", out, re.M)
+    assert re.search(r"^priority\s+\d", out, re.M)
 
 
 def test_inspect_plot(demo_file: tuple[Path, str], tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     png = tmp_path / "episodes.png"
-    assert main(["inspect", str(demo_file[0]), "--plot", str(png)]) == 0
-    assert png.read_bytes()[:8] == PNG_MAGIC
+    assert main(["inspect", str(demo_file[0]), "--plot-out", str(png)]) == 0
+    with_priorities = png_size(png)
+    # A buffer without priorities: two panels (returns, lengths), so a shorter picture.
+    plain = ReplayBuffer.load_hdf5(str(demo_file[0]))
+    batch = plain[plain.stored_indices()]
+    buf = ReplayBuffer.from_data(batch.obs, batch.act, batch.rew, batch.terminated, batch.truncated)
+    path = tmp_path / "plain.h5"
+    buf.save_hdf5(str(path))
+    assert main(["inspect", str(path), "--plot"]) == 0
+    without = png_size(tmp_path / "plain.png")  # next to the file
+    assert with_priorities[1] > without[1] * 1.2
+
+
+def test_priorities_of_a_buffer(demo_file: tuple[Path, str]) -> None:
+    from replaybuf._inspect import load, plot_path, priorities
+
+    buf = load(str(demo_file[0]))
+    prio = priorities(buf)
+    assert prio is not None and prio.shape == (len(buf),)
+    assert np.all(prio > 0) and prio.std() > 0  # the demo's updates spread them
+    assert priorities(ReplayBuffer(4)) is None
+    assert plot_path("a/b.h5") == "a/b.png" and plot_path("x.png") == "x.png.png"
 
 
 def test_inspect_plot_without_matplotlib(
@@ -129,7 +170,7 @@ def test_inspect_plot_without_matplotlib(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now fails
-    code = main(["inspect", str(demo_file[0]), "--plot", str(tmp_path / "x.png")])
+    code = main(["inspect", str(demo_file[0]), "--plot-out", str(tmp_path / "x.png")])
     err = capsys.readouterr().err
     assert code == 1
     assert "replaybuf[plot]" in err and err.count("\n") == 1

@@ -4,15 +4,17 @@ The quick start's main job in one command: a :class:`~replaybuf.collector.Collec
 steps ``--envs`` CartPole-v1 environments (a ``SyncVectorEnv``, random
 actions) into a :class:`~replaybuf.PrioritizedVectorReplayBuffer`, then a few
 hundred rounds of ``sample`` + ``update_weight`` stand in for a learner, the
-buffer is saved to HDF5, loaded back and compared with the original.
+buffer is saved to HDF5 (``--out``, default ``replaybuf-demo.h5`` in the
+working folder), loaded back and compared with the original; the last line
+is the ``replaybuf inspect`` command that opens the file.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
-import tempfile
 import time
 from typing import Any
 
@@ -129,29 +131,20 @@ def run(args: argparse.Namespace) -> int:
         buf.update_weight(idx, td)
     sample_time = time.perf_counter() - t0
 
-    tmp = None
-    if args.out:
-        path = args.out
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="replaybuf-demo-")
-        path = os.path.join(tmp.name, "cartpole.h5")
+    path = args.out
+    t0 = time.perf_counter()
     try:
-        t0 = time.perf_counter()
-        try:
-            buf.save_hdf5(path, compression=args.compression)
-        except OSError as exc:
-            print(f"replaybuf demo: error: cannot write {path}: {exc}", file=sys.stderr)
-            return 2
-        save_time = time.perf_counter() - t0
-        file_size = os.path.getsize(path)
-        t0 = time.perf_counter()
-        loaded = type(buf).load_hdf5(path)
-        load_time = time.perf_counter() - t0
-        problems = _check_same(buf, loaded)
-        from_file = find_episodes(loaded)
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
+        buf.save_hdf5(path, compression=args.compression)
+    except OSError as exc:
+        print(f"replaybuf demo: error: cannot write {path}: {exc}", file=sys.stderr)
+        return 2
+    save_time = time.perf_counter() - t0
+    file_size = os.path.getsize(path)
+    t0 = time.perf_counter()
+    loaded = type(buf).load_hdf5(path)
+    load_time = time.perf_counter() - t0
+    problems = _check_same(buf, loaded)
+    from_file = find_episodes(loaded)
 
     rows = stats.n_collected_steps
     lines = [
@@ -168,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
         f"sample+update  {args.rounds} rounds of {args.batch_size}: "
         f"{args.rounds / max(sample_time, 1e-9):,.0f} rounds/s "
         f"({args.rounds * args.batch_size / max(sample_time, 1e-9):,.0f} transitions/s)",
-        f"saved          {path if args.out else 'a temporary file'} ({_size(file_size)}, "
+        f"saved          {path} ({_size(file_size)}, "
         f"{'uncompressed' if args.compression is None else args.compression}) "
         f"in {save_time:.2f} s; loaded in {load_time:.2f} s",
     ]
@@ -191,5 +184,7 @@ def run(args: argparse.Namespace) -> int:
         f"total          {time.perf_counter() - started:.1f} s "
         f"(of which {warmup:.1f} s warming up the compiled kernels)"
     )
+    if not problems:
+        lines.append(f"look inside    replaybuf inspect {shlex.quote(path)} --plot")
     print("\n".join(lines))
     return 1 if problems else 0

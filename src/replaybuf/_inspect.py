@@ -138,11 +138,31 @@ def describe(buf: ReplayBuffer, path: str, episodes: Episodes) -> list[str]:
     lines.append(f"episodes     {n} complete" + (f" (+ {', '.join(extra)})" if extra else ""))
     lines.append(f"return       {_stat(episodes.returns)}")
     lines.append(f"length       {_stat(episodes.lens.astype(np.float64))}")
+    prio = priorities(buf)
+    if prio is not None:
+        lines.append(f"priority     {_stat(prio, '.3g')}")
     return lines
 
 
-def plot(episodes: Episodes, out: str, title: str) -> None:
-    """Draw episode returns and lengths to a PNG (needs matplotlib, the ``plot`` extra)."""
+def priorities(buf: ReplayBuffer) -> np.ndarray | None:
+    """The sampling priorities (``(|td| + eps) ** alpha``) of the stored transitions, oldest
+    first lane by lane; None for a buffer that is not prioritized."""
+    if "alpha" not in buf.options:
+        return None
+    return np.asarray(buf.weight[buf.stored_indices()], dtype=np.float64)
+
+
+def plot_path(path: str) -> str:
+    """Where ``--plot`` writes without ``--plot-out``: the file's name with ``.png``."""
+    root, ext = os.path.splitext(path)
+    return path + ".png" if ext.lower() == ".png" else root + ".png"
+
+
+def plot(episodes: Episodes, out: str, title: str, priorities: np.ndarray | None = None) -> None:
+    """Draw episode returns and lengths, and the priority distribution when given, to a PNG.
+
+    Needs matplotlib (the ``plot`` extra), drawn headless (the Agg backend).
+    """
     try:
         import matplotlib
     except ImportError:
@@ -152,7 +172,14 @@ def plot(episodes: Episodes, out: str, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_r, ax_l) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    if priorities is not None:
+        fig = plt.figure(figsize=(8, 8))
+        grid = fig.add_gridspec(3, 1, height_ratios=(1, 1, 0.9), hspace=0.45)
+        ax_r = fig.add_subplot(grid[0])
+        ax_l = fig.add_subplot(grid[1], sharex=ax_r)
+        _priority_histogram(fig.add_subplot(grid[2]), priorities)
+    else:
+        fig, (ax_r, ax_l) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
     x = np.arange(episodes.returns.size)
     ax_r.plot(x, episodes.returns, ".", ms=3)
     ax_l.plot(x, episodes.lens, ".", ms=3, color="tab:orange")
@@ -164,9 +191,23 @@ def plot(episodes: Episodes, out: str, title: str) -> None:
     ax_l.set_ylabel("length")
     ax_l.set_xlabel("episode (lane by lane, oldest first)")
     ax_r.set_title(title)
-    fig.tight_layout()
-    fig.savefig(out, format="png", dpi=100)
+    if priorities is None:
+        fig.tight_layout()
+    fig.savefig(out, format="png", dpi=100, bbox_inches="tight")
     plt.close(fig)
+
+
+def _priority_histogram(ax: Any, priorities: np.ndarray) -> None:
+    values = priorities[priorities > 0]
+    if values.size:
+        lo, hi = float(values.min()), float(values.max())
+        bins = np.geomspace(lo, hi, 50) if hi > lo else np.array([lo * 0.9, hi * 1.1])
+        ax.hist(values, bins=bins, color="tab:green")
+        ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("sampling priority (|TD error| + eps) ** alpha")
+    ax.set_ylabel("transitions")
+    ax.set_title(f"priorities of the {values.size} stored transitions", fontsize=10)
 
 
 def load(path: str) -> Any:

@@ -1,11 +1,13 @@
 """The ``replaybuf`` command: ``replaybuf demo`` and ``replaybuf inspect FILE``.
 
 ``replaybuf demo`` collects CartPole into a prioritized vector buffer,
-samples and updates priorities, saves the buffer to HDF5, loads it back,
-checks it and prints a summary (needs the ``gym`` extra).
+samples and updates priorities, saves the buffer to HDF5 (``--out``,
+default ``replaybuf-demo.h5``), loads it back, checks it and prints a
+summary ending in the command that inspects the file (needs the ``gym`` extra).
 ``replaybuf inspect FILE`` describes a buffer file: size, lanes, keys,
-episode statistics; ``--plot PNG`` draws the episodes (needs the ``plot``
-extra). Errors print one line on stderr; a missing or unreadable file
+episode statistics; ``--plot`` draws returns and lengths per episode and the
+priority distribution to a PNG next to the file or at ``--plot-out`` (needs
+the ``plot`` extra). Errors print one line on stderr; a missing or unreadable file
 exits with status 2.
 """
 
@@ -18,6 +20,7 @@ from collections.abc import Sequence
 __all__ = ["build_parser", "main"]
 
 EXIT_BAD_FILE = 2
+DEMO_FILE = "replaybuf-demo.h5"
 
 
 def _positive(text: str) -> int:
@@ -64,7 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--batch-size", type=_positive, default=256, help="sample size per round (default 256)"
     )
     demo.add_argument(
-        "--out", metavar="PATH", help="keep the HDF5 file here (default: a temporary file)"
+        "--out",
+        metavar="PATH",
+        default=DEMO_FILE,
+        help=f"write the buffer's HDF5 file here (default: {DEMO_FILE} in the working folder)",
     )
     demo.add_argument(
         "--compression", choices=("gzip", "lzf"), default=None, help="HDF5 compression"
@@ -78,7 +84,15 @@ def build_parser() -> argparse.ArgumentParser:
         "shapes, and the complete episodes' return and length statistics.",
     )
     inspect.add_argument("file", metavar="FILE", help="an HDF5 file written by save_hdf5")
-    inspect.add_argument("--plot", metavar="PNG", help="draw episode returns and lengths to PNG")
+    inspect.add_argument(
+        "--plot",
+        action="store_true",
+        help="draw returns and lengths per episode and the priority distribution to a PNG "
+        "next to FILE (needs matplotlib)",
+    )
+    inspect.add_argument(
+        "--plot-out", metavar="PNG", help="write the plot here instead (implies --plot)"
+    )
     return parser
 
 
@@ -97,16 +111,22 @@ def _inspect(args: argparse.Namespace) -> int:
         return EXIT_BAD_FILE
     episodes = ins.find_episodes(buf)
     print("\n".join(ins.describe(buf, args.file, episodes)))
-    if args.plot:
+    if args.plot or args.plot_out:
+        out = args.plot_out or ins.plot_path(args.file)
         try:
-            ins.plot(episodes, args.plot, f"{args.file}: {episodes.returns.size} episodes")
+            ins.plot(
+                episodes,
+                out,
+                f"{args.file}: {episodes.returns.size} episodes",
+                priorities=ins.priorities(buf),
+            )
         except ModuleNotFoundError as exc:
             _error("inspect", str(exc))
             return 1
         except OSError as exc:
-            _error("inspect", f"cannot write {args.plot}: {exc}")
+            _error("inspect", f"cannot write {out}: {exc}")
             return 1
-        print(f"plot         {args.plot}")
+        print(f"plot         {out}")
     return 0
 
 
