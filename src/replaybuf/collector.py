@@ -374,6 +374,8 @@ class Collector:
         options:
             Options for the environments' ``reset``.
 
+        Notes
+        -----
         An episode under way in the buffer ends there: its newest stored
         transition is marked truncated (``buffer.end_episodes``).
         """

@@ -210,6 +210,8 @@ class PrioritizedReplayBuffer(ReplayBuffer):
     **kwargs:
         As for :class:`ReplayBuffer`.
 
+    Notes
+    -----
     Sampled batches carry the importance weights in ``batch.weight``; feed the
     new TD errors back with ``update_weight(indices, td_errors)``. An update for
     a transition overwritten since it was sampled is ignored (``stale_updates``
@@ -314,6 +316,8 @@ class CachedReplayBuffer(ReplayBufferManager):
         Capacity of each cache lane. A longer episode keeps only its last
         ``max_episode_length`` steps when it is committed.
 
+    Notes
+    -----
     ``add(batch, buffer_ids)`` takes cache ids ``0 .. cached_buffer_num - 1``.
     It returns, per row, the slot written and the episode's return, length
     and start; for a row that ends an episode the slot and start are those

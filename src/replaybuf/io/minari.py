@@ -66,7 +66,12 @@ def from_minari(dataset: Any, buffer_cls: type | None = None, **buffer_kwargs: A
 
     Returns
     -------
-    The buffer. It is the buffer that adding the steps one by one would give:
+    ComposedReplayBuffer
+        A ``buffer_cls`` holding the dataset's steps.
+
+    Notes
+    -----
+    The buffer is the one that adding the steps one by one would give:
 
     - step ``t`` of an episode is the transition ``obs = observations[t]``,
       ``obs_next = observations[t + 1]``, ``act``, ``rew``, ``terminated``,
@@ -80,6 +85,9 @@ def from_minari(dataset: Any, buffer_cls: type | None = None, **buffer_kwargs: A
     - in a many-lane buffer each episode goes whole to the lane holding the
       fewest steps so far (dataset order within a lane); a cached buffer
       gets the episodes in its main lane, as it would once they ended.
+
+    The steps are written in bulk, many rows per write, never one ``add``
+    per step.
 
     With ``ignore_obs_next=True`` each observation is stored once, as ``obs``;
     ``obs_next`` is then rebuilt from the next step's ``obs``, as in every such
@@ -102,12 +110,25 @@ def from_minari(dataset: Any, buffer_cls: type | None = None, **buffer_kwargs: A
 
     Examples
     --------
-    >>> import replaybuf
-    >>> buf = replaybuf.from_minari("cartpole/random-v0")  # doctest: +SKIP
-    >>> buf = replaybuf.from_minari(dataset, replaybuf.PrioritizedReplayBuffer,
-    ...                             alpha=0.6, beta=0.4)  # doctest: +SKIP
-    >>> vec = replaybuf.from_minari(dataset, replaybuf.VectorReplayBuffer,
-    ...                             buffer_num=4)  # doctest: +SKIP
+    A dataset in a scratch Minari directory, written from a buffer of two
+    episodes, loaded back into a two-lane buffer (a dataset id alone reads
+    the local directory, as ``minari.load_dataset`` does):
+
+    >>> import os, tempfile, warnings
+    >>> os.environ["MINARI_DATASETS_PATH"] = tempfile.mkdtemp()
+    >>> buf = ReplayBuffer(10)
+    >>> for t in range(5):
+    ...     _ = buf.add(Batch(obs=np.full(2, t, np.float32), act=t % 2, rew=1.0,
+    ...                       terminated=t == 1, truncated=t == 4,
+    ...                       obs_next=np.full(2, t + 1, np.float32)))
+    >>> with warnings.catch_warnings():  # Minari asks for an author, a description...
+    ...     warnings.simplefilter("ignore")
+    ...     _ = to_minari(buf, "toy/from-v0")
+    >>> vec = from_minari("toy/from-v0", VectorReplayBuffer, buffer_num=2)
+    >>> vec.subbuffer_edges.tolist(), vec.act[vec.stored_indices()].tolist()
+    ([0, 3, 6], [0, 1, 0, 1, 0])
+    >>> vec[vec.stored_indices()].truncated.tolist()
+    [False, False, False, False, True]
     """
     from replaybuf.buffer.composed import ComposedReplayBuffer
     from replaybuf.buffer.presets import ReplayBuffer
@@ -360,6 +381,13 @@ def to_minari(
         ``algorithm_name``, ``description``, ``data_format``, ...). Images
         are stored as they are (``jpeg_encoding=False``) unless asked.
 
+    Returns
+    -------
+    minari.MinariDataset
+        The new dataset, as ``minari.load_dataset(dataset_id)`` reads it.
+
+    Notes
+    -----
     Each episode gets ``T + 1`` observations: its steps' ``obs`` and the last
     step's ``obs_next`` (its ``obs`` where the buffer keeps no ``obs_next``).
     Stored infos become Minari infos of ``T + 1`` rows; the buffer holds no
@@ -373,11 +401,23 @@ def to_minari(
 
     Examples
     --------
-    >>> import replaybuf
-    >>> ds = replaybuf.to_minari(buf, "cartpole/replaybuf-v0", env="CartPole-v1",
-    ...                          author="me")  # doctest: +SKIP
-    >>> minari.load_dataset("cartpole/replaybuf-v0").total_steps  # doctest: +SKIP
-    1000
+    Two episodes, the second still running, written to a scratch Minari
+    directory (by default Minari's, ``~/.minari/datasets``):
+
+    >>> import os, tempfile, warnings
+    >>> os.environ["MINARI_DATASETS_PATH"] = tempfile.mkdtemp()
+    >>> buf = ReplayBuffer(10)
+    >>> for t in range(6):
+    ...     _ = buf.add(Batch(obs=np.full(2, t, np.float32), act=t % 2, rew=1.0,
+    ...                       terminated=t == 2, truncated=False,
+    ...                       obs_next=np.full(2, t + 1, np.float32)))
+    >>> with warnings.catch_warnings():  # Minari asks for an author, a description...
+    ...     warnings.simplefilter("ignore")
+    ...     ds = to_minari(buf, "toy/to-v0", algorithm_name="doctest")
+    >>> ds.total_episodes, ds.total_steps, ds.action_space
+    (1, 3, Discrete(2))
+    >>> next(iter(ds)).observations[:, 0].tolist()
+    [0.0, 1.0, 2.0, 3.0]
     """
     from replaybuf.buffer.composed import ComposedReplayBuffer
 
