@@ -199,6 +199,15 @@ class CollectStats:
         after an exception ended the previous call): their last stored
         transition is not done, so the buffer joins that episode to the one
         that follows in the lane (see the module documentation, *Failures*).
+
+    Examples
+    --------
+    >>> import gymnasium as gym
+    >>> collector = Collector(None, gym.make("CartPole-v1"))
+    >>> collector.reset_env(seed=0)
+    >>> stats = collector.collect(n_episode=2)
+    >>> stats.n_collected_episodes, stats.n_collected_steps == int(stats.lens.sum())
+    (2, True)
     """
 
     n_collected_steps: int
