@@ -35,7 +35,18 @@ _REDRAWS = 64
 
 
 class StackAvailable(Sampler):
-    """Restricts ``inner`` to slots whose frame stack is complete."""
+    """Restricts ``inner`` to slots whose frame stack is complete.
+
+    Examples
+    --------
+    >>> buf = ReplayBuffer(8, stack_num=3, sample_avail=True)
+    >>> type(buf.sampler).__name__
+    'StackAvailable'
+    >>> for i in range(4):
+    ...     _ = buf.add(Batch(obs=i, act=0, rew=0.0, terminated=False, truncated=False))
+    >>> sorted(set(buf.sample_indices(20).tolist()))  # slots 0 and 1 lack two frames before
+    [2, 3]
+    """
 
     def __init__(self, inner: Sampler, ctx: SamplerContext) -> None:
         super().__init__(ctx)

@@ -73,6 +73,18 @@ class SamplerContext:
     live:
         True for a lane view: derived state is recomputed on every call
         instead of being kept up to date by write notifications.
+
+    Examples
+    --------
+    A sampler spec builds its sampler from the context of the buffer it serves:
+
+    >>> from replaybuf.sampling import SamplerContext, Uniform
+    >>> class Newest(Uniform):  # draws the newest transitions only (a sketch)
+    ...     def build(self, ctx: SamplerContext):
+    ...         print("lanes:", ctx.lanes.num, "stack_num:", ctx.stack_num)
+    ...         return super().build(ctx)
+    >>> buf = ComposedReplayBuffer(8, sampler=Newest())
+    lanes: 1 stack_num: 1
     """
 
     backing: Backing
@@ -103,6 +115,13 @@ class Sampler(ABC):
     Calls arrive with the buffer's lock held. ``draw``/``draw_slots`` return
     no slots when there is nothing to draw (a cheap test is theirs to make:
     the buffer does not count its transitions on every sample).
+
+    Examples
+    --------
+    >>> from replaybuf.sampling import Sampler
+    >>> buf = ReplayBuffer(8)
+    >>> isinstance(buf.sampler, Sampler), type(buf.sampler).__name__
+    (True, 'UniformSampler')
     """
 
     api: ClassVar[tuple[str, ...]] = ()
@@ -184,7 +203,16 @@ class Sampler(ABC):
 
 
 class Transform(ABC):
-    """Acts on sampled batches of one buffer; built by a :class:`TransformSpec`."""
+    """Acts on sampled batches of one buffer; built by a :class:`TransformSpec`.
+
+    Examples
+    --------
+    >>> from replaybuf.sampling import Hindsight, Transform
+    >>> spec = Hindsight(compute_reward_fn=lambda achieved, desired: 0.0, horizon=4)
+    >>> buf = ComposedReplayBuffer(8, transforms=[spec])
+    >>> [isinstance(t, Transform) for t in buf._transforms]
+    [True]
+    """
 
     api: ClassVar[tuple[str, ...]] = ()
     # Of ``api``, the names that may be assigned through the buffer.
@@ -233,7 +261,15 @@ class _Spec:
 
 @dataclass(frozen=True)
 class SamplerSpec(_Spec):
-    """Settings of a sampling strategy; :meth:`build` makes its sampler for one buffer."""
+    """Settings of a sampling strategy; :meth:`build` makes its sampler for one buffer.
+
+    Examples
+    --------
+    >>> from replaybuf.sampling import Prioritized, SamplerSpec
+    >>> spec = Prioritized(alpha=0.6, beta=0.4)
+    >>> isinstance(spec, SamplerSpec), spec.kind, spec.settings()
+    (True, 'prioritized', {'alpha': 0.6, 'beta': 0.4, 'weight_norm': True})
+    """
 
     _kinds: ClassVar[dict[str, type[_Spec]]] = {}
 
@@ -244,7 +280,15 @@ class SamplerSpec(_Spec):
 
 @dataclass(frozen=True)
 class TransformSpec(_Spec):
-    """Settings of a batch transform; :meth:`build` makes it for one buffer."""
+    """Settings of a batch transform; :meth:`build` makes it for one buffer.
+
+    Examples
+    --------
+    >>> from replaybuf.sampling import Hindsight, TransformSpec
+    >>> spec = Hindsight(compute_reward_fn=lambda achieved, desired: 0.0, horizon=4)
+    >>> isinstance(spec, TransformSpec), spec.kind, spec.settings()
+    (True, 'hindsight', {'horizon': 4, 'future_k': 8.0})
+    """
 
     _kinds: ClassVar[dict[str, type[_Spec]]] = {}
 
@@ -257,7 +301,14 @@ class TransformSpec(_Spec):
 
 
 def sampler_spec(kind: str, settings: Mapping[str, Any]) -> SamplerSpec:
-    """The spec of sampler ``kind`` with ``settings`` (from a file); ValueError if unknown."""
+    """The spec of sampler ``kind`` with ``settings`` (from a file); ValueError if unknown.
+
+    Examples
+    --------
+    >>> from replaybuf.sampling import sampler_spec
+    >>> sampler_spec("prioritized", {"alpha": 0.6, "beta": 0.4})
+    Prioritized(alpha=0.6, beta=0.4, weight_norm=True)
+    """
     return _from_settings(SamplerSpec._kinds, "sampler", kind, settings)  # type: ignore[return-value]
 
 
@@ -267,6 +318,15 @@ def transform_spec(
     """The spec of transform ``kind`` with ``settings`` (from a file); ValueError if unknown.
 
     ``code`` gives the fields a file does not hold (a reward function).
+
+    Examples
+    --------
+    >>> from replaybuf.sampling import transform_spec
+    >>> def reward(achieved, desired):
+    ...     return 0.0
+    >>> spec = transform_spec("hindsight", {"horizon": 4}, code={"compute_reward_fn": reward})
+    >>> spec.horizon, spec.compute_reward_fn is reward
+    (4, True)
     """
     spec = _from_settings(TransformSpec._kinds, "transform", kind, settings, code or {})
     return spec  # type: ignore[return-value]

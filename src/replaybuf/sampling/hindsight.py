@@ -92,7 +92,14 @@ class Hindsight(TransformSpec):
 
 
 class HindsightRelabel(Transform):
-    """Relabels the goals of sampled batches (see the module docstring)."""
+    """Relabels the goals of sampled batches (see the module docstring).
+
+    Examples
+    --------
+    >>> buf = HERReplayBuffer(8, compute_reward_fn=lambda a, d: 0.0, horizon=4)
+    >>> [type(t).__name__ for t in buf._transforms]
+    ['HindsightRelabel']
+    """
 
     api = ("compute_reward_fn", "horizon", "future_k", "future_p")
     settable = ("compute_reward_fn",)

@@ -136,7 +136,18 @@ class Prioritized(SamplerSpec):
 
 
 class PrioritizedSampler(Sampler):
-    """Proportional sampler over a sum tree; serves the buffer's priority methods."""
+    """Proportional sampler over a sum tree; serves the buffer's priority methods.
+
+    Examples
+    --------
+    >>> buf = PrioritizedReplayBuffer(8, alpha=1.0, beta=0.0)
+    >>> type(buf.sampler).__name__
+    'PrioritizedSampler'
+    >>> _ = buf.add(Batch(obs=0, act=0, rew=0.0, terminated=False, truncated=False))
+    >>> buf.update_weight(np.array([0]), np.array([3.0]))
+    >>> round(float(buf.weight[0]), 4)  # the tree holds float32 priorities
+    3.0
+    """
 
     api = ("update_weight", "set_beta", "init_weight", "get_weight", "weight", "stale_updates")
     batch_keys = ("weight",)

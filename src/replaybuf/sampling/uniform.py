@@ -38,7 +38,14 @@ class Uniform(SamplerSpec):
 
 
 class UniformSampler(Sampler):
-    """Draws stored slots uniformly; keeps no state of its own."""
+    """Draws stored slots uniformly; keeps no state of its own.
+
+    Examples
+    --------
+    >>> buf = ReplayBuffer(8)
+    >>> type(buf.sampler).__name__, buf.sampler.state_dict()
+    ('UniformSampler', {})
+    """
 
     uniform = True
 
