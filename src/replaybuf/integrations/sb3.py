@@ -276,7 +276,7 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
     def _cut_reset_lanes(self, rows: Obs) -> None:
         """End the episodes of lanes whose new row does not start from their last next_obs."""
         pending = self._pending
-        if pending is None:
+        if pending is None or _same_bytes(pending, rows):  # the usual step: nothing to check
             return
         moved = ~_same_rows(pending, rows)
         if not moved.any():
@@ -473,8 +473,8 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         ``None``: ``beta`` throughout; ``"linear"``: from ``beta`` to 1 over
         training; or a callable of SB3's ``progress_remaining`` (1 -> 0)
         returning beta. :meth:`set_progress` applies it (PrioritizedDQN calls it).
-    **kwargs:
-        :class:`ReplayBuffer`'s arguments.
+    n_steps, gamma, seed:
+        As for :class:`ReplayBuffer` (as are the other arguments).
 
     Examples
     --------
@@ -612,6 +612,14 @@ def _set_row(obs: Obs, i: int, value: Obs) -> None:
             v[i] = value[k]
     else:
         obs[i] = value
+
+
+def _same_bytes(a: Obs, b: Obs) -> bool:
+    if isinstance(a, dict):
+        assert isinstance(b, dict)
+        return all(a[k].tobytes() == b[k].tobytes() for k in a)
+    assert isinstance(b, np.ndarray)
+    return a.tobytes() == b.tobytes()
 
 
 def _same_rows(a: Obs, b: Obs) -> np.ndarray:
