@@ -12,7 +12,7 @@ import numpy as np
 
 from replaybuf.batch import Batch
 from replaybuf.core import outpool as _outpool
-from replaybuf.core.lazy import kernels
+from replaybuf.core.lazy import gather_kernels, kernels
 from replaybuf.sampling import SamplerContext
 
 # The keys of a transition, in the order a sampled batch shows them.
@@ -44,9 +44,21 @@ def batch_at(ctx: SamplerContext, slots: Any, next_slots: np.ndarray | None = No
         # One transition reads as 0-d arrays (copies), as the spec prints it.
         return _first_row(batch_at(ctx, np.array([slots])))
     stacked = ctx.stack_num > 1
-    matrix = stack_slots(ctx, slots, ctx.stack_num) if stacked and "obs" in tree else None
+    fused = stacked_frames(ctx, slots, next_slots is None) if stacked else None
+    ready: dict[str, Any] = {}
+    if fused is not None:
+        ready["obs"], next_obs = fused
+        if next_obs is not None:
+            ready["obs_next"] = next_obs
+    matrix = (
+        stack_slots(ctx, slots, ctx.stack_num)
+        if stacked and "obs" in tree and (fused is None or "obs_next" in tree)
+        else None
+    )
     for key in RESERVED_KEYS:
-        if key == "obs_next" and next_slots is not None:
+        if key in ready:
+            out[key] = ready[key]
+        elif key == "obs_next" and next_slots is not None:
             out[key] = obs_next_at(ctx, next_slots)
         elif key == "obs_next" and not ctx.save_obs_next:
             if "obs" not in tree:
@@ -70,6 +82,38 @@ def batch_at(ctx: SamplerContext, slots: Any, next_slots: np.ndarray | None = No
         if key not in out:
             out[key] = storage.gather(key, slots)
     return Batch._from_dict(out)
+
+
+def stacked_frames(
+    ctx: SamplerContext, slots: np.ndarray, with_next: bool
+) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """Stacked obs of ``slots`` (and rebuilt obs_next if ``with_next`` and not stored), in
+    one compiled pass that reads each stack once; None where that does not apply
+    (obs is nested or holds objects): then the general gathers do it."""
+    column = ctx.storage.tree.get("obs")
+    if type(column) is not np.ndarray or column.dtype.hasobject or column.ndim < 2:
+        return None
+    if not column.flags.c_contiguous or type(slots) is not np.ndarray:
+        return None
+    n = ctx.stack_num
+    flat = np.ascontiguousarray(slots, dtype=np.int64).reshape(-1)
+    shape = (*slots.shape, n, *column.shape[1:])
+    row_bytes = column.strides[0]
+    frames = column.reshape(column.shape[0], -1).view(np.uint8)
+    with_next = with_next and not ctx.save_obs_next
+    obs = _outpool.empty(shape, column.dtype)
+    obs_next = _outpool.empty(shape, column.dtype) if with_next else obs
+    kernels_ = gather_kernels()
+    kernels_.gather_stacks(
+        frames,
+        flat,
+        n,
+        *ctx.nav(),
+        obs.reshape(flat.shape[0], n, row_bytes // obs.itemsize).view(np.uint8),
+        obs_next.reshape(flat.shape[0], n, row_bytes // obs.itemsize).view(np.uint8),
+        with_next,
+    )
+    return obs, (obs_next if with_next else None)
 
 
 def obs_next_at(ctx: SamplerContext, slots: np.ndarray) -> Any:

@@ -35,3 +35,9 @@ def mt_kernels() -> ModuleType:
     """:mod:`replaybuf.core.mt_kernels`: the MT19937 draws."""
     module = _loaded.get("mt_kernels")
     return module if module is not None else _module("mt_kernels")
+
+
+def gather_kernels() -> ModuleType:
+    """:mod:`replaybuf.core.gather_kernels`: fused frame-stack gathers."""
+    module = _loaded.get("gather_kernels")
+    return module if module is not None else _module("gather_kernels")

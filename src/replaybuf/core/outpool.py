@@ -59,12 +59,17 @@ def pooled(shape: tuple[int, ...], dtype: np.dtype) -> bool:
 
 def empty(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
     """An uninitialised array like ``np.empty(shape, dtype)``, from a reused block if large."""
-    dtype = np.dtype(dtype)
+    if type(dtype) is not np.dtype:
+        dtype = np.dtype(dtype)
     nbytes = math.prod(shape) * dtype.itemsize
     if nbytes < MIN_BYTES or dtype.hasobject:
         return np.empty(shape, dtype)
     with _lock:
-        entry = next((e for e in _entries if e.block.nbytes >= nbytes and e.free()), None)
+        entry = None
+        for e in _entries:  # a plain loop: this runs on every large sample
+            if e.block.nbytes >= nbytes and (e.owner is None or e.owner() is None):
+                entry = e
+                break
         if entry is None:
             entry = _Entry(_Block((nbytes,), dtype=np.uint8))
             _entries.append(entry)
