@@ -129,43 +129,19 @@ class Learner:
         self.target_update = args.target_update
         self.updates = 0
 
-    def n_step_targets(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Discounted reward sums, the bootstrap slot and its discount, per sampled slot.
-
-        Walks each lane with ``buffer.next`` for up to ``n_step`` transitions,
-        stopping at an episode end or at the lane's newest transition; the
-        bootstrap discount is 0 after a termination (not after a truncation).
-        """
-        buf = self.buffer
-        rew, done, term = buf.rew, buf.done, buf.terminated
-        ret = np.zeros(len(idx))
-        disc = np.ones(len(idx))
-        cur, last = idx.copy(), idx.copy()
-        going = np.ones(len(idx), dtype=bool)
-        for _ in range(self.n_step):
-            ret[going] += disc[going] * rew[cur[going]]
-            disc[going] *= self.gamma
-            last[going] = cur[going]
-            nxt = buf.next(cur)
-            going &= ~done[cur] & (nxt != cur)
-            if not going.any():
-                break
-            cur = np.where(going, nxt, cur)
-        disc[term[last]] = 0.0
-        return ret, last, disc
-
     def update(self) -> float:
-        batch, idx = self.buffer.sample(self.batch_size)
-        ret, last, disc = self.n_step_targets(idx)
+        # n-step returns come from the buffer: the window stays in its episode, and
+        # bootstrap_discount is 0 after a termination (gamma**m otherwise).
+        batch, idx = self.buffer.sample_nstep(self.batch_size, self.n_step, self.gamma)
         obs = torch.as_tensor(batch.obs, dtype=torch.float32)
         act = torch.as_tensor(batch.act, dtype=torch.int64)
-        obs_next = torch.as_tensor(self.buffer.obs_next[last], dtype=torch.float32)
+        obs_next = torch.as_tensor(batch.obs_next, dtype=torch.float32)  # to bootstrap from
         with torch.no_grad():
             best = self.q(obs_next).argmax(dim=1, keepdim=True)  # double DQN: online picks
             q_next = self.target(obs_next).gather(1, best).squeeze(1)  # target evaluates
             y = (
-                torch.as_tensor(ret, dtype=torch.float32)
-                + torch.as_tensor(disc, dtype=torch.float32) * q_next
+                torch.as_tensor(batch.returns, dtype=torch.float32)
+                + torch.as_tensor(batch.bootstrap_discount, dtype=torch.float32) * q_next
             )
         q = self.q(obs).gather(1, act.unsqueeze(1)).squeeze(1)
         td = y - q

@@ -63,40 +63,44 @@ def test_tiny_run_prints_progress() -> None:
     assert "Traceback" not in proc.stderr
 
 
-def test_n_step_targets() -> None:
+def test_learner_update_uses_the_buffers_n_step_targets() -> None:
     dqn = load_example()
     from replaybuf import PrioritizedVectorReplayBuffer
 
-    args = dqn.parse_args(["--n-step", "3", "--gamma", "0.5", "--envs", "2"])
+    args = dqn.parse_args(["--n-step", "3", "--gamma", "0.5", "--envs", "2", "--batch-size", "6"])
     buf = PrioritizedVectorReplayBuffer(20, 2, alpha=0.6, beta=0.4)
     # Lane 0: rewards 1, 2, 4 (terminated), 8, 16 (under way); lane 1: 1, 1 (truncated).
-    for lane, rew, term, trunc in [
-        (0, 1.0, False, False),
-        (0, 2.0, False, False),
-        (0, 4.0, True, False),
-        (0, 8.0, False, False),
-        (0, 16.0, False, False),
-        (1, 1.0, False, False),
-        (1, 1.0, False, True),
-    ]:
+    for t, (lane, rew, term, trunc) in enumerate(
+        [
+            (0, 1.0, False, False),
+            (0, 2.0, False, False),
+            (0, 4.0, True, False),
+            (0, 8.0, False, False),
+            (0, 16.0, False, False),
+            (1, 1.0, False, False),
+            (1, 1.0, False, True),
+        ]
+    ):
         buf.add(
             {
-                "obs": np.zeros((1, 4), np.float32),
+                "obs": np.full((1, 4), t, np.float32),
                 "act": np.array([0]),
                 "rew": np.array([rew]),
                 "terminated": np.array([term]),
                 "truncated": np.array([trunc]),
-                "obs_next": np.zeros((1, 4), np.float32),
+                "obs_next": np.full((1, 4), t + 0.5, np.float32),
             },
             buffer_ids=[lane],
         )
-    learner = dqn.Learner(dqn.QNet(4, 2, 8), buf, args)
-    idx = np.array([0, 1, 3, 4, 10, 11])
-    ret, last, disc = learner.n_step_targets(idx)
-    np.testing.assert_allclose(ret, [1 + 1 + 1, 2 + 2, 8 + 8, 16, 1 + 0.5, 1])
-    np.testing.assert_array_equal(last, [2, 2, 4, 4, 11, 11])
+    batch, idx = buf.sample_nstep(0, args.n_step, args.gamma)
+    assert idx.tolist() == [0, 1, 2, 3, 4, 10, 11]
+    np.testing.assert_allclose(batch.returns, [1 + 1 + 1, 2 + 2, 4, 8 + 8, 16, 1 + 0.5, 1])
     # Bootstrap discounts: none after a termination, gamma**k otherwise (truncation included).
-    np.testing.assert_allclose(disc, [0, 0, 0.25, 0.5, 0.25, 0.5])
+    np.testing.assert_allclose(batch.bootstrap_discount, [0, 0, 0, 0.25, 0.5, 0.25, 0.5])
+    np.testing.assert_array_equal(batch.obs_next[:, 0], [2.5, 2.5, 2.5, 4.5, 4.5, 6.5, 6.5])
+    learner = dqn.Learner(dqn.QNet(4, 2, 8), buf, args)
+    loss = learner.update()
+    assert np.isfinite(loss) and learner.updates == 1
 
 
 def test_policy_explores_only_through_exploration_noise() -> None:
