@@ -2,9 +2,9 @@
 
 Built from replaybuf's pieces: a :class:`~replaybuf.collector.Collector`
 steps 8 CartPole environments into a
-:class:`~replaybuf.PrioritizedVectorReplayBuffer`; the learner samples it,
-builds n-step targets by walking each lane with ``buffer.next`` and feeds the
-TD errors back with ``buffer.update_weight``. A second collector evaluates
+:class:`~replaybuf.PrioritizedVectorReplayBuffer`; the learner samples it
+with ``buffer.sample_nstep`` (n-step returns computed by the buffer at sample
+time) and feeds the TD errors back with ``buffer.update_weight``. A second collector evaluates
 the greedy policy (an even number of episodes per environment, so short
 episodes are not over-represented).
 
