@@ -37,8 +37,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "src"))
 
-import replaybuf  # noqa: E402
-from replaybuf import Batch, ReplayBuffer  # noqa: E402
+import replaybuf
+from replaybuf import Batch, ReplayBuffer
 
 OBS_DIM, ACT_DIM = 17, 6
 
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
             t_add, added = _best(per_step_add, dataset, 1)
             _same(loaded, added)
             rows.append(("per-step add", t_add))
-    print(f"\n| loader | seconds | steps/s | from_minari is ... × faster |\n|---|---|---|---|")
+    print("\n| loader | seconds | steps/s | from_minari is ... × faster |\n|---|---|---|---|")
     for name, secs in rows:
         ratio = "" if name == "from_minari" else f"{secs / t_bulk:.1f}×"
         print(f"| {name} | {secs:.2f} | {args.steps / secs:,.0f} | {ratio} |")
