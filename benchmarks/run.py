@@ -45,6 +45,9 @@ WORKLOAD_NAMES = (
     "hdf5",
     "memory",
     "scaling",
+    "nstep",
+    "sequences",
+    "epoch",
 )
 LIBRARY_NAMES = ("replaybuf", "tianshou", "cpprb", "sb3", "torchrl")
 

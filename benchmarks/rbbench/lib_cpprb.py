@@ -82,6 +82,22 @@ class Cpprb(Library):
         rb.update_priorities(np.arange(n), np.abs(rng.standard_normal(n)) + 1e-3)
         return Built((rb, beta))
 
+    def build_nstep(self, data: Transitions, n_step: int, gamma: float) -> Built:
+        """``ReplayBuffer(n, env_dict, Nstep=...)``: the returns are computed as rows are added.
+
+        cpprb knows one ``done`` flag, so a truncation ends the window like a
+        termination (no bootstrap); its next n-1 rows are flushed by
+        ``on_episode_end()``.
+        """
+        n = len(data)
+        nstep = {"size": n_step, "gamma": gamma, "rew": "rew", "next": "next_obs"}
+        rb = self.mod.ReplayBuffer(n, _env_dict(data.obs.shape[1]), Nstep=nstep)
+        _fill(rb, data)
+        rb.on_episode_end()
+        if rb.get_stored_size() != n:
+            raise RuntimeError(f"cpprb holds {rb.get_stored_size()} of {n}")
+        return Built(rb, f"Nstep={{'size': {n_step}}}: returns computed at add time")
+
     def build_frames(self, frames: Frames, stack: int) -> Built:
         """One ``add`` per episode of stacked (84, 84, stack) obs, then ``on_episode_end()``."""
         n = len(frames)
@@ -160,6 +176,11 @@ class Cpprb(Library):
         if got["obs"].shape[0] != batch_size:
             raise RuntimeError(f"sample returned obs of shape {got['obs'].shape}")
         return Case(lambda: sample(batch_size), items_per_op=batch_size)
+
+    def case_nstep(self, buf: Built, batch_size: int, n_step: int, gamma: float) -> Case:
+        case = self.case_sample(buf, batch_size)
+        case.note = buf.note + "; sample is a plain gather; truncations count as terminations"
+        return case
 
     def case_vec_sample(self, buf: Built, batch_size: int) -> Case:
         raise NotAvailable("no per-environment lanes (a vector sample is a uniform sample)")

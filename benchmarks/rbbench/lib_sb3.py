@@ -8,6 +8,7 @@ and marks the buffer full, which is the state ``buffer_size`` adds leave.
 It has no prioritized buffer, no file format of its own and no frame
 stacking: for the frame-stack workload it stores pre-stacked observations
 with ``optimize_memory_usage=True`` (next obs = the next slot's obs).
+n-step returns come from its ``NStepReplayBuffer`` (SB3 >= 2.6), filled the same way.
 """
 
 from __future__ import annotations
@@ -37,15 +38,16 @@ class SB3(Library):
             self._spaces = import_module("gymnasium.spaces")
         return self._buffers, self._spaces
 
-    def _make(self, data: Transitions, n_envs: int) -> Any:
+    def _make(self, data: Transitions, n_envs: int, cls: str = "ReplayBuffer", **kw: Any) -> Any:
         buffers, spaces = self._load()
         obs_dim = data.obs.shape[1]
-        rb = buffers.ReplayBuffer(
+        rb = getattr(buffers, cls)(
             len(data),
             spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
             spaces.Discrete(int(data.act.max()) + 1),
             device="cpu",
             n_envs=n_envs,
+            **kw,
         )
         rows = rb.buffer_size * n_envs
 
@@ -66,6 +68,18 @@ class SB3(Library):
 
     def build_vector(self, data: Transitions, n_envs: int) -> Built:
         return Built(self._make(data, n_envs))
+
+    def build_nstep(self, data: Transitions, n_step: int, gamma: float) -> Built:
+        """``NStepReplayBuffer(n_steps, gamma)`` (SB3 >= 2.6) filled like the plain one.
+
+        It computes the returns at sample time from ``rewards``, cutting the
+        window at ``dones`` (terminated or truncated) and bootstrapping where
+        ``timeouts`` (truncated) is set, so those arrays hold the data's flags.
+        """
+        buffers, _ = self._load()
+        if not hasattr(buffers, "NStepReplayBuffer"):
+            raise self._na("no NStepReplayBuffer before stable-baselines3 2.6")
+        return Built(self._make(data, 1, "NStepReplayBuffer", n_steps=n_step, gamma=gamma))
 
     def build_frames(self, frames: Frames, stack: int) -> Built:
         buffers, spaces = self._load()
@@ -142,6 +156,17 @@ class SB3(Library):
         case = self.case_sample(buf, batch_size)
         case.note = f"n_envs={buf.obj.n_envs}; returns torch tensors"
         return case
+
+    def case_nstep(self, buf: Built, batch_size: int, n_step: int, gamma: float) -> Case:
+        sample = buf.obj.sample
+        got = sample(batch_size)
+        if tuple(got.discounts.shape) != (batch_size, 1):
+            raise RuntimeError(f"n-step sample returned discounts {tuple(got.discounts.shape)}")
+        return Case(
+            lambda: sample(batch_size),
+            items_per_op=batch_size,
+            note=f"NStepReplayBuffer(n_steps={n_step}).sample; returns torch tensors",
+        )
 
     def case_frames(self, buf: Built, batch_size: int) -> Case:
         return self.case_sample(buf, batch_size)

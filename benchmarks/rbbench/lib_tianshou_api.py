@@ -5,10 +5,13 @@ exactly the same work. Filling (untimed) uses the bulk paths the API has:
 ``ReplayBuffer.from_data`` for a uniform buffer, ``PrioritizedReplayBuffer.update``
 (copy from a filled buffer) for a prioritized one, ``add`` of one row per lane
 for a vector buffer and ``add`` of one frame per step for a frame-stacked one.
+Where Tianshou's buffer lacks replaybuf's ``sample_nstep`` / ``iter_batches``, its
+row times the path Tianshou's own algorithms take instead (see the cases).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -17,6 +20,9 @@ import numpy as np
 from rbbench.data import Frames, Transitions
 from rbbench.harness import Case, Op
 from rbbench.libs import Built, Library, cycle, import_module
+
+#: seconds a round of a fixed-count case aims at (the harness's default round)
+ROUND_S = 0.2
 
 
 def _rows(pool: Transitions) -> list[tuple[Any, ...]]:
@@ -156,6 +162,23 @@ class TianshouAPI(Library):
             raise RuntimeError(f"buffer holds {len(buf)} transitions after filling {n}")
         return Built(buf)
 
+    def build_nstep(self, data: Transitions, n_step: int, gamma: float) -> Built:
+        """A plain buffer: n-step returns are computed at sample time from its columns."""
+        return self.build_plain(data)
+
+    def build_sequences(self, data: Transitions, batch_size: int, length: int) -> Built:
+        """A plain buffer, if the API has ``sample_sequences`` (Tianshou's has not)."""
+        if not hasattr(self.mod.ReplayBuffer, "sample_sequences"):
+            raise self._na(
+                "no sequence sampling in the buffer (stack_num stacks one key's frames, "
+                "padding with the first frame; it gives no sequences of whole transitions)"
+            )
+        return self.build_plain(data)
+
+    def build_epoch(self, data: Transitions, batch_size: int) -> Built:
+        """A plain buffer."""
+        return self.build_plain(data)
+
     # ---- cases ----------------------------------------------------------------
     def case_batch(self, pool: Transitions) -> Case:
         batch_cls = self.mod.Batch
@@ -246,6 +269,99 @@ class TianshouAPI(Library):
                 f"stacked sample has obs {batch.obs.shape}, obs_next {batch.obs_next.shape}"
             )
         return Case(lambda: sample(batch_size), items_per_op=batch_size, note=buf.note)
+
+    def case_nstep(self, buf: Built, batch_size: int, n_step: int, gamma: float) -> Case:
+        b = buf.obj
+        if hasattr(b, "sample_nstep"):
+            batch, _ = b.sample_nstep(batch_size, n_step, gamma)
+            if batch.returns.shape != (batch_size,) or batch.obs_next.shape[0] != batch_size:
+                raise RuntimeError(f"sample_nstep returned returns {batch.returns.shape}")
+            return Case(
+                lambda: b.sample_nstep(batch_size, n_step, gamma),
+                items_per_op=batch_size,
+                note=f"sample_nstep({batch_size}, {n_step}, {gamma})",
+            )
+        return self._algorithm_nstep(b, batch_size, n_step, gamma)
+
+    def _algorithm_nstep(self, b: Any, batch_size: int, n_step: int, gamma: float) -> Case:
+        """Tianshou's own path: ``sample`` then ``Algorithm.compute_nstep_return``.
+
+        That is what its DQN-family algorithms run before every update; the
+        target-Q function reads the bootstrap ``obs_next`` as DQN's does
+        (``buffer[indices].obs_next``) and returns ones instead of running a
+        network, so the returns come out with the discount folded in.
+        """
+        torch = import_module("torch")
+        algorithm = import_module("tianshou.algorithm.algorithm_base").Algorithm
+
+        def target_q(buffer: Any, indices: np.ndarray) -> Any:
+            obs_next = buffer[indices].obs_next
+            return torch.ones(len(obs_next))
+
+        def op() -> Any:
+            batch, indices = b.sample(batch_size)
+            return algorithm.compute_nstep_return(batch, b, indices, target_q, gamma, n_step)
+
+        got = op()
+        if tuple(got.returns.shape) != (batch_size, 1):
+            raise RuntimeError(f"compute_nstep_return gave returns {tuple(got.returns.shape)}")
+        return Case(
+            op,
+            items_per_op=batch_size,
+            note="sample + Algorithm.compute_nstep_return (no n-step in the buffer)",
+        )
+
+    def case_sequences(self, buf: Built, batch_size: int, length: int) -> Case:
+        return self._sequences(buf.obj, batch_size, length, pad=True)
+
+    def extra_sequences(self, buf: Built, batch_size: int, length: int) -> dict[str, Case]:
+        return {f"{self.name} (pad=False)": self._sequences(buf.obj, batch_size, length, False)}
+
+    def _sequences(self, b: Any, batch_size: int, length: int, pad: bool) -> Case:
+        seq, _ = b.sample_sequences(batch_size, length, pad=pad)
+        if seq.obs.shape[:2] != (batch_size, length) or seq.mask.shape != (batch_size, length):
+            raise RuntimeError(f"sample_sequences returned obs {seq.obs.shape}")
+        # With pad=False some calls redraw over the whole buffer and take far longer than
+        # the rest: a round of at least 10 calls, sized from their mean, keeps the best
+        # round an average instead of one lucky call.
+        calls = 10
+        start = time.perf_counter()
+        for _ in range(calls):
+            b.sample_sequences(batch_size, length, pad=pad)
+        mean = (time.perf_counter() - start) / calls
+        return Case(
+            lambda: b.sample_sequences(batch_size, length, pad=pad),
+            items_per_op=batch_size * length,
+            number=max(calls, round(ROUND_S / mean)),
+            note=f"sample_sequences({batch_size}, {length}, pad={pad})",
+        )
+
+    def case_epoch(self, buf: Built, batch_size: int) -> Case:
+        b = buf.obj
+        n = len(b)
+        if hasattr(b, "iter_batches"):
+
+            def op() -> int:
+                rows = 0
+                for batch, _ in b.iter_batches(batch_size, shuffle=True):
+                    rows += len(batch)
+                return rows
+
+            note = f"for batch, idx in iter_batches({batch_size})"
+        else:
+            # Tianshou's on-policy algorithms read an epoch like this: the whole buffer,
+            # then shuffled minibatches split off it.
+            def op() -> int:
+                rows = 0
+                whole, _ = b.sample(0)
+                for batch in whole.split(batch_size, shuffle=True):
+                    rows += len(batch)
+                return rows
+
+            note = f"sample(0), then Batch.split({batch_size}, shuffle=True)"
+        if op() != n:
+            raise RuntimeError(f"an epoch did not visit all {n} transitions")
+        return Case(op, items_per_op=n, number=1, note=note)
 
     def save_op(self, buf: Built, path: str) -> Op:
         b = buf.obj

@@ -8,7 +8,9 @@ vector step. Inputs are pre-converted to tensors (a TorchRL user has tensors),
 so only the ``TensorDict`` construction is timed with the add. Prioritized
 sampling uses ``PrioritizedSampler`` (which needs TorchRL's C++ extension).
 TorchRL has no per-environment lanes and no frame stacking inside the buffer
-(it stacks with a ``CatFrames`` transform over sampled slices).
+(it stacks with a ``CatFrames`` transform over sampled slices). Sequences are a
+``SliceSampler`` over a storage in TorchRL's ``next``-nested layout; an epoch is
+iterating a buffer whose sampler is ``SamplerWithoutReplacement``.
 """
 
 from __future__ import annotations
@@ -21,6 +23,13 @@ import numpy as np
 from rbbench.data import Transitions
 from rbbench.harness import Case
 from rbbench.libs import Built, Library, cycle, import_module
+
+#: SliceSampler settings by row label: the sequence workload's main row, then its extra rows
+SEQUENCE_SETTINGS: dict[str, dict[str, bool]] = {
+    "torchrl": {"strict_length": False},
+    "torchrl (strict_length=True)": {"strict_length": True},
+    "torchrl (cache_values=True)": {"strict_length": False, "cache_values": True},
+}
 
 
 class TorchRL(Library):
@@ -92,6 +101,124 @@ class TorchRL(Library):
         rng = np.random.default_rng(7)
         rb.update_priority(torch.arange(n), torch.from_numpy(np.abs(rng.standard_normal(n)) + 1e-3))
         return Built(rb)
+
+    def build_nstep(self, data: Transitions, n_step: int, gamma: float) -> Built:
+        raise self._na(
+            "n-step returns are the MultiStep post-processing of collected rollouts, "
+            "applied before they are stored, not computed when sampling a replay buffer"
+        )
+
+    def _episodes(self, data: Transitions) -> Any:
+        """``data`` in TorchRL's layout: the step's flags, reward and next obs under ``next``."""
+        torch, _, td = self._load()
+        n = len(data)
+
+        def t(a: np.ndarray) -> Any:
+            return torch.from_numpy(a.copy())
+
+        nxt = td.TensorDict(
+            {
+                "obs": t(data.obs_next),
+                "reward": t(data.rew),
+                "done": t(data.done),
+                "terminated": t(data.terminated),
+                "truncated": t(data.truncated),
+            },
+            batch_size=[n],
+        )
+        return td.TensorDict({"obs": t(data.obs), "action": t(data.act), "next": nxt}, [n])
+
+    def _slice_buffer(self, data: Transitions, batch_size: int, length: int, **kw: Any) -> Any:
+        _, trl, _ = self._load()
+        from torchrl.data.replay_buffers.samplers import SliceSampler
+
+        rb = trl.ReplayBuffer(
+            storage=trl.LazyTensorStorage(len(data)),
+            sampler=SliceSampler(
+                slice_len=length, end_key=("next", "done"), output_layout="batch_time", **kw
+            ),
+            batch_size=batch_size * length,
+        )
+        rb.extend(self._episodes(data))
+        if len(rb) != len(data):
+            raise RuntimeError(f"torchrl holds {len(rb)} of {len(data)}")
+        return rb
+
+    def build_sequences(self, data: Transitions, batch_size: int, length: int) -> Built:
+        """One ``SliceSampler`` buffer per setting (each its own copy of the data)."""
+        return Built(
+            {
+                label: self._slice_buffer(data, batch_size, length, **kw)
+                for label, kw in SEQUENCE_SETTINGS.items()
+            }
+        )
+
+    def _sequence_case(self, rb: Any, batch_size: int, length: int, label: str) -> Case:
+        got = rb.sample()
+        if tuple(got.batch_size) != (batch_size, length):
+            raise RuntimeError(f"SliceSampler gave a batch of {tuple(got.batch_size)}")
+        kw = ", ".join(f"{k}={v}" for k, v in SEQUENCE_SETTINGS[label].items())
+        return Case(
+            rb.sample,
+            items_per_op=batch_size * length,
+            note=f"SliceSampler(slice_len={length}, {kw}, output_layout='batch_time')",
+        )
+
+    def case_sequences(self, buf: Built, batch_size: int, length: int) -> Case:
+        return self._sequence_case(buf.obj["torchrl"], batch_size, length, "torchrl")
+
+    def extra_sequences(self, buf: Built, batch_size: int, length: int) -> dict[str, Case]:
+        return {
+            label: self._sequence_case(rb, batch_size, length, label)
+            for label, rb in buf.obj.items()
+            if label != "torchrl"
+        }
+
+    def build_epoch(self, data: Transitions, batch_size: int) -> Built:
+        """``ReplayBuffer(sampler=SamplerWithoutReplacement(), batch_size=...)``; iterating it
+        yields one epoch."""
+        torch, trl, td = self._load()
+        from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+
+        n = len(data)
+        cols = {
+            "obs": data.obs,
+            "act": data.act,
+            "rew": data.rew,
+            "terminated": data.terminated,
+            "truncated": data.truncated,
+            "done": data.done,
+            "obs_next": data.obs_next,
+        }
+        rb = trl.ReplayBuffer(
+            storage=trl.LazyTensorStorage(n),
+            sampler=SamplerWithoutReplacement(drop_last=False, shuffle=True),
+            batch_size=batch_size,
+        )
+        rb.extend(td.TensorDict({k: torch.from_numpy(v.copy()) for k, v in cols.items()}, [n]))
+        if len(rb) != n:
+            raise RuntimeError(f"torchrl holds {len(rb)} of {n}")
+        return Built(rb)
+
+    def case_epoch(self, buf: Built, batch_size: int) -> Case:
+        rb = buf.obj
+        n = len(rb)
+
+        def op() -> int:
+            rows = 0
+            for batch in rb:
+                rows += batch.batch_size[0]
+            return rows
+
+        if op() != n:
+            raise RuntimeError(f"an epoch did not visit all {n} transitions")
+        return Case(
+            op,
+            items_per_op=n,
+            number=1,
+            note=f"for batch in ReplayBuffer(sampler=SamplerWithoutReplacement(), "
+            f"batch_size={batch_size})",
+        )
 
     def _rows(self, pool: Transitions) -> list[tuple[Any, ...]]:
         torch, _, _ = self._load()

@@ -83,6 +83,18 @@ class Library:
         """A full buffer of ``frames`` that samples ``stack``-frame stacks."""
         raise self._na("no frame stacking in the buffer")
 
+    def build_nstep(self, data: Transitions, n_step: int, gamma: float) -> Built:
+        """A full buffer holding ``data`` that can give ``n_step`` returns with ``gamma``."""
+        raise self._na("no n-step returns")
+
+    def build_sequences(self, data: Transitions, batch_size: int, length: int) -> Built:
+        """A full buffer holding ``data`` that samples sequences of ``length`` steps."""
+        raise self._na("no sequence sampling")
+
+    def build_epoch(self, data: Transitions, batch_size: int) -> Built:
+        """A full buffer holding ``data`` that can be read in one epoch of batches."""
+        raise self._na("no epoch iteration")
+
     # ---- cases (timed) ------------------------------------------------------
     def case_batch(self, pool: Transitions) -> Case:
         """Construct one transition container."""
@@ -115,6 +127,22 @@ class Library:
     def case_frames(self, buf: Built, batch_size: int) -> Case:
         """Sample ``batch_size`` stacked observations (and next observations)."""
         raise self._na("no frame stacking in the buffer")
+
+    def case_nstep(self, buf: Built, batch_size: int, n_step: int, gamma: float) -> Case:
+        """Sample ``batch_size`` transitions with their n-step returns and bootstrap obs."""
+        raise self._na("no n-step returns")
+
+    def case_sequences(self, buf: Built, batch_size: int, length: int) -> Case:
+        """Sample ``batch_size`` sequences of ``length`` steps, padded past episode ends."""
+        raise self._na("no sequence sampling")
+
+    def extra_sequences(self, buf: Built, batch_size: int, length: int) -> dict[str, Case]:
+        """Other settings of the sequence sample worth a row of their own, by row label."""
+        return {}
+
+    def case_epoch(self, buf: Built, batch_size: int) -> Case:
+        """One epoch: every stored transition once, in shuffled batches of ``batch_size``."""
+        raise self._na("no epoch iteration")
 
     def save_op(self, buf: Built, path: str) -> Op:
         """An op that writes ``buf`` to ``path``."""

@@ -84,13 +84,30 @@ def _metric(cell: Cell, metric: str) -> float | None:
     return cell.value if metric == "bytes" else cell.seconds
 
 
+def owner(row: str) -> str:
+    """The library a row belongs to: ``"torchrl (strict_length=True)"`` -> ``"torchrl"``."""
+    return row.split(" (", 1)[0]
+
+
 def _best_other(cells: dict[str, Cell], lib: str, metric: str) -> float | None:
+    """The best anchor row of another library (the project's rows are never anchors)."""
     vals = [
         v
         for name, c in cells.items()
-        if name not in (lib, PROJECT) and (v := _metric(c, metric)) is not None
+        if owner(name) not in (owner(lib), PROJECT) and (v := _metric(c, metric)) is not None
     ]
     return min(vals) if vals else None
+
+
+def row_order(cells: dict[str, Cell], libraries: Sequence[str]) -> list[str]:
+    """Each library's row followed by its extra-setting rows, then rows of no library
+    (a baseline such as plain NumPy)."""
+    rows: list[str] = []
+    for lib in libraries:
+        rows += [k for k in cells if k == lib]
+        rows += [k for k in cells if k != lib and owner(k) == lib]
+    rows += [k for k in cells if k not in rows and owner(k) not in libraries]
+    return rows
 
 
 def _status_text(cell: Cell) -> str:
@@ -121,10 +138,8 @@ def section_markdown(sec: Section, libraries: Sequence[str]) -> str:
         header = ["library", "µs/op", "ops/s", "transitions/s"]
     header += [f"vs {REFERENCE}", "vs best other anchor", "notes"]
     rows: list[list[str]] = []
-    for lib in libraries:
-        cell = sec.cells.get(lib)
-        if cell is None:
-            continue
+    for lib in row_order(sec.cells, libraries):
+        cell = sec.cells[lib]
         n_value_cols = len(header) - 4
         if not cell.ok:
             text = _status_text(cell)

@@ -40,6 +40,12 @@ class Params:
     hdf5_capacity: int = 1_000_000
     hdf5_rounds: int = 3
     scaling_sizes: tuple[int, ...] = (10_000, 100_000, 1_000_000)
+    n_step: int = 3
+    gamma: float = 0.99
+    seq_batch: int = 32
+    seq_len: int = 80
+    epoch_batch: int = 256
+    epoch_rounds: int = 5
 
 
 QUICK = Params(
@@ -48,6 +54,7 @@ QUICK = Params(
     hdf5_capacity=100_000,
     hdf5_rounds=2,
     scaling_sizes=(10_000, 100_000),
+    epoch_rounds=2,
 )
 
 
@@ -460,6 +467,164 @@ def wl_scaling(ctx: Context) -> list[ScalingSection]:
     return [sec]
 
 
+def wl_nstep(ctx: Context) -> list[Section]:
+    """11. n-step sample: 256 transitions with 3-step returns from a full 1e6 buffer."""
+    p = ctx.params
+    data = _data(ctx, p.capacity)
+    bufs = ctx.build_all(
+        lambda lib: lib.build_nstep(data, p.n_step, p.gamma),
+        f"n-step buffer ({p.capacity:,}, n={p.n_step})",
+    )
+    cells = run_rounds(
+        _cases(ctx, bufs, lambda lib, b: lib.case_nstep(b, p.batch, p.n_step, p.gamma)),
+        ctx.timing,
+        ctx.log,
+    )
+    del bufs
+    return [
+        Section(
+            "nstep",
+            f"11. n-step sample of {p.batch} (n={p.n_step})",
+            f"{p.batch} transitions with their {p.n_step}-step discounted return "
+            f"(gamma={p.gamma}, cut at the episode's end), the bootstrap discount and the "
+            f"observation to bootstrap from, from a full buffer of {p.capacity:,} in episodes "
+            "of random length with terminations and truncations. replaybuf: "
+            f"`sample_nstep({p.batch}, {p.n_step}, {p.gamma})`; sb3: `NStepReplayBuffer"
+            f"(n_steps={p.n_step}).sample({p.batch})` (both compute at sample time); cpprb: "
+            f"`sample({p.batch})` of a buffer with `Nstep=...`, which computed the returns "
+            "when the rows were added (untimed), so its sample is a plain gather; tianshou has no "
+            "n-step sample in its buffer: its row is what its DQN-family algorithms run, "
+            f"`sample({p.batch})` then `Algorithm.compute_nstep_return` (with a target-Q "
+            "function that reads `buffer[indices].obs_next` as DQN's does but returns ones "
+            "instead of running a network); torchrl applies n-step (`MultiStep`) to "
+            "collected rollouts before storing them, so it has nothing to time here.",
+            cells,
+        )
+    ]
+
+
+def wl_sequences(ctx: Context) -> list[Section]:
+    """12. Sequence sample: 32 sequences of 80 steps from a full 1e6 buffer."""
+    p = ctx.params
+    data = _data(ctx, p.capacity)
+    bufs = ctx.build_all(
+        lambda lib: lib.build_sequences(data, p.seq_batch, p.seq_len),
+        f"sequence buffer ({p.capacity:,})",
+    )
+    cases: dict[str, Case | BaseException] = {}
+    for name, case in _cases(
+        ctx, bufs, lambda lib, b: lib.case_sequences(b, p.seq_batch, p.seq_len)
+    ).items():
+        cases[name] = case
+        buf = bufs[name]
+        if isinstance(case, Case) and not isinstance(buf, BaseException):
+            try:
+                cases.update(ctx.libs[name].extra_sequences(buf, p.seq_batch, p.seq_len))
+            except Exception as exc:
+                cases[f"{name} (other settings)"] = exc
+    cells = run_rounds(cases, ctx.timing, ctx.log)
+    del bufs
+    return [
+        Section(
+            "sequences",
+            f"12. Sequence sample of {p.seq_batch}×{p.seq_len}",
+            f"{p.seq_batch} sequences of {p.seq_len} consecutive steps, each within one episode, "
+            f"from a full buffer of {p.capacity:,} in episodes of random length (20–400 steps), "
+            f"as arrays of shape ({p.seq_batch}, {p.seq_len}, ...) with a mask of the real steps. "
+            f"replaybuf: `sample_sequences({p.seq_batch}, {p.seq_len})` (pad=True: any step may "
+            "start a sequence, the steps past its episode's end are zero padding); torchrl: "
+            f"`ReplayBuffer(LazyTensorStorage, SliceSampler(slice_len={p.seq_len}, "
+            "end_key=('next', 'done'), strict_length=False, output_layout='batch_time'), "
+            f"batch_size={p.seq_batch * p.seq_len}).sample()` (short slices padded by repeating "
+            "the last step). The extra rows: `pad=False` and `strict_length=True` draw only "
+            "sequences that fit in their episode; `cache_values=True` keeps TorchRL's episode "
+            "boundaries between samples, valid only while nothing is written to the buffer. "
+            "cpprb, sb3 and tianshou sample no sequences (tianshou's `stack_num` stacks one "
+            "key's past frames).",
+            cells,
+        )
+    ]
+
+
+def _numpy_epoch(data: Transitions, batch_size: int) -> Case:
+    """The plain NumPy epoch: a permutation, then ``np.take`` of every column per batch."""
+    d = data.copy()
+    obs, act, rew, term, trunc, done, obs_next = (
+        d.obs,
+        d.act,
+        d.rew,
+        d.terminated,
+        d.truncated,
+        d.done,
+        d.obs_next,
+    )
+    n = len(d)
+    rng = np.random.default_rng(3)
+    take = np.take
+
+    def op() -> int:
+        perm = rng.permutation(n)
+        rows = 0
+        for lo in range(0, n, batch_size):
+            idx = perm[lo : lo + batch_size]
+            batch = {
+                "obs": take(obs, idx, axis=0),
+                "act": take(act, idx, axis=0),
+                "rew": take(rew, idx, axis=0),
+                "terminated": take(term, idx, axis=0),
+                "truncated": take(trunc, idx, axis=0),
+                "done": take(done, idx, axis=0),
+                "obs_next": take(obs_next, idx, axis=0),
+            }
+            rows += len(batch["obs"])
+        return rows
+
+    return Case(
+        op,
+        items_per_op=n,
+        number=1,
+        note="rng.permutation(n), then np.take(column, idx, axis=0) of 7 columns per batch",
+        keep=d,
+    )
+
+
+def wl_epoch(ctx: Context) -> list[Section]:
+    """13. One shuffled epoch of a full 1e6 buffer in batches of 256."""
+    p = ctx.params
+    data = _data(ctx, p.capacity)
+    bufs = ctx.build_all(
+        lambda lib: lib.build_epoch(data, p.epoch_batch), f"epoch buffer ({p.capacity:,})"
+    )
+    cases = _cases(ctx, bufs, lambda lib, b: lib.case_epoch(b, p.epoch_batch))
+    try:
+        cases["numpy"] = _numpy_epoch(data, p.epoch_batch)
+    except Exception as exc:
+        cases["numpy"] = exc
+    timing = replace(ctx.timing, rounds=p.epoch_rounds)
+    cells = run_rounds(cases, timing, ctx.log)
+    del bufs
+    n_batches = -(-p.capacity // p.epoch_batch)
+    return [
+        Section(
+            "epoch",
+            f"13. Epoch of {p.capacity:,} in batches of {p.epoch_batch} (anchors include NumPy)",
+            f"Every transition of a full buffer of {p.capacity:,} once, in {n_batches:,} "
+            f"shuffled batches of {p.epoch_batch} (obs, act, rew, terminated, truncated, done, "
+            "obs_next); seconds per epoch, one epoch per round. replaybuf: `for batch, indices "
+            f"in iter_batches({p.epoch_batch})`; numpy (no library: the floor a hand-written "
+            "loop over the same seven arrays reaches, counted as an anchor): "
+            "`rng.permutation(n)`, then `np.take(column, idx, axis=0)` per column and batch; "
+            "tianshou has no epoch iterator in the buffer: its row is what its on-policy "
+            f"algorithms do, `sample(0)` (the whole buffer) then `Batch.split({p.epoch_batch}, "
+            "shuffle=True)`; torchrl: iterating a `ReplayBuffer(sampler="
+            f"SamplerWithoutReplacement(), batch_size={p.epoch_batch})` yields one epoch. "
+            "cpprb and sb3 have no epoch iteration of a replay buffer.",
+            cells,
+            metric="seconds",
+        )
+    ]
+
+
 @dataclass(frozen=True)
 class Workload:
     """A named workload, the buffer families it uses, and its function."""
@@ -479,6 +644,9 @@ WORKLOADS: tuple[Workload, ...] = (
     Workload("vec_add_spec", frozenset({"vector", "data"}), wl_vec_add_spec),
     Workload("vec_sample", frozenset({"vector", "data"}), wl_vec_sample),
     Workload("prio", frozenset({"data"}), wl_prio),
+    Workload("nstep", frozenset({"data"}), wl_nstep),
+    Workload("sequences", frozenset({"data"}), wl_sequences),
+    Workload("epoch", frozenset({"data"}), wl_epoch),
     Workload("framestack", frozenset({"frames", "frames_bytes"}), wl_framestack),
     Workload("memory", frozenset({"frames", "frames_bytes"}), wl_memory),
     Workload("scaling", frozenset(), wl_scaling),
@@ -498,4 +666,7 @@ PRESENTATION = (
     "hdf5_load",
     "memory",
     "scaling",
+    "nstep",
+    "sequences",
+    "epoch",
 )
