@@ -337,7 +337,15 @@ class CachedReplayBuffer(ReplayBufferManager):
         if caches > MAX_LANES:
             raise ValueError(f"cached_buffer_num must be at most {MAX_LANES}, got {caches}")
         length = capacity(max_episode_length, "max_episode_length")
-        if type(main_buffer) is not ReplayBuffer:
+        plain = isinstance(main_buffer, ReplayBuffer) and (
+            type(main_buffer) is ReplayBuffer
+            or (  # a subclass that only adapts the interface (replaybuf.tianshou's)
+                main_buffer.buffer_num == 1
+                and type(main_buffer.config.sampler).__name__ == "Uniform"
+                and not main_buffer.config.transforms
+            )
+        )
+        if not plain:
             raise TypeError(
                 f"main_buffer must be a plain ReplayBuffer, got {type(main_buffer).__name__}"
             )
