@@ -20,10 +20,10 @@ from replaybuf.buffer import reading
 from replaybuf.sampling import SamplerContext
 from replaybuf.sampling.nstep import check_nstep, nstep_windows, window_kernels
 from replaybuf.sampling.sequences import (
+    all_steps_left,
     check_sequence_args,
     draw_starts,
     sequence_layout,
-    valid_starts,
 )
 
 if TYPE_CHECKING:
@@ -89,9 +89,9 @@ def sequence_batch(ctx: SamplerContext, starts: np.ndarray, length: int, burn_in
     zero past each episode's end, with ``mask`` (real steps) and ``burn_in`` (the prefix)."""
     slots, mask = sequence_layout(ctx, starts, length)
     batch = reading.batch_at(ctx, slots)
-    padding = ~mask
-    if padding.any():
-        _zero(batch, padding)
+    steps = np.flatnonzero(~mask)
+    if steps.size:
+        _zero(batch, mask, steps)
     marks = np.zeros((slots.shape[0], length), dtype=np.bool_)
     marks[:, :burn_in] = True
     batch.__dict__["mask"] = mask
@@ -99,13 +99,17 @@ def sequence_batch(ctx: SamplerContext, starts: np.ndarray, length: int, burn_in
     return batch
 
 
-def _zero(node: Batch, rows: np.ndarray) -> None:
-    """Blank the ``rows`` (a ``(count, length)`` mask) of every leaf: fresh gathers all."""
+def _zero(node: Batch, mask: np.ndarray, steps: np.ndarray) -> None:
+    """Blank the padding (``steps``: flat positions where ``mask`` is False) of every leaf."""
     for value in node.__dict__.values():
         if isinstance(value, Batch):
-            _zero(value, rows)
-        elif isinstance(value, np.ndarray) and value.shape[:2] == rows.shape:
-            value[rows] = None if value.dtype.hasobject else 0
+            _zero(value, mask, steps)
+        elif isinstance(value, np.ndarray) and value.shape[:2] == mask.shape:
+            blank = None if value.dtype.hasobject else 0
+            if value.flags.c_contiguous:  # then reshape is a view: rows of flat steps
+                value.reshape(mask.size, -1)[steps] = blank
+            else:
+                value[~mask] = blank
 
 
 def sample_sequences(
@@ -155,7 +159,7 @@ def epoch_order(
         position[everything] = window_kernels().episode_positions(everything, done, newest)
         order = order[position[order] % stride == 0]
         if not pad:
-            order = order[valid_starts(ctx, order, length)]
+            order = order[all_steps_left(ctx, length)[order] >= length]
     if shuffle and order.size:
         with buf._streams.borrowed(stream=0) as rs:
             order = rs.permutation(order)

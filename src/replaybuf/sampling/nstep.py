@@ -82,7 +82,13 @@ def nstep_windows(
     tree = ctx.storage.tree
     rew = tree.get("rew")
     terminated = tree.get("terminated")
-    if count == 0 or not isinstance(rew, np.ndarray) or not isinstance(terminated, np.ndarray):
+    truncated = tree.get("truncated")
+    if (
+        count == 0
+        or not isinstance(rew, np.ndarray)
+        or not isinstance(terminated, np.ndarray)
+        or not isinstance(truncated, np.ndarray)
+    ):
         empty = np.zeros(count, dtype=np.float64)
         return NStepWindows(empty, flat.copy(), empty.copy())
     edges, table, done = ctx.nav()
@@ -93,7 +99,7 @@ def nstep_windows(
         returns = np.empty(count, dtype=np.float64)
         # numba compiles one version per reward dtype: no conversion of the column.
         kernels.nstep_scalar(
-            flat, n_step, gamma, rew, terminated, edges, table, done, returns, last, discount
+            flat, n_step, gamma, rew, terminated, truncated, edges, table, returns, last, discount
         )
     else:
         window = np.empty((count, n_step), dtype=np.int64)

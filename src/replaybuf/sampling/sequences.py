@@ -25,6 +25,7 @@ from replaybuf.sampling.base import Sampler, SamplerContext, empty_slots
 from replaybuf.sampling.nstep import window_kernels
 
 __all__ = [
+    "all_steps_left",
     "check_sequence_args",
     "draw_starts",
     "sequence_layout",
@@ -32,8 +33,8 @@ __all__ = [
     "valid_starts",
 ]
 
-# Rounds of rejection before the exact draw over every valid start.
-_ROUNDS = 4
+# Draws of rejection (per requested start) before the exact draw over every valid start.
+_MAX_DRAWS = 32
 
 
 def check_sequence_args(length: Any, burn_in: Any, pad: Any) -> tuple[int, int, bool]:
@@ -71,6 +72,19 @@ def valid_starts(ctx: SamplerContext, slots: np.ndarray, length: int) -> np.ndar
     return np.asarray(left >= length)
 
 
+def all_steps_left(ctx: SamplerContext, cap: int) -> np.ndarray:
+    """Per slot, the stored steps of its episode from it on, counted up to ``cap``
+    (0 for slots that hold nothing): one backward pass over every lane."""
+    lanes = ctx.lanes
+    order = lanes.stored_in_order()
+    out = np.zeros(ctx.maxsize, dtype=np.int64)
+    if order.size:
+        newest = np.zeros(ctx.maxsize, dtype=np.bool_)
+        newest[lanes.newest()[lanes.lengths > 0]] = True
+        out[order] = window_kernels().steps_left_in_order(order, ctx.nav()[2], newest, cap)
+    return out
+
+
 def draw_starts(
     sampler: Sampler, batch_size: int, length: int, pad: bool
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -86,16 +100,22 @@ def draw_starts(
         return sampler.draw(batch_size)
     ctx = sampler.ctx
     accepted: list[np.ndarray] = []
-    missing = batch_size
-    for _ in range(_ROUNDS):
-        slots = np.asarray(sampler.draw_slots(missing), dtype=np.int64)
+    missing, drawn, kept = batch_size, 0, 0
+    while missing and drawn < _MAX_DRAWS * batch_size:
+        # Draw enough for the acceptance rate seen so far (plus a margin), so that a
+        # few rounds suffice; the surplus is dropped in draw order, which keeps the
+        # accepted draws independent and distributed as the sampler's restriction.
+        rate = (kept + 1) / (drawn + 2)
+        count = min(int(missing / rate * 1.25) + 8, _MAX_DRAWS * batch_size - drawn)
+        slots = np.asarray(sampler.draw_slots(count), dtype=np.int64)
         if slots.size == 0:
             return empty_slots(), sampler.extras(empty_slots())
-        good = slots[valid_starts(ctx, slots, length)]
+        ok = valid_starts(ctx, slots, length)
+        drawn += slots.size
+        kept += int(ok.sum())
+        good = slots[ok][:missing]
         accepted.append(good)
         missing -= good.size
-        if missing == 0:
-            break
     if missing:
         rest = _exact_draw(sampler, missing, length)
         if rest.size == 0:
@@ -109,7 +129,7 @@ def _exact_draw(sampler: Sampler, count: int, length: int) -> np.ndarray:
     """``count`` draws over every valid start, by the sampler's weights (none if none)."""
     ctx = sampler.ctx
     pool = sampler.candidates()
-    pool = pool[valid_starts(ctx, pool, length)]
+    pool = pool[all_steps_left(ctx, length)[pool] >= length]
     if pool.size == 0:
         return empty_slots()
     weights = sampler.weights_of(pool)

@@ -22,9 +22,9 @@ def nstep_scalar(
     gamma: float,
     rew: np.ndarray,
     terminated: np.ndarray,
+    truncated: np.ndarray,
     edges: np.ndarray,
     table: np.ndarray,
-    done: np.ndarray,
     returns: np.ndarray,
     last: np.ndarray,
     discount: np.ndarray,
@@ -34,7 +34,8 @@ def nstep_scalar(
     ``returns[k] = sum_{i<m} gamma**i * rew[t+i]`` over the ``m <= n_step``
     steps from ``t = index[k]`` that stay in the episode; ``last[k]`` is the
     slot of step ``t + m - 1``; ``discount[k]`` is ``gamma**m``, or 0 when
-    that step is a termination.
+    that step is a termination. Episode ends are read from ``terminated`` and
+    ``truncated`` (whose OR is ``done``), the rows the sampled batch reads next.
     """
     total = edges[-1]
     for k in range(index.shape[0]):
@@ -48,7 +49,7 @@ def nstep_scalar(
         for s in range(n_step):
             acc += g * rew[i]
             g *= gamma
-            if s == n_step - 1 or done[i] or i == newest:
+            if s == n_step - 1 or terminated[i] or truncated[i] or i == newest:
                 break
             i = (i - start + 1) % n + start
         returns[k] = acc
@@ -173,4 +174,19 @@ def episode_positions(order: np.ndarray, done: np.ndarray, newest: np.ndarray) -
         pos += 1
         if done[s] or newest[s]:
             pos = 0
+    return out
+
+
+@njit(cache=True, nogil=True)
+def steps_left_in_order(
+    order: np.ndarray, done: np.ndarray, newest: np.ndarray, cap: int
+) -> np.ndarray:
+    """:func:`steps_left` of every slot of ``order`` (lanes' stored slots, oldest first)
+    in one backward pass: a slot's count is one more than its successor's."""
+    out = np.empty(order.shape[0], dtype=np.int64)
+    count = 0
+    for k in range(order.shape[0] - 1, -1, -1):
+        s = order[k]
+        count = 1 if done[s] or newest[s] else min(count + 1, cap)
+        out[k] = count
     return out
