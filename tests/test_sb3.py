@@ -380,3 +380,23 @@ def test_continuous_control_trains(algo: Any) -> None:
     sample = model.replay_buffer.sample(32)
     assert sample.actions.shape == (32, 1) and sample.actions.dtype == th.float32
     assert model.replay_buffer.size() == 150
+
+
+def test_sb3_cutting_the_newest_trajectory() -> None:
+    """SB3's ``learn()`` does ``replay_buffer.dones[(pos - 1) % buffer_size] = True`` to cut
+    the running episode of a packed buffer: here that ends every lane's episode, truncated,
+    and keeps its true next observation."""
+    buf = rs.ReplayBuffer(
+        12, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=2, optimize_memory_usage=True
+    )
+    obs = np.array([[0.0, 0.0], [1.0, 0.0]], np.float32)
+    nxt = obs + np.array([0.0, 1.0], np.float32)
+    buf.add(obs, nxt, np.array([0, 1]), np.ones(2), np.array([False, False]), [{}, {}])
+    with pytest.raises(IndexError, match="newest row"):
+        buf.dones[3] = True
+    buf.dones[(buf.pos - 1) % buf.buffer_size] = True
+    inner = buf.replaybuf
+    assert inner.truncated[inner.last_index].tolist() == [True, True]
+    sample = table_of(buf.sample(200))
+    np.testing.assert_array_equal(sample[obs[1].tobytes()]["next_observations"], nxt[1])
+    assert sample[obs[1].tobytes()]["dones"] == 0  # truncated, not terminated
