@@ -651,7 +651,18 @@ def test_one_lane_vector_buffer_defaults_buffer_ids_to_lane_zero() -> None:
 @pytest.mark.parametrize("kind", ["prio", "prio_vector"])
 @pytest.mark.parametrize(
     "case",
-    ["nan", "inf", "short", "long", "past end", "negative", "unstored", "float index", "2-d"],
+    [
+        "nan",
+        "inf",
+        "short",
+        "long",
+        "past end",
+        "negative",
+        "unstored",
+        "float index",
+        "2-d rows",
+        "2-d nan",
+    ],
 )
 def test_bad_update_weight_changes_no_priority(kind: str, case: str) -> None:
     buf, twin = make(kind), make(kind)
@@ -682,8 +693,10 @@ def test_bad_update_weight_changes_no_priority(kind: str, case: str) -> None:
         idx = np.array([stored[0], unstored[0]])
     elif case == "float index":
         idx = idx.astype(float)
-    elif case == "2-d":
-        w = np.array([[2.0, 3.0], [4.0, 5.0]])
+    elif case == "2-d rows":  # sequence TD errors: one row per index
+        w = np.array([[2.0, 3.0], [4.0, 5.0], [6.0, 7.0]])
+    elif case == "2-d nan":
+        w = np.array([[2.0, np.nan], [4.0, 5.0]])
     with pytest.raises((ValueError, IndexError, TypeError)):
         buf.update_weight(idx, w)
     assert_snapshots_equal(snapshot(buf), snapshot(twin))

@@ -78,15 +78,15 @@ def test_update_weight_routes_to_the_owner_and_skips_rewritten_slots() -> None:
             )
         )
     mix = MixedReplay({"a": a, "b": b}, ratios={"a": 0.5, "b": 0.5})
-    batch, idx = mix.sample(10)
+    _, idx = mix.sample(10)
     td = np.arange(10, dtype=np.float64) + 1.0
     mix.update_weight(idx, td)
-    for row, i in enumerate(idx.tolist()):
+    for i in idx.tolist():
         owner, slot = (a, i) if i < 10 else (b, i - 10)
         last = max(r for r, j in enumerate(idx.tolist()) if j == i)  # a repeat: last row wins
         assert owner.weight[slot] == pytest.approx(td[last] + EPS)
     # Rewrite every slot of source a: updates through the old indices are ignored there.
-    batch, idx = mix.sample(10)
+    _, idx = mix.sample(10)
     _filled(a, 10, 1.5)
     before = a.weight[np.arange(10)].copy()
     mix.update_weight(idx, np.full(10, 99.0))
@@ -106,7 +106,7 @@ def test_nstep_and_sequences_through_the_mix() -> None:
     assert np.bincount(batch.source).tolist() == [16, 16]
     assert set(batch.returns[batch.source == 0].tolist()) <= {1.0, 2.0, 3.0}
     assert set(batch.returns[batch.source == 1].tolist()) <= {2.0, 4.0, 6.0}
-    seq, starts = mix.sample_sequences(8, 4, burn_in=1, pad=False)
+    seq, _ = mix.sample_sequences(8, 4, burn_in=1, pad=False)
     assert seq.obs.shape == (8, 4, 2) and seq.mask.all() and seq.burn_in[:, 0].all()
     with pytest.raises(ValueError, match="gave 0 rows, not 4"):
         mix.sample_sequences(8, 6, pad=False)  # agent episodes are 4 steps long

@@ -50,7 +50,8 @@ class MixedReplay:
     >>> for t in range(5):
     ...     for buf in (expert, agent):
     ...         _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=False, truncated=False))
-    >>> mix = MixedReplay({"expert": expert, "agent": agent}, ratios={"expert": 0.25, "agent": 0.75})
+    >>> sources = {"expert": expert, "agent": agent}
+    >>> mix = MixedReplay(sources, ratios={"expert": 0.25, "agent": 0.75})
     >>> batch, indices = mix.sample(8)
     >>> np.bincount(batch.source).tolist(), mix.source_names
     ([2, 6], ('expert', 'agent'))

@@ -13,6 +13,7 @@ import numpy as np
 from replaybuf.batch import Batch
 from replaybuf.core import outpool as _outpool
 from replaybuf.core.lazy import gather_kernels, kernels
+from replaybuf.core.storage import gather_rows
 from replaybuf.sampling import SamplerContext
 
 # The keys of a transition, in the order a sampled batch shows them.
@@ -31,57 +32,111 @@ RESERVED_KEYS = (
 NESTED_DEFAULTS = ("info", "policy")
 
 
+# What batch_at does for each key of the read plan.
+_TAKE, _GATHER, _DONE, _EMPTY, _OBS, _OBS_NEXT = range(6)
+
+
+def read_plan(ctx: SamplerContext) -> list[tuple[str, int, int]]:
+    """``(key, action, row limit)`` per key of a batch, in batch order: decided once per
+    set of columns (the storage's ``version``), not on every read. The row limit is the
+    largest gather that a plain ``take`` serves (larger ones use the output pool)."""
+    storage = ctx.storage
+    cached = ctx.read_plan
+    if cached is not None and cached[0] == storage.version:
+        return cached[1]
+    tree = storage.tree
+    plan: list[tuple[str, int, int]] = []
+    for key in RESERVED_KEYS:
+        node = tree.get(key)
+        if key == "obs_next":
+            plan.append((key, _OBS_NEXT, 0))
+        elif key == "obs" and node is not None:
+            plan.append((key, _OBS, 0))
+        elif node is None:
+            if key in NESTED_DEFAULTS:
+                plan.append((key, _EMPTY, 0))
+        elif key == "done" and "terminated" in tree and "truncated" in tree:
+            # done == terminated | truncated for every stored slot: one random gather
+            # fewer (the add path and file loading keep this invariant).
+            plan.append((key, _DONE, 0))
+        else:
+            plan.append((key, *_gather_kind(node)))
+    plan.extend((key, *_gather_kind(tree[key])) for key in tree if key not in RESERVED_KEYS)
+    ctx.read_plan = (storage.version, plan)
+    return plan
+
+
+def _gather_kind(node: Any) -> tuple[int, int]:
+    if type(node) is np.ndarray and not node.dtype.hasobject and node.strides[0] > 0:
+        return _TAKE, -(-_outpool.MIN_BYTES // node.strides[0]) - 1
+    return _GATHER, 0
+
+
 def batch_at(ctx: SamplerContext, slots: Any, next_slots: np.ndarray | None = None) -> Batch:
     """The Batch of transitions at already-validated ``slots`` (an int or an int array).
 
     With ``next_slots`` (an array shaped like ``slots``), ``obs_next`` is read
     at those slots instead: the observation an n-step window bootstraps from.
     """
-    storage = ctx.storage
-    tree = storage.tree
-    out: dict[str, Any] = {}
     if isinstance(slots, int):
         # One transition reads as 0-d arrays (copies), as the spec prints it.
         return _first_row(batch_at(ctx, np.array([slots])))
+    tree = ctx.storage.tree
     stacked = ctx.stack_num > 1
     fused = stacked_frames(ctx, slots, next_slots is None) if stacked else None
-    ready: dict[str, Any] = {}
-    if fused is not None:
-        ready["obs"], next_obs = fused
-        if next_obs is not None:
-            ready["obs_next"] = next_obs
     matrix = (
         stack_slots(ctx, slots, ctx.stack_num)
         if stacked and "obs" in tree and (fused is None or "obs_next" in tree)
         else None
     )
-    for key in RESERVED_KEYS:
-        if key in ready:
-            out[key] = ready[key]
-        elif key == "obs_next" and next_slots is not None:
-            out[key] = obs_next_at(ctx, next_slots)
-        elif key == "obs_next" and not ctx.save_obs_next:
-            if "obs" not in tree:
-                out[key] = Batch()
-            elif matrix is not None and np.ndim(slots) == 1 and type(out["obs"]) is np.ndarray:
-                out[key] = shifted_obs_next(ctx, slots, out["obs"])
+    rows = slots.size if type(slots) is np.ndarray else -1
+    out: dict[str, Any] = {}
+    for key, action, limit in read_plan(ctx):
+        if action == _TAKE:
+            node = tree[key]
+            if rows <= limit:
+                out[key] = node.take(slots, axis=0)  # type: ignore[union-attr]  # a column
             else:
-                out[key] = rebuilt_obs_next(ctx, slots)
-        elif key in tree:
-            if matrix is not None and key in ("obs", "obs_next"):
-                out[key] = storage.gather(key, matrix)
-            elif key == "done" and "truncated" in out:
-                # done == terminated | truncated for every stored slot: one random
-                # gather fewer (the add path and file loading keep this invariant).
-                out[key] = out["terminated"] | out["truncated"]
+                out[key] = gather_rows(node, slots)
+        elif action == _DONE:
+            out[key] = out["terminated"] | out["truncated"]
+        elif action == _EMPTY:
+            out[key] = Batch._from_dict({})
+        elif action == _OBS:
+            if fused is not None:
+                out[key] = fused[0]
             else:
-                out[key] = storage.gather(key, slots)
-        elif key in ("obs_next", *NESTED_DEFAULTS):
-            out[key] = Batch()
-    for key in tree:
-        if key not in out:
-            out[key] = storage.gather(key, slots)
+                out[key] = gather_rows(tree[key], slots if matrix is None else matrix)
+        elif action == _OBS_NEXT:
+            out[key] = _obs_next(ctx, slots, next_slots, fused, matrix, out)
+        else:
+            out[key] = gather_rows(tree[key], slots)
     return Batch._from_dict(out)
+
+
+def _obs_next(
+    ctx: SamplerContext,
+    slots: Any,
+    next_slots: np.ndarray | None,
+    fused: tuple[np.ndarray, np.ndarray | None] | None,
+    matrix: np.ndarray | None,
+    out: dict[str, Any],
+) -> Any:
+    tree = ctx.storage.tree
+    if next_slots is not None:
+        return obs_next_at(ctx, next_slots)
+    if fused is not None and fused[1] is not None:
+        return fused[1]
+    if not ctx.save_obs_next:
+        if "obs" not in tree:
+            return Batch._from_dict({})
+        if matrix is not None and np.ndim(slots) == 1 and type(out.get("obs")) is np.ndarray:
+            return shifted_obs_next(ctx, slots, out["obs"])
+        return rebuilt_obs_next(ctx, slots)
+    node = tree.get("obs_next")
+    if node is None:
+        return Batch._from_dict({})
+    return gather_rows(node, slots if matrix is None else matrix)
 
 
 def stacked_frames(

@@ -509,6 +509,11 @@ def _as_batch_value(node: Node) -> np.ndarray | Batch:
     return node
 
 
+def gather_rows(node: Node, index: Any) -> np.ndarray | Batch:
+    """Rows ``index`` of a column or subtree (pooled output memory for large gathers)."""
+    return _gather(node, index)
+
+
 def _gather(node: Node, index: Any) -> np.ndarray | Batch:
     if isinstance(node, dict):
         return Batch._from_dict({k: _gather(v, index) for k, v in node.items()})
@@ -544,6 +549,11 @@ class RowsView(ColumnStorage):
         self.capacity = stop - start
         self._seen = -1
         self._tree: dict[str, Node] = {}
+
+    @property
+    def version(self) -> int:  # type: ignore[override]
+        """The owner's: the columns this view shows change exactly when the owner's do."""
+        return self._owner.version
 
     @property
     def tree(self) -> dict[str, Node]:  # type: ignore[override]

@@ -95,6 +95,8 @@ class SamplerContext:
     save_obs_next: bool
     lock: threading.RLock
     live: bool = False
+    # The reading code's per-schema plan, rebuilt when the storage's version moves.
+    read_plan: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def maxsize(self) -> int:
