@@ -63,6 +63,13 @@ def from_tianshou_batch(batch: Any) -> Any:
 
     Keys holding ``None`` are left out, as the reference's buffers store nothing for them
     (the Collector passes ``dist=None`` for policies without a distribution).
+
+    Examples
+    --------
+    >>> import tianshou.data
+    >>> from replaybuf.tianshou import from_tianshou_batch
+    >>> from_tianshou_batch(tianshou.data.Batch(obs=[1, 2], dist=None, info={"x": [0, 0]}))
+    {'obs': array([1, 2]), 'info': {'x': array([0, 0])}}
     """
     if isinstance(batch, _TsBatch):
         return {
@@ -74,7 +81,17 @@ def from_tianshou_batch(batch: Any) -> Any:
 
 
 def to_tianshou_batch(batch: Batch) -> Any:
-    """A replaybuf ``Batch`` as a Tianshou ``Batch`` sharing its arrays (no copies, no checks)."""
+    """A replaybuf ``Batch`` as a Tianshou ``Batch`` sharing its arrays (no copies, no checks).
+
+    Examples
+    --------
+    >>> from replaybuf import Batch
+    >>> from replaybuf.tianshou import to_tianshou_batch
+    >>> ours = Batch(obs=[1, 2], info={"x": [0, 0]})
+    >>> theirs = to_tianshou_batch(ours)
+    >>> type(theirs).__module__, theirs.obs is ours.obs, type(theirs.info).__name__
+    ('tianshou.data.batch', True, 'Batch')
+    """
     out = _new_ts(_TsBatch)
     out.__dict__.update(
         {k: to_tianshou_batch(v) if isinstance(v, Batch) else v for k, v in batch.__dict__.items()}
