@@ -66,6 +66,21 @@ class PrioritizedReplayBufferSamples(NamedTuple):
 
     ``weights`` has shape ``(batch, 1)``; ``indices`` go back to
     :meth:`PrioritizedReplayBuffer.update_priorities`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from gymnasium import spaces
+    >>> from replaybuf.sb3 import PrioritizedReplayBuffer
+    >>> buf = PrioritizedReplayBuffer(100, spaces.Box(-1, 1, (3,)), spaces.Discrete(2),
+    ...                               device="cpu", alpha=0.6, beta=0.4)
+    >>> for t in range(10):
+    ...     buf.add(np.full((1, 3), t / 10), np.full((1, 3), (t + 1) / 10), np.array([[0]]),
+    ...             np.array([1.0]), np.array([t == 9]), [{}])
+    >>> samples = buf.sample(4)
+    >>> tuple(samples.weights.shape), samples.indices.shape
+    ((4, 1), (4,))
+    >>> buf.update_priorities(samples.indices, np.ones(4))
     """
 
     observations: th.Tensor
@@ -479,10 +494,10 @@ class PrioritizedReplayBuffer(ReplayBuffer):
     Examples
     --------
     >>> from replaybuf.sb3 import PrioritizedDQN
-    >>> model = PrioritizedDQN("MlpPolicy", "CartPole-v1", learning_starts=100,
+    >>> model = PrioritizedDQN("MlpPolicy", "CartPole-v1", learning_starts=50,
     ...                        replay_buffer_kwargs={"alpha": 0.6, "beta": 0.4,
     ...                                              "beta_schedule": "linear"})
-    >>> _ = model.learn(300)
+    >>> _ = model.learn(120)
     >>> round(model.replay_buffer.beta, 2) > 0.4
     True
     """

@@ -28,9 +28,9 @@ class PrioritizedDQN(DQN):
 
     Examples
     --------
-    >>> model = PrioritizedDQN("MlpPolicy", "CartPole-v1", learning_starts=100, n_steps=3,
+    >>> model = PrioritizedDQN("MlpPolicy", "CartPole-v1", learning_starts=50, n_steps=3,
     ...                        replay_buffer_kwargs={"alpha": 0.6, "beta": 0.4}, seed=0)
-    >>> _ = model.learn(400)
+    >>> _ = model.learn(120)
     >>> model.replay_buffer.n_steps, model.replay_buffer.alpha
     (3, 0.6)
     """
