@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import copy
 import time
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -39,6 +40,9 @@ from torch import nn
 from replaybuf import Batch, PrioritizedVectorReplayBuffer
 
 VISIBLE = [0, 2]  # cart position, pole angle; the two velocities are hidden
+# Their termination thresholds: scaled to [-1, 1], a step's small change of angle is
+# a signal the recurrent net can pick up.
+SCALE = np.array([2.4, 0.2095], dtype=np.float32)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -48,18 +52,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--learning-starts", type=int, default=2_000)
     p.add_argument("--buffer-size", type=int, default=100_000)
     p.add_argument("--batch-size", type=int, default=32, help="sequences per update")
-    p.add_argument("--length", type=int, default=20, help="steps per sequence, burn-in included")
-    p.add_argument("--burn-in", type=int, default=5)
+    p.add_argument("--length", type=int, default=30, help="steps per sequence, burn-in included")
+    p.add_argument("--burn-in", type=int, default=10)
     p.add_argument("--hidden", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--eta", type=float, default=0.9, help="R2D2's priority mix")
     p.add_argument("--alpha", type=float, default=0.6)
     p.add_argument("--beta", type=float, default=0.4)
     p.add_argument("--updates", type=int, default=1, help="updates per step of all envs")
-    p.add_argument("--target-update", type=int, default=250, help="updates between syncs")
+    p.add_argument("--target-update", type=int, default=500, help="updates between syncs")
     p.add_argument("--eps-decay-steps", type=int, default=30_000)
-    p.add_argument("--eval-every", type=int, default=10_000)
+    p.add_argument("--eval-every", type=int, default=5_000)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--target", type=float, default=475.0)
     p.add_argument("--seed", type=int, default=0)
@@ -91,7 +95,18 @@ def make_env(seed: int) -> gym.Env:
 
 
 def hide(obs: np.ndarray) -> np.ndarray:
-    return np.asarray(obs, dtype=np.float32)[..., VISIBLE]
+    """What the agent sees of a CartPole observation: position and angle, scaled."""
+    return np.asarray(obs, dtype=np.float32)[..., VISIBLE] / SCALE
+
+
+def net_input(obs: Any, prev_act: Any) -> torch.Tensor:
+    """The network's input: the observation and the previous action, one-hot (zeros
+    before an episode's first action), as R2D2 feeds it."""
+    obs = torch.as_tensor(obs, dtype=torch.float32)
+    prev = torch.as_tensor(prev_act, dtype=torch.int64)
+    onehot = nn.functional.one_hot(prev.clamp(min=0), 2).to(torch.float32)
+    onehot = onehot * (prev >= 0).unsqueeze(-1)
+    return torch.cat([obs, onehot], dim=-1)
 
 
 class Actors:
@@ -102,20 +117,22 @@ class Actors:
         self.obs = np.stack([hide(env.reset(seed=seed + i)[0]) for i, env in enumerate(self.envs)])
         self.q, self.buffer = q, buffer
         self.state = torch.zeros(1, n, q.hidden)
+        self.prev_act = np.full(n, -1)  # -1: no action yet in this episode
         self.rng = np.random.default_rng(seed)
         self.returns = np.zeros(n)
         self.finished: list[float] = []
 
     @torch.no_grad()
     def step(self, eps: float) -> None:
-        qs, self.state = self.q(torch.as_tensor(self.obs)[:, None], self.state)
+        qs, self.state = self.q(net_input(self.obs, self.prev_act)[:, None], self.state)
         act = qs[:, 0].argmax(dim=1).numpy()
         explore = self.rng.random(len(self.envs)) < eps
         act = np.where(explore, self.rng.integers(0, 2, len(self.envs)), act)
+        taken = act.copy()
         rows = {k: [] for k in ("obs_next", "rew", "terminated", "truncated")}
         reset_obs = self.obs.copy()
         for i, env in enumerate(self.envs):
-            obs, rew, term, trunc, _ = env.step(int(act[i]))
+            obs, rew, term, trunc, _ = env.step(int(taken[i]))
             rows["obs_next"].append(hide(obs))
             rows["rew"].append(float(rew))
             rows["terminated"].append(bool(term))
@@ -126,12 +143,13 @@ class Actors:
                 self.returns[i] = 0.0
                 reset_obs[i] = hide(env.reset()[0])
                 self.state[:, i] = 0.0  # a new episode starts from a fresh state
+                act[i] = -1
             else:
                 reset_obs[i] = hide(obs)
         self.buffer.add(
             Batch(
                 obs=self.obs,
-                act=act,
+                act=taken,
                 rew=np.array(rows["rew"]),
                 terminated=np.array(rows["terminated"]),
                 truncated=np.array(rows["truncated"]),
@@ -139,6 +157,7 @@ class Actors:
             )
         )
         self.obs = reset_obs
+        self.prev_act = act
 
 
 class Learner:
@@ -158,9 +177,11 @@ class Learner:
         # Inputs o_0 .. o_L: the sequence's observations, then the last step's obs_next. Where
         # an episode ends inside the sequence, obs_next of that step is its true final
         # observation, which is the input the bootstrap needs at the next position.
-        obs = torch.as_tensor(seq.obs, dtype=torch.float32)
-        inputs = torch.cat([obs[:, :1], torch.as_tensor(seq.obs_next, dtype=torch.float32)], 1)
+        obs = np.concatenate([seq.obs[:, :1], seq.obs_next], axis=1)
         act = torch.as_tensor(seq.act, dtype=torch.int64)
+        # The previous action of step 0 is unknown here (-1), as at an episode start.
+        prev = np.concatenate([np.full((len(starts), 1), -1), seq.act], axis=1)
+        inputs = net_input(obs, prev)
         rew = torch.as_tensor(seq.rew, dtype=torch.float32)
         live = torch.as_tensor(~seq.terminated, dtype=torch.float32)
         train = torch.as_tensor(seq.mask & ~seq.burn_in, dtype=torch.float32)
@@ -202,10 +223,11 @@ def evaluate(q: RecurrentQ, episodes: int, seed: int) -> float:
     for k in range(episodes):
         env = make_env(seed + k)
         obs, _ = env.reset(seed=seed + k)
-        state, done, ret = None, False, 0.0
+        state, done, ret, prev = None, False, 0.0, -1
         while not done:
-            qs, state = q(torch.as_tensor(hide(obs))[None, None], state)
-            obs, rew, term, trunc, _ = env.step(int(qs[0, 0].argmax()))
+            qs, state = q(net_input(hide(obs)[None], [prev])[:, None], state)
+            prev = int(qs[0, 0].argmax())
+            obs, rew, term, trunc, _ = env.step(prev)
             ret += float(rew)
             done = term or trunc
         total += ret
@@ -216,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)  # small networks: threads cost more than they give
-    q = RecurrentQ(len(VISIBLE), 2, args.hidden)
+    q = RecurrentQ(len(VISIBLE) + 2, 2, args.hidden)
     buffer = PrioritizedVectorReplayBuffer(
         args.buffer_size, args.envs, alpha=args.alpha, beta=args.beta, random_seed=args.seed
     )
@@ -250,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
                 break
     elapsed = time.perf_counter() - start
     print(f"best eval return {best:.1f} after {steps} steps in {elapsed:.0f} s")
+    if best >= args.target:  # confirm on episodes it has not been evaluated on
+        confirm = evaluate(q, 2 * args.eval_episodes, seed=99_000)
+        print(f"confirmation: eval return {confirm:.1f} over {2 * args.eval_episodes} episodes")
     return 0
 
 

@@ -41,7 +41,7 @@ def test_tiny_run_prints_progress(capsys: pytest.CaptureFixture[str]) -> None:
 def test_the_agent_sees_no_velocities() -> None:
     drqn = load_example()
     full = np.array([0.1, 2.0, -0.05, -3.0], dtype=np.float32)
-    np.testing.assert_array_equal(drqn.hide(full), full[[0, 2]])
+    np.testing.assert_allclose(drqn.hide(full), full[[0, 2]] / drqn.SCALE)
 
 
 def test_update_sets_sequence_priorities_at_the_starts() -> None:
@@ -50,7 +50,7 @@ def test_update_sets_sequence_priorities_at_the_starts() -> None:
     drqn = load_example()
     args = drqn.parse_args(["--envs", "2", "--batch-size", "8", "--length", "6", "--burn-in", "2"])
     torch.manual_seed(0)
-    q = drqn.RecurrentQ(2, 2, 8)
+    q = drqn.RecurrentQ(4, 2, 8)
     buffer = drqn.PrioritizedVectorReplayBuffer(200, 2, alpha=1.0, beta=0.4)
     actors = drqn.Actors(2, q, buffer, seed=3)
     for _ in range(60):
