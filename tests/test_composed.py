@@ -233,3 +233,20 @@ def test_end_episodes_of_a_cached_buffer_commits_them() -> None:
     assert committed.tolist() == [1] and len(buf.main_buffer) == 2
     assert buf.main_buffer[:].act.tolist() == [100, 101] and buf.truncated[1]
     assert len(buf.cached_buffers[1]) == 0 and len(buf.cached_buffers[0]) == 2
+
+
+def test_a_spec_subclass_does_not_take_over_its_parents_kind() -> None:
+    from replaybuf.sampling import Uniform, sampler_spec
+    from replaybuf.sampling.base import SamplerSpec
+
+    class Tweaked(Uniform):  # inherits kind "uniform"
+        pass
+
+    assert type(sampler_spec("uniform", {})) is Uniform
+    with pytest.raises(TypeError, match="claims the kind 'uniform'"):
+
+        class Impostor(SamplerSpec):
+            kind = "uniform"
+
+    assert type(sampler_spec("uniform", {})) is Uniform
+    assert Tweaked().kind == "uniform"

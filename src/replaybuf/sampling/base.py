@@ -249,8 +249,21 @@ class _Spec:
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        if cls.kind:
-            cls._kinds[cls.kind] = cls
+        # Only a class that names its own kind registers: a subclass that inherits
+        # ``kind`` must not take over its parent's entry (files would load as it).
+        kind = cls.__dict__.get("kind", "")
+        if not kind:
+            return
+        known = cls._kinds.get(kind)
+        if known is not None and (known.__module__, known.__qualname__) != (
+            cls.__module__,
+            cls.__qualname__,
+        ):
+            raise TypeError(
+                f"{cls.__qualname__} claims the kind {kind!r} of {known.__module__}."
+                f"{known.__qualname__}: a kind names one spec class in files"
+            )
+        cls._kinds[kind] = cls
 
     def settings(self) -> dict[str, Any]:
         """The settings a file records: every field not marked ``persist=False``."""
