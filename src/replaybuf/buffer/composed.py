@@ -827,8 +827,9 @@ class ComposedReplayBuffer:
         device: str | None = None,
         compute_reward_fn: Any = None,
         max_bytes: int | None = None,
+        drop_unknown: bool = False,
     ) -> Any:
-        """Load a buffer saved by :meth:`save_hdf5`; adding continues where it stopped.
+        """Load a buffer saved by :meth:`save_hdf5` or by Tianshou's; adding continues from there.
 
         Raises :class:`~replaybuf.BufferFileError` for a missing, damaged or
         foreign file. ``device`` is accepted for compatibility and ignored
@@ -836,10 +837,23 @@ class ComposedReplayBuffer:
         code, so the file does not hold it: pass it as ``compute_reward_fn``.
         ``max_bytes`` bounds the memory the file's columns may claim (default:
         this machine's physical memory), checked before anything is read.
+
+        A file written by Tianshou 2.0.1's ``save_hdf5`` is recognised by its
+        layout and read without running any of its pickles (README, "Migrating
+        files from Tianshou"): the face is chosen by the file (``cls`` must be
+        it or a base of it). A key holding something outside the allow-list
+        is a :class:`~replaybuf.BufferFileError` naming it; ``drop_unknown=True``
+        drops such keys instead (it does nothing for replaybuf's own files).
         """
         from replaybuf.io import hdf5
 
-        return hdf5.load(cls, path, compute_reward_fn=compute_reward_fn, max_bytes=max_bytes)
+        return hdf5.load(
+            cls,
+            path,
+            compute_reward_fn=compute_reward_fn,
+            max_bytes=max_bytes,
+            drop_unknown=drop_unknown,
+        )
 
     # -- lanes as buffers -----------------------------------------------------------------------
 

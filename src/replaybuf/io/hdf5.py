@@ -32,6 +32,9 @@ Format 2 is format 3 without "json" columns (it is read as such). Format 1
 the sampler settings and maximum priorities among the ``/config`` attributes
 and the priorities in ``/extra/priorities``, and no header; it is still read.
 
+Files written by Tianshou's ``save_hdf5`` (no header, no marker) are recognised
+by their layout and read by :mod:`replaybuf.io.tianshou_files`.
+
 Loading runs no code from the file and never half-loads: the path must be a
 regular file; the header's checksum must hold; the whole structure is
 inventoried and checked (links, external or virtual storage, dtypes,
@@ -53,7 +56,7 @@ import numpy as np
 
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError
-from replaybuf.io import plain
+from replaybuf.io import plain, tianshou_files
 from replaybuf.io.atomic import replace_atomically
 from replaybuf.io.registry import buffer_class
 from replaybuf.io.safety import SEAL_BYTES, Entry, check_seal, inventory, plain_attr, seal
@@ -261,11 +264,14 @@ def load(
     path: str | os.PathLike[str],
     compute_reward_fn: Any = None,
     max_bytes: int | None = None,
+    drop_unknown: bool = False,
 ) -> ComposedReplayBuffer:
-    """Read a buffer written by :func:`save`; raise :class:`BufferFileError` for anything else.
+    """Read a buffer written by :func:`save`, or by Tianshou's ``save_hdf5``
+    (:mod:`replaybuf.io.tianshou_files`); raise :class:`BufferFileError` for anything else.
 
     ``max_bytes`` bounds the memory the file's columns may claim (default:
-    this machine's physical memory).
+    this machine's physical memory). ``drop_unknown`` (Tianshou's files only)
+    drops the keys that hold values outside the allow-list instead of refusing.
     """
     target = os.fspath(path)
     _check_regular(target)
@@ -279,7 +285,15 @@ def load(
         raise BufferFileError(f"{target} is not a readable HDF5 file ({exc})") from None
     with f:
         try:
-            file_cls, config, state = _read(cls, f, target, compute_reward_fn, max_bytes, sealed)
+            if not sealed and tianshou_files.looks_like_tianshou(f):
+                budget = _memory_limit() if max_bytes is None else max_bytes
+                file_cls, config, state = tianshou_files.read(
+                    cls, f, compute_reward_fn, budget, drop_unknown
+                )
+            else:
+                file_cls, config, state = _read(
+                    cls, f, target, compute_reward_fn, max_bytes, sealed
+                )
         except BufferFileError as exc:
             raise BufferFileError(f"{target}: {exc}") from None
         except (KeyError, OSError, ValueError, TypeError, RuntimeError, AttributeError) as exc:

@@ -1,0 +1,382 @@
+"""Files written by Tianshou 2.0.1's ``save_hdf5`` load into replaybuf buffers, running nothing.
+
+Two sources: buffers the real reference builds and saves in this run (``tianshou``
+extra; :func:`build` in ``tests/data/make_tianshou_fixtures.py``), and the files that
+script committed under ``tests/data/tianshou_2.0.1`` with its ``expected.json``
+(checked without Tianshou). Hostile files are those fixtures with a pickle replaced.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import os
+import pickle
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+
+from replaybuf import (
+    Batch,
+    BufferFileError,
+    ComposedReplayBuffer,
+    PrioritizedReplayBuffer,
+    ReplayBuffer,
+)
+
+DATA = Path(__file__).parent / "data"
+FIXTURES = DATA / "tianshou_2.0.1"
+EXPECTED: dict[str, Any] = json.loads((FIXTURES / "expected.json").read_text())
+FACES = {
+    "plain": "ReplayBuffer",
+    "vector": "VectorReplayBuffer",
+    "prioritized": "PrioritizedReplayBuffer",
+    "prioritized_vector": "PrioritizedVectorReplayBuffer",
+    "cached": "CachedReplayBuffer",
+    "her": "HERReplayBuffer",
+    "her_vector": "HERVectorReplayBuffer",
+}
+
+
+def _maker() -> Any:
+    name = "make_tianshou_fixtures"
+    if name not in sys.modules:  # registered, so that the reference can pickle her_reward
+        spec = importlib.util.spec_from_file_location(name, DATA / f"{name}.py")
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+maker = _maker()
+
+
+def _load(path: Path, cls: Any = ComposedReplayBuffer, **kwargs: Any) -> Any:
+    return cls.load_hdf5(str(path), compute_reward_fn=maker.her_reward, **kwargs)
+
+
+def describe(buf: Any) -> dict[str, Any]:
+    """What a replaybuf buffer holds, in the form of the fixture script's ``describe``."""
+    state = buf.state_dict()
+    lanes, rng = state["lanes"], state["rng"]
+    out: dict[str, Any] = {
+        "len": len(buf),
+        "lanes": [
+            {
+                **{
+                    k: int(lanes[k][j])
+                    for k in ("capacity", "cursor", "lengths", "last", "ep_len", "ep_start")
+                },
+                "ep_return": float(lanes["ep_return"][j]),
+            }
+            for j in range(len(lanes["capacity"]))
+        ],
+        "data": maker.flat(state["data"], maker.stored_rows(lanes["capacity"], lanes["lengths"])),
+        "rng": [
+            [
+                hashlib.sha256(rng["keys"][g].astype("<u4").tobytes()).hexdigest(),
+                int(rng["pos"][g]),
+                int(rng["gauss"][g, 0]),
+                float(rng["gauss"][g, 1]),
+            ]
+            for g in range(len(rng["pos"]))
+        ],
+    }
+    if "priorities" in state["sampler"]:
+        sampler = state["sampler"]
+        out["sampler"] = {
+            "priorities": sampler["priorities"].tolist(),
+            **{k: float(sampler[k]) for k in ("beta", "max_prio", "min_prio")},
+        }
+    return out
+
+
+# -- files the reference writes in this run -----------------------------------------------------
+
+
+@pytest.fixture
+def reference() -> dict[str, Any]:
+    pytest.importorskip("tianshou", reason="needs the reference: pip install -e '.[tianshou]'")
+    buffers: dict[str, Any] = maker.build()
+    return buffers
+
+
+@pytest.mark.parametrize("kind", sorted(FACES))
+def test_reference_file_loads_with_its_whole_state(
+    reference: dict[str, Any], kind: str, tmp_path: Path
+) -> None:
+    ref = reference[kind]
+    ref.save_hdf5(str(tmp_path / "ref.h5"))
+    buf = _load(tmp_path / "ref.h5")
+    assert type(buf).__name__ == FACES[kind]
+    assert describe(buf) == maker.describe(ref)
+
+
+@pytest.mark.parametrize("kind", ["plain", "vector", "cached"])
+def test_loaded_buffer_goes_on_as_the_reference_does(
+    reference: dict[str, Any], kind: str, tmp_path: Path
+) -> None:
+    import tianshou.data as ts
+
+    ref = reference[kind]
+    ref.save_hdf5(str(tmp_path / "ref.h5"))
+    buf = _load(tmp_path / "ref.h5")
+    rng = np.random.RandomState(3)
+    for t in range(20, 29):  # adds through episode ends and wrap-arounds
+        step = maker._step(t, 1 if kind == "plain" else 2, rng)
+        if kind == "plain":
+            step = maker._row(step)
+            got, want = buf.add(Batch(step)), ref.add(ts.Batch(step))
+        else:
+            ids = np.arange(2)
+            got, want = buf.add(Batch(step), buffer_ids=ids), ref.add(ts.Batch(step), ids)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, w)
+        np.testing.assert_array_equal(buf.sample_indices(7), ref.sample_indices(7))
+    assert describe(buf) == maker.describe(ref)
+
+
+def test_loaded_priorities_update_as_the_reference_does(
+    reference: dict[str, Any], tmp_path: Path
+) -> None:
+    ref = reference["prioritized_vector"]
+    ref.save_hdf5(str(tmp_path / "ref.h5"))
+    buf = _load(tmp_path / "ref.h5")
+    index, td = np.array([0, 2, 9, 16]), np.array([9.0, 0.01, 3.0, 0.5])
+    buf.update_weight(index, td)
+    ref.update_weight(index, td)
+    assert describe(buf)["sampler"] == maker.describe(ref)["sampler"]
+    np.testing.assert_array_equal(buf.weight[index], ref.weight[index])
+
+
+def test_loaded_her_buffer_relabels_with_the_reward_function(
+    reference: dict[str, Any], tmp_path: Path
+) -> None:
+    reference["her"].save_hdf5(str(tmp_path / "her.h5"))
+    buf = _load(tmp_path / "her.h5")
+    batch, _ = buf.sample(32)
+    relabelled = (batch.obs.desired_goal != 3.0).any(axis=1)  # every stored goal is 3.0
+    assert relabelled.any()
+    want = maker.her_reward(batch.obs_next.achieved_goal, batch.obs.desired_goal)
+    np.testing.assert_array_equal(batch.rew[relabelled], want[relabelled])
+    assert (batch.rew[~relabelled] == -1.0).all()
+
+
+def test_tianshou_face_loads_as_the_tianshou_face(tmp_path: Path) -> None:
+    ts = pytest.importorskip("tianshou.data", reason="needs the tianshou extra")
+    from replaybuf import tianshou as rts
+
+    buf = rts.VectorReplayBuffer.load_hdf5(str(FIXTURES / "vector.h5"))
+    assert type(buf) is rts.VectorReplayBuffer
+    assert isinstance(buf, ts.ReplayBufferManager)
+    assert describe(buf) == EXPECTED["vector"]
+
+
+# -- committed fixtures (no Tianshou needed) ----------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", sorted(EXPECTED))
+def test_committed_reference_file_loads(kind: str) -> None:
+    buf = _load(FIXTURES / f"{kind}.h5")
+    assert type(buf).__name__ == FACES[kind]
+    assert describe(buf) == EXPECTED[kind]
+
+
+def test_face_must_fit_the_file() -> None:
+    assert type(_load(FIXTURES / "vector.h5", ReplayBuffer)).__name__ == "VectorReplayBuffer"
+    with pytest.raises(BufferFileError, match="VectorReplayBuffer, which is not a Prioritized"):
+        _load(FIXTURES / "vector.h5", PrioritizedReplayBuffer)
+
+
+def test_her_file_without_the_reward_function_loads_but_cannot_relabel() -> None:
+    buf = ComposedReplayBuffer.load_hdf5(str(FIXTURES / "her.h5"))
+    assert len(buf) == EXPECTED["her"]["len"]
+    with pytest.raises(Exception, match="compute_reward_fn"):
+        buf.sample(4)
+
+
+# -- hostile and damaged files ------------------------------------------------------------------
+
+
+class WritesMarker:
+    """Unpickling this (``pickle.loads``) writes the file named in its state."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        Path(state["path"]).write_text("ran")
+
+
+class _System:
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __reduce__(self) -> Any:
+        return (os.system, (f"touch {self.path}",))
+
+
+class _Exec:
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __reduce__(self) -> Any:
+        return (exec, (f"open({self.path!r}, 'w').write('ran')",))
+
+
+def _payloads(marker: Path) -> dict[str, bytes]:
+    rs = np.random.RandomState(1).get_state(legacy=False)
+    smuggled = {**rs, "gauss": _System(str(marker))}  # inside an allowed structure
+    return {
+        "os.system": pickle.dumps(_System(str(marker))),
+        "exec": pickle.dumps(_Exec(str(marker)), protocol=0),
+        "setstate": pickle.dumps(WritesMarker(str(marker))),
+        "smuggled": pickle.dumps(smuggled),
+    }
+
+
+def _with_dataset(src: Path, dst: Path, key: str, payload: bytes, kind: str) -> Path:
+    shutil.copyfile(src, dst)
+    with h5py.File(dst, "r+") as f:
+        if key in f:
+            del f[key]
+        ds = f.create_dataset(key, data=np.frombuffer(payload, dtype=np.int8))
+        ds.attrs["__data_type__"] = kind
+    return dst
+
+
+@pytest.mark.parametrize("payload", ["os.system", "exec", "setstate", "smuggled"])
+def test_hostile_generator_pickle_never_runs(payload: str, tmp_path: Path) -> None:
+    marker = tmp_path / "marker"
+    path = _with_dataset(
+        FIXTURES / "plain.h5", tmp_path / "f.h5", "_random_state",
+        _payloads(marker)[payload], "RandomState",
+    )  # fmt: skip
+    with pytest.raises(BufferFileError, match=r"'_random_state.*outside replaybuf's allow-list"):
+        _load(path)
+    assert not marker.exists()
+    buf = _load(path, drop_unknown=True)  # dropped: the generator starts from its seed
+    assert not marker.exists()
+    default = np.random.RandomState(42).get_state(legacy=True)
+    np.testing.assert_array_equal(buf.state_dict()["rng"]["keys"][0], default[1])
+    want = {k: v for k, v in EXPECTED["plain"].items() if k != "rng"}
+    assert {k: v for k, v in describe(buf).items() if k != "rng"} == want
+
+
+def test_hostile_priority_tree_never_runs(tmp_path: Path) -> None:
+    marker = tmp_path / "marker"
+    path = _with_dataset(
+        FIXTURES / "prioritized_vector.h5", tmp_path / "f.h5", "weight",
+        _payloads(marker)["os.system"], "SegmentTree",
+    )  # fmt: skip
+    with pytest.raises(BufferFileError, match="'weight'"):
+        _load(path)
+    buf = _load(path, drop_unknown=True)
+    assert not marker.exists()
+    want = EXPECTED["prioritized_vector"]["sampler"]
+    stored = buf.state_dict()["lanes"]["lengths"]
+    prio = np.asarray(describe(buf)["sampler"]["priorities"])
+    assert prio[: stored[0]].tolist() == [want["max_prio"] ** 0.7] * int(stored[0])
+    assert (prio[stored[0] : 8] == 0).all()
+
+
+def test_hostile_object_column_never_runs(tmp_path: Path) -> None:
+    marker = tmp_path / "marker"
+    column = np.array([WritesMarker(str(marker))] * 10, dtype=object)
+    path = _with_dataset(
+        FIXTURES / "plain.h5", tmp_path / "f.h5", "_meta/info/env",
+        pickle.dumps(column), "pickled_ndarray",
+    )  # fmt: skip
+    with pytest.raises(BufferFileError, match="'_meta/info/env"):
+        _load(path)
+    buf = _load(path, drop_unknown=True)
+    assert not marker.exists()
+    assert "env" not in buf.state_dict()["data"]["info"]
+    assert describe(buf) == EXPECTED["plain"]
+
+
+def test_hostile_sub_buffers_never_run(tmp_path: Path) -> None:
+    marker = tmp_path / "marker"
+    evil = pickle.dumps(np.array([_System(str(marker)), _System(str(marker))], dtype=object))
+    path = _with_dataset(FIXTURES / "vector.h5", tmp_path / "f.h5", "buffers", evil, "x")
+    for drop in (False, True):
+        with pytest.raises(BufferFileError, match=r"'buffers\[0\]' is a Foreign, not a sub-buffer"):
+            _load(path, drop_unknown=drop)
+    assert not marker.exists()
+
+
+def test_hostile_parts_of_a_sub_buffer(reference: dict[str, Any], tmp_path: Path) -> None:
+    import tianshou.data as ts
+
+    marker = tmp_path / "marker"
+    ref = reference["vector"]
+    want = maker.describe(ref)
+    # Its copy of the data is not read: dropped on request. A pointer field is needed.
+    objects = np.array([WritesMarker(str(marker))] * 10, dtype=object)
+    ref.buffers[0].__dict__["_meta"] = ts.Batch(env=objects)
+    ref.save_hdf5(str(tmp_path / "meta.h5"))
+    with pytest.raises(BufferFileError, match=r"'buffers\[0\]._meta.env\[0\]'"):
+        _load(tmp_path / "meta.h5")
+    assert describe(_load(tmp_path / "meta.h5", drop_unknown=True)) == want
+    ref.buffers[1].__dict__["_size"] = _System(str(marker))
+    ref.save_hdf5(str(tmp_path / "size.h5"))
+    with pytest.raises(BufferFileError, match=r"'buffers\[1\]._size'.*cannot be dropped"):
+        _load(tmp_path / "size.h5", drop_unknown=True)
+    assert not marker.exists()
+
+
+def test_unknown_keys_are_refused_or_dropped(tmp_path: Path) -> None:
+    path = tmp_path / "f.h5"
+    shutil.copyfile(FIXTURES / "plain.h5", path)
+    with h5py.File(path, "r+") as f:
+        f.attrs["my_setting"] = 3
+    with pytest.raises(BufferFileError, match="'@my_setting'"):
+        _load(path)
+    assert describe(_load(path, drop_unknown=True)) == EXPECTED["plain"]
+
+
+@pytest.mark.parametrize(
+    "damage",
+    ["truncated", "garbage", "trailing", "empty", "inst"],
+)
+def test_damaged_pickles_are_refused_even_when_dropping(damage: str, tmp_path: Path) -> None:
+    with h5py.File(FIXTURES / "plain.h5") as f:
+        raw = f["_random_state"][()].tobytes()
+    bad = {
+        "truncated": raw[: len(raw) // 2],
+        "garbage": bytes(np.random.RandomState(0).randint(0, 256, 300, dtype=np.uint8)),
+        "trailing": raw + b"\x00junk",
+        "empty": b"",
+        "inst": b"(S'touch x'\nios\nsystem\n.",  # protocol 0's INST: a class call
+    }[damage]
+    path = _with_dataset(FIXTURES / "plain.h5", tmp_path / "f.h5", "_random_state", bad, "x")
+    for drop in (False, True):
+        with pytest.raises(BufferFileError, match="'_random_state'"):
+            _load(path, drop_unknown=drop)
+
+
+def test_reference_files_load_without_any_unpickler(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(*args: Any, **kwargs: Any) -> Any:
+        raise AssertionError("an unpickler ran")
+
+    for name in ("loads", "load", "Unpickler", "_Unpickler", "_loads", "_load"):
+        monkeypatch.setattr(pickle, name, refuse, raising=False)
+    for kind in EXPECTED:
+        assert describe(_load(FIXTURES / f"{kind}.h5")) == EXPECTED[kind]
+
+
+def test_external_links_are_refused_in_reference_files(tmp_path: Path) -> None:
+    path = tmp_path / "f.h5"
+    shutil.copyfile(FIXTURES / "plain.h5", path)
+    with h5py.File(path, "r+") as f:
+        del f["_meta/rew"]
+        f["_meta/rew"] = h5py.ExternalLink("/etc/passwd", "/x")
+    with pytest.raises(BufferFileError, match="ExternalLink"):
+        _load(path)
