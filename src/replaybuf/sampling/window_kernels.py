@@ -15,6 +15,16 @@ from numba import njit
 from replaybuf.core.kernels import LAST, LENGTH, _lane_of
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _lane_window(slot: int, edges: np.ndarray, table: np.ndarray) -> tuple[int, int, int, int]:
+    """``(slot, lane start, lane length, newest slot)``: what a walk forward from ``slot`` needs;
+    the next step from ``i`` is ``(i - start + 1) % length + start``."""
+    i = slot % edges[-1]
+    j = _lane_of(i, edges)
+    start = edges[j]
+    return i, start, max(1, table[j, LENGTH]), start + table[j, LAST]
+
+
 @njit(cache=True, nogil=True)
 def nstep_scalar(
     index: np.ndarray,
@@ -37,13 +47,8 @@ def nstep_scalar(
     that step is a termination. Episode ends are read from ``terminated`` and
     ``truncated`` (whose OR is ``done``), the rows the sampled batch reads next.
     """
-    total = edges[-1]
     for k in range(index.shape[0]):
-        i = index[k] % total
-        j = _lane_of(i, edges)
-        start = edges[j]
-        n = max(1, table[j, LENGTH])
-        newest = start + table[j, LAST]
+        i, start, n, newest = _lane_window(index[k], edges, table)
         acc = 0.0
         g = 1.0
         for s in range(n_step):
@@ -77,13 +82,8 @@ def nstep_windows(
     past its end) and ``coef[k, i]`` its discount ``gamma**i`` (0 past the end),
     so the return is ``sum_i coef[k, i] * rew[slots[k, i]]``.
     """
-    total = edges[-1]
     for k in range(index.shape[0]):
-        i = index[k] % total
-        j = _lane_of(i, edges)
-        start = edges[j]
-        n = max(1, table[j, LENGTH])
-        newest = start + table[j, LAST]
+        i, start, n, newest = _lane_window(index[k], edges, table)
         g = 1.0
         ended = False
         for s in range(n_step):
@@ -116,13 +116,8 @@ def sequence_slots(
     ``mask[k, s]`` says whether step ``s`` is real; past the episode's end (or
     the lane's newest transition) the last real slot is repeated, unmasked.
     """
-    total = edges[-1]
     for k in range(starts.shape[0]):
-        i = starts[k] % total
-        j = _lane_of(i, edges)
-        start = edges[j]
-        n = max(1, table[j, LENGTH])
-        newest = start + table[j, LAST]
+        i, start, n, newest = _lane_window(starts[k], edges, table)
         real = True
         for s in range(length):
             slots[k, s] = i
@@ -142,14 +137,9 @@ def steps_left(
     done: np.ndarray,
 ) -> np.ndarray:
     """Stored steps of its episode from each index on (itself included), counted up to ``cap``."""
-    total = edges[-1]
     out = np.empty(index.shape[0], dtype=np.int64)
     for k in range(index.shape[0]):
-        i = index[k] % total
-        j = _lane_of(i, edges)
-        start = edges[j]
-        n = max(1, table[j, LENGTH])
-        newest = start + table[j, LAST]
+        i, start, n, newest = _lane_window(index[k], edges, table)
         count = 1
         while count < cap and not (done[i] or i == newest):
             i = (i - start + 1) % n + start
