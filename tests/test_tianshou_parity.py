@@ -277,3 +277,31 @@ def test_prioritized_and_her_managers_are_exported() -> None:
     manager = PrioritizedReplayBufferManager(lanes)
     assert isinstance(manager, PrioritizedReplayBuffer) and manager.buffer_num == 2
     assert HERReplayBufferManager.__mro__[1].__name__ == "HERReplayBuffer"
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_hasnull_reads_the_stored_rows_as_buf_slice_would(seed: int) -> None:
+    # hasnull scans the stored columns in place; buf[:] (the reference's definition)
+    # repeats stored values only, so both must agree: wrap-around, lanes, stacks,
+    # rebuilt obs_next, NaN in floats and None/NaN in object columns, overwritten nulls.
+    rng = np.random.default_rng(seed)
+    lanes, cap = int(rng.integers(1, 4)), int(rng.integers(2, 7))
+    stack = int(rng.integers(1, 3))
+    buf = VectorReplayBuffer(
+        lanes * cap, lanes, stack_num=stack, ignore_obs_next=bool(rng.integers(2))
+    )
+    for _ in range(int(rng.integers(1, 3 * cap))):
+        obs = rng.random((lanes, 2))
+        obs[rng.random((lanes, 2)) < 0.03] = np.nan
+        tag = np.array([None if rng.random() < 0.03 else 1.0 for _ in range(lanes)], object)
+        buf.add(
+            Batch(
+                obs=obs,
+                act=np.zeros(lanes, int),
+                rew=np.ones(lanes),
+                terminated=rng.random(lanes) < 0.2,
+                truncated=np.zeros(lanes, bool),
+                info={"tag": tag},
+            )
+        )
+    assert buf.hasnull() == buf[:].hasnull()

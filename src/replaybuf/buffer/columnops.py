@@ -30,9 +30,27 @@ def isnull(buf: ComposedReplayBuffer) -> Batch:
 
 
 def hasnull(buf: ComposedReplayBuffer) -> bool:
-    """Whether any stored transition holds a null."""
+    """Whether any stored transition holds a null.
+
+    Read from the stored columns' rows in place: ``buf[:]`` (what the reference
+    tests) only repeats stored values (stacks, rebuilt ``obs_next``), so its
+    nulls are the stored rows' nulls, and nothing is copied. Tianshou's
+    Collector calls this after every ``collect``.
+    """
     with buf._lock:
-        return buf[:].hasnull() if len(buf) else False
+        ranges = buf._lanes.stored_ranges()
+        for _, column in buf._storage.leaves():
+            kind = column.dtype.kind
+            if kind not in "fcmMO":
+                continue  # integers, bools, strings: never null
+            for lo, hi in ranges:
+                rows = column[lo:hi]
+                if kind == "f":
+                    if rows.size and np.isnan(rows.min()):  # min propagates NaN, never makes one
+                        return True
+                elif Batch(x=rows).hasnull():
+                    return True
+        return False
 
 
 def _raw_rows(tree: dict[str, Any], slots: np.ndarray) -> dict[str, Any]:
