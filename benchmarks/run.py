@@ -42,6 +42,7 @@ WORKLOAD_NAMES = (
     "vec_sample",
     "prio",
     "framestack",
+    "framestack_small",
     "hdf5",
     "memory",
     "scaling",

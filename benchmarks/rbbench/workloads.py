@@ -35,6 +35,7 @@ class Params:
     alpha: float = 0.6
     beta: float = 0.4
     frame_capacity: int = 100_000
+    small_frame_capacity: int = 3_000
     frame_batch: int = 32
     stack: int = 4
     hdf5_capacity: int = 1_000_000
@@ -344,6 +345,31 @@ def wl_framestack(ctx: Context) -> list[Section]:
     ]
 
 
+def wl_framestack_small(ctx: Context) -> list[Section]:
+    """7b. The frame-stack sample from a buffer of a few thousand frames (in cache)."""
+    p = ctx.params
+    frames = make_frames(p.small_frame_capacity)
+    bufs = ctx.build_all(
+        lambda lib: lib.build_frames(frames, p.stack),
+        f"small frame-stack buffer ({p.small_frame_capacity:,} frames)",
+    )
+    cells = run_rounds(
+        _cases(ctx, bufs, lambda lib, b: lib.case_frames(b, p.frame_batch)), ctx.timing, ctx.log
+    )
+    del bufs
+    return [
+        Section(
+            "framestack_small",
+            f"7b. Frame-stack-{p.stack} sample of {p.frame_batch}, {p.small_frame_capacity:,} "
+            "frames",
+            f"As workload 7, from a full buffer of only {p.small_frame_capacity:,} frames "
+            f"(about {p.small_frame_capacity * 84 * 84 / 2**20:.0f} MiB, mostly in the CPU's "
+            "caches), so that per-call overhead rather than memory bandwidth is measured.",
+            cells,
+        )
+    ]
+
+
 def wl_memory(ctx: Context) -> list[Section]:
     """9. Bytes per transition of the frame-stacked buffers."""
     p = ctx.params
@@ -648,6 +674,7 @@ WORKLOADS: tuple[Workload, ...] = (
     Workload("sequences", frozenset({"data"}), wl_sequences),
     Workload("epoch", frozenset({"data"}), wl_epoch),
     Workload("framestack", frozenset({"frames", "frames_bytes"}), wl_framestack),
+    Workload("framestack_small", frozenset({"frames", "frames_bytes"}), wl_framestack_small),
     Workload("memory", frozenset({"frames", "frames_bytes"}), wl_memory),
     Workload("scaling", frozenset(), wl_scaling),
 )
@@ -662,6 +689,7 @@ PRESENTATION = (
     "vec_sample",
     "prio",
     "framestack",
+    "framestack_small",
     "hdf5_save",
     "hdf5_load",
     "memory",
