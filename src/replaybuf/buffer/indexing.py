@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 
 from replaybuf.core.lanes import LaneState
+from replaybuf.core.lazy import kernels
 
 
 def resolve(lanes: LaneState, index: Any) -> Any:
@@ -41,15 +42,14 @@ def resolve(lanes: LaneState, index: Any) -> Any:
         return np.zeros(arr.shape, dtype=np.int64)
     if arr.dtype.kind not in "iu":
         raise IndexError(f"cannot index a buffer with dtype {arr.dtype}")
-    arr = arr.astype(np.int64)
-    arr[arr < 0] += bound
-    bad = (arr < 0) | (arr >= bound)
-    if not single:
-        bad |= ~lanes.is_stored(np.clip(arr, 0, maxsize - 1))
-    if bad.any():
-        first = np.asarray(index).reshape(-1)[np.flatnonzero(bad.reshape(-1))[0]]
+    if arr.dtype.kind == "u" and arr.max() > np.iinfo(np.int64).max:
+        raise IndexError(f"index {arr.max()} holds no transition (buffer has {len(lanes)})")
+    flat = np.ascontiguousarray(arr, dtype=np.int64).reshape(-1)
+    slots, bad = kernels().resolve_slots(flat, bound, single, lanes.edges, lanes.table)
+    if bad >= 0:
+        first = arr.reshape(-1)[bad]
         raise IndexError(f"index {first} holds no transition (buffer has {len(lanes)})")
-    return arr
+    return slots.reshape(arr.shape)
 
 
 def stored_sorted(lanes: LaneState) -> np.ndarray:

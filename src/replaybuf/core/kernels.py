@@ -338,3 +338,28 @@ def scatter_rows(column: np.ndarray, slots: np.ndarray, values: np.ndarray) -> N
     """
     for r in range(slots.shape[0]):
         column[slots[r]] = values[r]
+
+
+@njit(cache=True, nogil=True)
+def resolve_slots(
+    index: np.ndarray, bound: int, by_rank: bool, edges: np.ndarray, table: np.ndarray
+) -> tuple[np.ndarray, int]:
+    """Indices as slots, and the position of the first one that names no transition (-1).
+
+    Negative indices count from ``bound``. With ``by_rank`` (one lane) every index
+    below ``bound`` (the length) is stored; otherwise a slot is stored when it
+    lies within its lane's first ``length`` slots (lanes fill from their start).
+    """
+    out = np.empty(index.shape[0], dtype=np.int64)
+    for k in range(index.shape[0]):
+        i = index[k]
+        if i < 0:
+            i += bound
+        if i < 0 or i >= bound:
+            return out, k
+        if not by_rank:
+            j = _lane_of(i, edges)
+            if i - edges[j] >= table[j, LENGTH]:
+                return out, k
+        out[k] = i
+    return out, -1
