@@ -190,3 +190,30 @@ def _total_after(
             j >>= 1
             vals[np.searchsorted(nodes, j)] = s
     return vals[0]
+
+
+@njit(cache=True, nogil=True)
+def weights_at(
+    sums: np.ndarray, bound: int, slots: np.ndarray, beta: float, p_min: float, out: np.ndarray
+) -> int:
+    """Importance weights ``(p / m) ** -beta`` of ``slots`` (in range), as a draw gives them.
+
+    ``m`` is ``p_min`` when positive, else the smallest priority among ``slots``
+    (weights normalised to a maximum of 1). Returns the position of a slot
+    out of range, or -1.
+    """
+    n = slots.shape[0]
+    m = p_min
+    for k in range(n):
+        s = slots[k]
+        if s < 0 or s >= sums.shape[0] - bound:
+            return k
+        out[k] = sums[s + bound]
+    if not m > 0.0:
+        m = np.inf
+        for k in range(n):
+            m = min(m, out[k])
+    if m > 0.0 and m < np.inf:
+        for k in range(n):
+            out[k] = (out[k] / m) ** -beta
+    return -1

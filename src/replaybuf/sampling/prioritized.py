@@ -207,13 +207,21 @@ class PrioritizedSampler(Sampler):
         return indices
 
     def extras(self, slots: np.ndarray) -> dict[str, np.ndarray]:
-        p = self.weight[np.asarray(slots, dtype=np.int64)]
+        idx = np.asarray(slots, dtype=np.int64)
+        flat = np.ascontiguousarray(idx).reshape(-1)
+        tree = self.weight
+        # weight_norm: (p / p_min) ** -beta normalised by its batch maximum, so p_min
+        # cancels and the batch minimum stands in (p_min = 0 asks the kernel for it).
+        p_min = 0.0
         if not self.weight_norm:
-            return {"weight": self._weights(p)}
-        if np.size(p) == 0:
-            return {"weight": np.asarray(p, dtype=np.float64)}
-        # (p / p_min) ** -beta normalised by its batch maximum: p_min cancels.
-        return {"weight": (p / np.min(p)) ** (-self.beta)}
+            p_min = tree.min()
+            if not np.isfinite(p_min) or p_min <= 0:
+                tree[flat]  # out-of-range slots raise here, as below
+                return {"weight": np.ones(idx.shape)}
+        out = np.empty(flat.shape[0], dtype=np.float64)
+        if _prio().weights_at(tree._sum, tree._bound, flat, self.beta, p_min, out) >= 0:
+            tree[flat]  # raises the precise IndexError
+        return {"weight": out.reshape(idx.shape)}
 
     def weights_of(self, slots: np.ndarray) -> np.ndarray:
         return self.weight[slots]
