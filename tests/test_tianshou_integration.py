@@ -130,3 +130,31 @@ def test_dqn_learns_as_with_tianshous_buffers() -> None:
     assert prio_return >= 0.5 * ref_return and prio_return > 40
     priorities = prio.weight[prio.stored_indices()]
     assert priorities.min() < priorities.max()  # Tianshou's DQN fed TD errors back
+
+
+@pytest.mark.parametrize(
+    "name", ["ReplayBuffer", "VectorReplayBuffer", "PrioritizedVectorReplayBuffer"]
+)
+def test_saved_adapter_buffers_load_back_as_adapters(name: str, tmp_path: object) -> None:
+    cls = getattr(rt, name)
+    kwargs = {"alpha": 0.6, "beta": 0.4} if "Prioritized" in name else {}
+    buf = cls(20, **kwargs) if name == "ReplayBuffer" else cls(20, 2, **kwargs)
+    n = buf.buffer_num
+    for t in range(3):
+        buf.add(
+            ts.Batch(
+                obs=np.full((n, 2), t, dtype=np.float32),
+                act=np.zeros(n, int),
+                rew=np.ones(n),
+                terminated=np.zeros(n, bool),
+                truncated=np.zeros(n, bool),
+            ),
+            buffer_ids=list(range(n)),
+        )
+    path = str(tmp_path) + "/buf.h5"  # type: ignore[operator]
+    buf.save_hdf5(path)
+    loaded = cls.load_hdf5(path)
+    assert type(loaded) is cls and len(loaded) == 3 * n
+    assert isinstance(loaded.sample(2)[0], ts.Batch)
+    # The file holds the replaybuf class, which replaybuf itself loads too.
+    assert type(getattr(replaybuf, name).load_hdf5(path)) is getattr(replaybuf, name)

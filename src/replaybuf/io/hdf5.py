@@ -362,6 +362,10 @@ def _read(
     file_cls = buffer_class(name) if isinstance(name, str) else None
     if file_cls is None:
         raise BufferFileError(f"holds an unknown buffer class {name!r}")
+    if issubclass(cls, file_cls) and getattr(cls, "__name__", "") == name:
+        # A face of the same class in another API (replaybuf.tianshou's buffers save as
+        # the replaybuf class they wrap): loading through it gives that face back.
+        file_cls = cls
     if not issubclass(file_cls, cls):
         raise BufferFileError(f"holds a {name}, which is not a {cls.__name__}")
     reader = _Reader(f, entries, version)
