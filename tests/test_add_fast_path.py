@@ -32,6 +32,9 @@ FACES = {
     "prio": lambda: PrioritizedReplayBuffer(5, alpha=0.5, beta=0.5),
     "vector": lambda: VectorReplayBuffer(9, 3),
     "prio_vector": lambda: PrioritizedVectorReplayBuffer(9, 3, alpha=0.5, beta=0.5),
+    # obs_next is dropped rather than stored: the fast paths drop it too.
+    "plain_no_next": lambda: ReplayBuffer(5, ignore_obs_next=True, stack_num=2),
+    "vector_no_next": lambda: VectorReplayBuffer(9, 3, ignore_obs_next=True),
 }
 
 # One transition's value of each key, in the forms users pass (some refused).
@@ -215,7 +218,7 @@ def test_fast_path_matches_the_general_plan() -> None:
 def _compare_paths(face: str, data: Any) -> None:
     fast, general = FACES[face](), FACES[face]()
     general._writer.fast = False
-    vector = face.endswith("vector")
+    vector = "vector" in face
     for _ in range(data.draw(st.integers(1, 12))):
         if vector:
             ids = data.draw(st.sampled_from([None, [0, 1, 2], [2, 0], [1], [0, 0], [3]]))
@@ -231,6 +234,8 @@ def _compare_paths(face: str, data: Any) -> None:
                     k: (Batch.stack([v]) if isinstance(v, dict | Batch) else np.asarray([v]))
                     for k, v in payload.items()
                 }
+        if "no_next" in face and "obs" in payload and data.draw(st.booleans()):
+            payload = {**payload, "obs_next": payload["obs"]}  # dropped by both paths
         try:
             batch_a, batch_b = Batch(payload), Batch(payload)
         except (TypeError, ValueError):

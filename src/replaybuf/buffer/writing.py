@@ -267,7 +267,9 @@ class LaneWriter:
                 return None
             rew = float(rew)
         if self.trims:
-            return None
+            if self.save_only_last_obs:
+                return None
+            data = _without_obs_next(data)  # ignore_obs_next: all there is to trim
         if self._version != self.storage.version:
             self._refresh()
         step = self._step_columns
@@ -414,7 +416,7 @@ class LaneWriter:
             type(lanes) is not np.ndarray
             or lanes.dtype is not _INT64
             or lanes.ndim != 1
-            or self.trims
+            or self.save_only_last_obs
             or type(term) is not np.ndarray
             or type(trunc) is not np.ndarray
             or type(rew) is not np.ndarray
@@ -425,6 +427,8 @@ class LaneWriter:
         rows = lanes.shape[0]
         if rows == 0 or term.shape != (rows,) or trunc.shape != (rows,) or rew.shape != (rows,):
             return None
+        if self.trims:
+            data = _without_obs_next(data)  # ignore_obs_next: all there is to trim
         if self._version != self.storage.version:
             self._refresh()
         step = self._step_columns
@@ -558,6 +562,13 @@ class LaneWriter:
                     prepared[key] = last_frame(prepared[key], key, stacked)
         if not self.save_obs_next:
             prepared.pop("obs_next", None)
+
+
+def _without_obs_next(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``data`` without ``obs_next`` (a buffer that ignores it stores none, as ``_trim``)."""
+    if "obs_next" not in data:
+        return data
+    return {k: v for k, v in data.items() if k != "obs_next"}
 
 
 class EpisodeCacheWriter(LaneWriter):
