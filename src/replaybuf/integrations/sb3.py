@@ -141,6 +141,9 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
     300
     """
 
+    # What sample() returns: SB3's named tuple for this buffer's observations.
+    _samples_type: Any = ReplayBufferSamples
+
     def __init__(
         self,
         buffer_size: int,
@@ -361,7 +364,7 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
         rewards: np.ndarray,
         discounts: np.ndarray | None,
     ) -> Any:
-        return ReplayBufferSamples(
+        return self._samples_type(
             self._tensor(obs),
             self._tensor(batch.act),
             self._tensor(next_obs),
@@ -423,6 +426,7 @@ class DictReplayBuffer(ReplayBuffer):
     """
 
     observation_space: spaces.Dict
+    _samples_type = DictReplayBufferSamples
 
     def _check_space(self, space: spaces.Space) -> None:
         if not isinstance(space, spaces.Dict):
@@ -449,24 +453,6 @@ class DictReplayBuffer(ReplayBuffer):
                 ) from None
         return out
 
-    def _samples(
-        self,
-        batch: Any,
-        slots: np.ndarray,
-        obs: Any,
-        next_obs: Any,
-        dones: np.ndarray,
-        rewards: np.ndarray,
-        discounts: np.ndarray | None,
-    ) -> Any:
-        return DictReplayBufferSamples(
-            self._tensor(obs),
-            self._tensor(batch.act),
-            self._tensor(next_obs),
-            self._tensor(dones),
-            self._tensor(rewards),
-            None if discounts is None else self._tensor(discounts),
-        )
 
 
 class PrioritizedReplayBuffer(ReplayBuffer):
