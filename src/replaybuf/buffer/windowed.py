@@ -18,8 +18,9 @@ import numpy as np
 from replaybuf.batch import Batch
 from replaybuf.buffer import reading
 from replaybuf.sampling import SamplerContext
-from replaybuf.sampling.nstep import check_nstep, nstep_windows, window_kernels
+from replaybuf.sampling.nstep import check_nstep, nstep_windows
 from replaybuf.sampling.sequences import (
+    all_positions,
     all_steps_left,
     check_sequence_args,
     draw_starts,
@@ -150,14 +151,7 @@ def epoch_order(
     ctx = buf._ctx
     order = buf.sampler.candidates()
     if length is not None and order.size:
-        done = ctx.nav()[2]
-        newest = np.zeros(ctx.maxsize, dtype=np.bool_)
-        lanes = ctx.lanes
-        newest[lanes.newest()[lanes.lengths > 0]] = True
-        everything = lanes.stored_in_order()
-        position = np.zeros(ctx.maxsize, dtype=np.int64)
-        position[everything] = window_kernels().episode_positions(everything, done, newest)
-        order = order[position[order] % stride == 0]
+        order = order[all_positions(ctx)[order] % stride == 0]
         if not pad:
             order = order[all_steps_left(ctx, length)[order] >= length]
     if shuffle and order.size:
@@ -205,7 +199,7 @@ def iter_batches(
         raise ValueError("stride applies to sequence epochs (give length too)")
     with buf._lock:
         if n_step is not None:
-            _refuse_collisions(buf, ("returns", "bootstrap_discount"), "n-step epochs")
+            _refuse_collisions(buf, NSTEP_KEYS, "n-step epochs")
         if length is not None:
             _refuse_collisions(buf, SEQUENCE_KEYS, "sequence epochs")
         order = epoch_order(buf, bool(shuffle), length, bool(pad), int(stride or 1))

@@ -25,6 +25,7 @@ from replaybuf.sampling.base import Sampler, SamplerContext, empty_slots
 from replaybuf.sampling.nstep import window_kernels
 
 __all__ = [
+    "all_positions",
     "all_steps_left",
     "check_sequence_args",
     "draw_starts",
@@ -72,17 +73,28 @@ def valid_starts(ctx: SamplerContext, slots: np.ndarray, length: int) -> np.ndar
     return np.asarray(left >= length)
 
 
-def all_steps_left(ctx: SamplerContext, cap: int) -> np.ndarray:
-    """Per slot, the stored steps of its episode from it on, counted up to ``cap``
-    (0 for slots that hold nothing): one backward pass over every lane."""
+def _per_slot(ctx: SamplerContext, walk: Any, *args: Any) -> np.ndarray:
+    """``walk(order, done, newest, *args)`` over every lane's stored slots (oldest first),
+    scattered back to one value per slot (0 for slots that hold nothing)."""
     lanes = ctx.lanes
     order = lanes.stored_in_order()
     out = np.zeros(ctx.maxsize, dtype=np.int64)
     if order.size:
         newest = np.zeros(ctx.maxsize, dtype=np.bool_)
         newest[lanes.newest()[lanes.lengths > 0]] = True
-        out[order] = window_kernels().steps_left_in_order(order, ctx.nav()[2], newest, cap)
+        out[order] = walk(order, ctx.nav()[2], newest, *args)
     return out
+
+
+def all_steps_left(ctx: SamplerContext, cap: int) -> np.ndarray:
+    """Per slot, the stored steps of its episode from it on, counted up to ``cap``
+    (0 for slots that hold nothing): one backward pass over every lane."""
+    return _per_slot(ctx, window_kernels().steps_left_in_order, cap)
+
+
+def all_positions(ctx: SamplerContext) -> np.ndarray:
+    """Per slot, its position in its episode (a lane's oldest stored slot counts as 0)."""
+    return _per_slot(ctx, window_kernels().episode_positions)
 
 
 def draw_starts(
