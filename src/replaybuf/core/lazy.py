@@ -12,10 +12,21 @@ from types import ModuleType
 _loaded: dict[str, ModuleType] = {}
 
 
-def _module(name: str) -> ModuleType:
+def imported(name: str) -> ModuleType:
+    """Module ``name`` (a full dotted name), imported on the first call only.
+
+    For the kernel modules of other layers (``replaybuf.sampling.prio_kernels``):
+    the name is a string, so this module depends on none of them.
+    """
     module = _loaded.get(name)
     if module is None:
-        module = _loaded[name] = importlib.import_module(f"replaybuf.core.{name}")
+        module = _loaded[name] = importlib.import_module(name)
+    return module
+
+
+def _module(name: str) -> ModuleType:
+    module = imported(f"replaybuf.core.{name}")
+    _loaded[name] = module  # the short key the accessors below look up first
     return module
 
 

@@ -17,26 +17,21 @@ one call to the next.
 
 from __future__ import annotations
 
-import importlib
 import math
 from types import ModuleType
 from typing import Any
 
 import numpy as np
 
+from replaybuf.core.lazy import imported
 from replaybuf.sampling.base import SamplerContext
 
 __all__ = ["NStepWindows", "check_nstep", "nstep_windows"]
 
-_kernels: ModuleType | None = None
-
 
 def window_kernels() -> ModuleType:
     """:mod:`replaybuf.sampling.window_kernels`, imported on first use."""
-    global _kernels
-    if _kernels is None:
-        _kernels = importlib.import_module("replaybuf.sampling.window_kernels")
-    return _kernels
+    return imported("replaybuf.sampling.window_kernels")
 
 
 def check_nstep(n_step: Any, gamma: Any) -> tuple[int, float]:

@@ -21,7 +21,6 @@ transition. Indices without generations (built by hand) are applied.
 
 from __future__ import annotations
 
-import importlib
 import math
 import numbers
 import sys
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from replaybuf.batch._convert import tensor_to_numpy
+from replaybuf.core.lazy import imported
 from replaybuf.core.segtree import SegmentTree
 from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec, empty_slots
 from replaybuf.sampling.sequences import sequence_priorities
@@ -45,14 +45,10 @@ _FLOAT_MAX = float(np.finfo(np.float64).max)
 _F64 = np.dtype(np.float64)
 _NO_MINS = np.zeros(0)  # "this tree keeps no min-tree"
 _NO_GENERATIONS = np.zeros(0, dtype=np.int64)
-_kernels: ModuleType | None = None
 
 
 def _prio() -> ModuleType:
-    global _kernels
-    if _kernels is None:
-        _kernels = importlib.import_module("replaybuf.sampling.prio_kernels")
-    return _kernels
+    return imported("replaybuf.sampling.prio_kernels")
 
 
 def check_number(name: str, value: Any) -> float:
