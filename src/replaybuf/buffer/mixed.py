@@ -170,7 +170,9 @@ class MixedReplay:
                 part.__dict__["weight"] = np.ones(count)
             parts.append(part)
             slots.append(np.asarray(idx, dtype=np.int64) + self._offsets[k])
-            generations.append(buf.generations(idx))
+            # Only sources that take priority updates need the generations back.
+            updates = hasattr(buf, "update_weight")
+            generations.append(buf.generations(idx) if updates else np.full(count, -1))
             codes.append(np.full(count, k, dtype=np.int64))
         batch = Batch.cat(parts)
         batch.__dict__["source"] = np.concatenate(codes)
