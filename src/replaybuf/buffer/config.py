@@ -29,7 +29,7 @@ MAX_SLOTS = 2**48
 # The most lanes: each has a generator state of 2.5 KB (16M lanes: 40 GB).
 MAX_LANES = 2**24
 _FLAGS = ("ignore_obs_next", "save_only_last_obs", "sample_avail", "rows_per_lane", "cached")
-_STORAGES = ("ram",)
+_STORAGES = ("ram", "memmap", "shared")
 
 
 def positive_int(value: Any, name: str) -> int:
@@ -71,7 +71,8 @@ class BufferConfig:
         an episode, committed whole into lane 0 when it ends
         (:class:`~replaybuf.CachedReplayBuffer`).
     storage:
-        Where the arrays live: ``"ram"``.
+        Where the arrays live: ``"ram"``, ``"memmap"`` (files in a directory) or
+        ``"shared"`` (files in ``/dev/shm``, shared by processes).
 
     Examples
     --------

@@ -27,6 +27,7 @@ import numpy as np
 
 from replaybuf.batch import Batch
 from replaybuf.buffer.config import BufferConfig
+from replaybuf.core.journal import Journal
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.lazy import kernels
 from replaybuf.core.rowplan import Plan
@@ -211,6 +212,9 @@ class LaneWriter:
         # The kernels, once loaded.
         self._commit_one: Callable[..., float] | None = None
         self._scatter: Callable[..., None] | None = None
+        # The undo journal of a buffer whose arrays outlive its process (None in RAM):
+        # told the slots before every write to them.
+        self.journal: Journal | None = None
 
     # -- entry --------------------------------------------------------------------------------
 
@@ -289,6 +293,8 @@ class LaneWriter:
         if commit is None:
             commit = self._commit_one = kernels().commit_one
         lanes = self.lanes
+        if self.journal is not None:
+            self.journal.touch(self.journal.next_slots(_LANE_0), 1)
         out = np.empty((3, 1), dtype=np.int64)
         ret = commit(
             0, term, trunc, rew, lanes.edges, lanes.table, lanes.returns, lanes.clocked,
@@ -360,6 +366,9 @@ class LaneWriter:
         tree = self.storage.tree
         done, trunc = tree.get("done"), tree.get("truncated")
         marked = np.full(lanes.size, -1, dtype=np.int64)
+        if self.journal is not None:
+            stored = lanes[state.lengths[lanes] > 0]
+            self.journal.touch(state.offset[stored] + state.last[stored], 0)
         for k, j in enumerate(lanes.tolist()):
             if state.lengths[j] and isinstance(done, np.ndarray):
                 slot = int(state.offset[j] + state.last[j])
@@ -442,6 +451,8 @@ class LaneWriter:
         if assign is None:
             return None
         state = self.lanes
+        if self.journal is not None:
+            self.journal.touch(self.journal.next_slots(lanes), rows)
         out = np.empty((3, rows), dtype=np.int64)
         ret = np.empty(rows, dtype=np.float64)
         status = kernels().commit_rows(
@@ -503,6 +514,8 @@ class LaneWriter:
         """Claim a slot in ``lanes[r]`` for each row (ids already checked); see commit_rows."""
         state = self.lanes
         rows = lanes.shape[0]
+        if self.journal is not None:
+            self.journal.touch(self.journal.next_slots(lanes), rows if book else 0)
         out = np.empty((3, rows), dtype=np.int64)
         k = state.returns.shape[1]
         ret = np.empty(rows * k, dtype=np.float64)
@@ -652,6 +665,8 @@ class EpisodeCacheWriter(LaneWriter):
         rows = {key: self.storage.gather(key, order) for key in self.storage.keys()}
         dest = self.append(0, rows, order.size)
         cache = lanes.lane_order(lane)
+        if self.journal is not None:
+            self.journal.touch(cache, 0)
         lanes.table[lane] = 0
         lanes.returns[lane] = 0.0
         lanes.bump(cache)

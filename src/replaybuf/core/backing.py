@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-__all__ = ["Backing", "RamBacking", "make_backing"]
+__all__ = ["STORAGES", "Backing", "RamBacking", "make_backing"]
 
 
 class Backing(ABC):
@@ -44,6 +44,22 @@ class Backing(ABC):
     @abstractmethod
     def release(self, name: str) -> None:
         """Forget array ``name`` (a column that is being replaced); unknown names are ignored."""
+
+    def shape_of(self, name: str) -> tuple[int, ...] | None:
+        """Shape of the array ``name`` that this backing already holds from before (reopened)."""
+        return None
+
+    def set_meta(self, key: str, value: Any) -> None:
+        """Keep plain data beside the arrays (what a reopened buffer needs; nothing for RAM)."""
+        return None
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        """The array allocated as ``name`` (KeyError if none)."""
+        raise KeyError(name)
+
+    def get_meta(self, key: str) -> Any:
+        """What :meth:`set_meta` kept under ``key`` (None if nothing)."""
+        return None
 
     def flush(self) -> None:
         """Make what was written durable (nothing to do for RAM)."""
@@ -83,12 +99,20 @@ class RamBacking(Backing):
         return self._arrays[name]
 
 
-_BACKINGS: dict[str, type[Backing]] = {"ram": RamBacking}
+STORAGES = ("ram", "memmap", "shared")
 
 
-def make_backing(kind: str) -> Backing:
-    """A new, empty backing of ``kind`` (``"ram"``)."""
-    cls = _BACKINGS.get(kind)
-    if cls is None:
-        raise ValueError(f"storage must be one of {sorted(_BACKINGS)}, got {kind!r}")
-    return cls()
+def make_backing(kind: str, path: str | None = None) -> Backing:
+    """A new, empty backing of ``kind``: ``"ram"``, ``"memmap"`` (in directory ``path``)
+    or ``"shared"`` (a fresh directory under ``/dev/shm``; ``path`` chooses another)."""
+    if kind == "ram":
+        if path is not None:
+            raise ValueError("path is for storage='memmap' or 'shared', not 'ram'")
+        return RamBacking()
+    if kind not in STORAGES:
+        raise ValueError(f"storage must be one of {list(STORAGES)}, got {kind!r}")
+    if kind == "memmap" and path is None:
+        raise ValueError("storage='memmap' needs path=DIR, the directory the buffer lives in")
+    from replaybuf.core.filebacking import FileBacking
+
+    return FileBacking.create(path, kind)

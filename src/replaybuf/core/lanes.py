@@ -68,8 +68,11 @@ class LaneState:
         np.cumsum(caps, out=self.edges[1:])
         self.offset = self.edges[:-1]
         self.table = backing.allocate("lanes/table", (self.num, len(STATE_COLUMNS)), np.int64)
-        self._returns = backing.allocate("lanes/returns", (self.num, 1), np.float64)
-        self._rew_shape: tuple[int, ...] = ()
+        # A reopened buffer's returns keep their width (vector rewards).
+        kept = backing.shape_of("lanes/returns")
+        width = kept[1] if kept is not None and len(kept) == 2 else 1
+        self._returns = backing.allocate("lanes/returns", (self.num, width), np.float64)
+        self._rew_shape: tuple[int, ...] = tuple(backing.get_meta("rew_shape") or ())
         self.clocked = backing.allocate("lanes/generation", (self.total + 1,), np.int64)
         self.generation = self.clocked[: self.total]
         self.clock = self.clocked[self.total :]
@@ -120,6 +123,13 @@ class LaneState:
         if old.shape[1] == 1:
             self._returns[...] = old  # a running scalar return spreads over the components
         self._rew_shape = tuple(rew_shape)
+        self._backing.set_meta("rew_shape", list(self._rew_shape))
+
+    def rebind(self) -> None:
+        """Take the returns array and reward shape from the backing again (another
+        process of a shared buffer widened them)."""
+        self._returns = self._backing["lanes/returns"]
+        self._rew_shape = tuple(self._backing.get_meta("rew_shape") or ())
 
     def state_dict(self) -> dict[str, Any]:
         """Copies of every state array."""

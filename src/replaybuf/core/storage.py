@@ -185,6 +185,27 @@ class WritePlan:
         self.untouched: list[np.ndarray] | None = None
 
 
+def _skeleton(node: dict[str, Node]) -> dict[str, Any]:
+    """The tree's shape as plain data: a leaf is None, an inner node a dict."""
+    return {k: _skeleton(v) if isinstance(v, dict) else None for k, v in node.items()}
+
+
+def _from_skeleton(skeleton: Any, backing: Backing, prefix: str) -> dict[str, Node]:
+    if not isinstance(skeleton, dict):
+        raise ValueError("the column tree kept beside the arrays is not a tree")
+    out: dict[str, Node] = {}
+    for key, sub in skeleton.items():
+        path = prefix + key
+        if sub is None:
+            try:
+                out[key] = backing["columns/" + path]
+            except KeyError:
+                raise ValueError(f"column '{path}' has no array") from None
+        else:
+            out[key] = _from_skeleton(sub, backing, path + "/")
+    return out
+
+
 class ColumnStorage:
     """A tree of columns with ``capacity`` rows each.
 
@@ -374,6 +395,16 @@ class ColumnStorage:
         return _copy_tree(self.tree) if copy else _nested(self.tree)
 
     def _schema_changed(self) -> None:
+        self._schema = schema_of(self.tree)
+        self.version += 1
+        self.backing.set_meta("columns", _skeleton(self.tree))
+
+    def attach(self) -> None:
+        """Rebuild the column tree from the backing (a reopened buffer, or columns that
+        another process of a shared buffer added): its ``columns`` meta and arrays."""
+        skeleton = self.backing.get_meta("columns") or {}
+        self.tree = _from_skeleton(skeleton, self.backing, "")
+        self._leaf_count = sum(1 for _ in _walk(self.tree, ""))
         self._schema = schema_of(self.tree)
         self.version += 1
 

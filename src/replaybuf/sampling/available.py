@@ -215,6 +215,17 @@ class StackAvailable(Sampler):
                 self._mark(stored)
         self.inner.refresh()
 
+    def slot_state(self, slots: np.ndarray) -> np.ndarray | None:
+        return self.inner.slot_state(slots)
+
+    def restore_slot_state(self, slots: np.ndarray, values: np.ndarray) -> None:
+        self.inner.restore_slot_state(slots, values)
+        self.refresh()
+
+    def rebuild(self) -> None:
+        self.inner.rebuild()
+        self.refresh()
+
     def check_loaded(self) -> None:
         self.inner.check_loaded()
 

@@ -25,7 +25,6 @@ so a buffer has ``update_weight`` exactly when its sampler takes updates.
 from __future__ import annotations
 
 import dataclasses
-import threading
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -73,6 +72,10 @@ class SamplerContext:
     live:
         True for a lane view: derived state is recomputed on every call
         instead of being kept up to date by write notifications.
+    journal:
+        The undo journal (:mod:`replaybuf.core.journal`) of a memory-mapped or
+        shared buffer, None in RAM: a sampler that writes per-slot state
+        outside an add marks it there.
 
     Examples
     --------
@@ -93,8 +96,10 @@ class SamplerContext:
     streams: Streams
     stack_num: int
     save_obs_next: bool
-    lock: threading.RLock
+    lock: Any  # threading.RLock, or a ProcessLock for a shared buffer
     live: bool = False
+    # The undo journal of a buffer whose arrays outlive its process (None in RAM).
+    journal: Any = dataclasses.field(default=None, repr=False, compare=False)
     # The reading code's per-schema plan, rebuilt when the storage's version moves.
     read_plan: Any = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -181,6 +186,19 @@ class Sampler(ABC):
         """The stored data changed under the sampler (``set_batch``, loading): rebuild
         whatever the sampler derives from it, keeping its own state."""
         return None
+
+    def slot_state(self, slots: np.ndarray) -> np.ndarray | None:
+        """The per-slot state (one float each) a rollback must restore, or None if none."""
+        return None
+
+    def restore_slot_state(self, slots: np.ndarray, values: np.ndarray) -> None:
+        """Undo a write: ``slots`` hold what they held when :meth:`slot_state` read ``values``."""
+        self.refresh()
+
+    def rebuild(self) -> None:
+        """Recompute what is derived from the per-slot state (after a process died
+        half-way through an update of it)."""
+        self.refresh()
 
     def check_loaded(self) -> None:
         """After a whole state was loaded: raise ValueError if the sampler's state

@@ -151,8 +151,11 @@ class PrioritizedSampler(Sampler):
     def __init__(self, spec: Prioritized, ctx: SamplerContext) -> None:
         super().__init__(ctx)
         self.alpha = spec.alpha
-        self.beta = spec.beta
         self.weight_norm = spec.weight_norm
+        # beta, max_prio, min_prio, stale_updates: in the backing, so that every
+        # process of a shared buffer sees one value.
+        self._scalars = ctx.backing.allocate("sampler/priority/scalars", (4,), np.float64)
+        self.beta = spec.beta
         self.max_prio = self.min_prio = 1.0
         self.stale_updates = 0
         # Only weight_norm=False needs the minimum priority on every sample.
@@ -162,6 +165,42 @@ class PrioritizedSampler(Sampler):
             backing=ctx.backing,
             name="sampler/priority",
         )
+
+    @property
+    def beta(self) -> float:
+        """Exponent of the importance weights (``set_beta`` changes it)."""
+        return float(self._scalars[0])
+
+    @beta.setter
+    def beta(self, value: float) -> None:
+        self._scalars[0] = value
+
+    @property
+    def max_prio(self) -> float:
+        """Largest ``|td| + eps`` applied so far (new transitions get ``max_prio ** alpha``)."""
+        return float(self._scalars[1])
+
+    @max_prio.setter
+    def max_prio(self, value: float) -> None:
+        self._scalars[1] = value
+
+    @property
+    def min_prio(self) -> float:
+        """Smallest ``|td| + eps`` applied so far."""
+        return float(self._scalars[2])
+
+    @min_prio.setter
+    def min_prio(self, value: float) -> None:
+        self._scalars[2] = value
+
+    @property
+    def stale_updates(self) -> int:
+        """Updates skipped because their slot was rewritten since it was sampled."""
+        return int(self._scalars[3])
+
+    @stale_updates.setter
+    def stale_updates(self, value: int) -> None:
+        self._scalars[3] = value
 
     # -- drawing ------------------------------------------------------------------------------
 
@@ -273,20 +312,27 @@ class PrioritizedSampler(Sampler):
             if stamp is not None and stamp.clock != lanes.clock[0]:
                 known = stamp.generation  # something was written since the sample: check
             kernels = _prio()
-            status, bad, largest, smallest, stale = kernels.update_priorities(
-                tree._sum,
-                _NO_MINS if tree._min is None else tree._min,
-                tree._bound,
-                idx,
-                error,
-                known,
-                self.alpha,
-                _EPS,
-                self.priority_limit,
-                lanes.edges,
-                lanes.table,
-                lanes.generation,
-            )
+            journal = self.ctx.journal
+            if journal is not None:
+                journal.mark_tree()
+            try:
+                status, bad, largest, smallest, stale = kernels.update_priorities(
+                    tree._sum,
+                    _NO_MINS if tree._min is None else tree._min,
+                    tree._bound,
+                    idx,
+                    error,
+                    known,
+                    self.alpha,
+                    _EPS,
+                    self.priority_limit,
+                    lanes.edges,
+                    lanes.table,
+                    lanes.generation,
+                )
+            finally:
+                if journal is not None:
+                    journal.done_tree()
             if status != 0:
                 self._refuse_update(kernels, status, bad, idx, error, largest)
             self.stale_updates += stale
@@ -394,6 +440,18 @@ class PrioritizedSampler(Sampler):
 
     def on_remove(self, slots: np.ndarray) -> None:
         self.weight[slots] = 0.0
+
+    def slot_state(self, slots: np.ndarray) -> np.ndarray | None:
+        return self.weight[slots]
+
+    def restore_slot_state(self, slots: np.ndarray, values: np.ndarray) -> None:
+        self.weight[slots] = values
+
+    def rebuild(self) -> None:
+        every = np.arange(self.ctx.maxsize)
+        leaves = self.weight[every]
+        self.weight.clear()
+        self.weight[every] = leaves
 
     def on_reset(self) -> None:
         self.weight.clear()

@@ -1,0 +1,273 @@
+"""The undo journal of a buffer whose arrays outlive its process (memory-mapped, shared).
+
+A process can die (``kill -9``) at any instruction of an add. So that the
+buffer it leaves is still consistent, every write first keeps what it will
+overwrite, in arrays of the same backing (``journal/...``):
+
+- before the first slot of an operation is touched: the lane table and the
+  running returns;
+- before slots are written: their rows of every column and their per-slot
+  sampler state (priorities), then their count; only then is the state set
+  to "add in flight".
+
+When the operation has finished, the state goes back to idle (one store).
+Whoever next takes the buffer's lock (another process of a shared buffer,
+or :meth:`~replaybuf.ReplayBuffer.open` of a memory-mapped one) and finds
+the state not idle knows that the holder died half-way, and rolls the
+operation back: the kept rows, lane table, returns and priorities are
+written back, so each transition is wholly there or absent, and pointers
+and episode statistics agree with the data. The transitions the dead
+operation was adding are the ones dropped.
+
+Other operations: ``update_weight`` in flight leaves only the priority tree
+to rebuild from its leaves; a reset in flight is finished; the rare whole-
+buffer operations (``set_batch``, ``update``, loading a state) are marked,
+and an interruption of one is reported as a damaged buffer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from replaybuf.core.backing import Backing
+from replaybuf.core.lanes import LaneState
+from replaybuf.core.storage import ColumnStorage
+
+if TYPE_CHECKING:
+    from replaybuf.sampling.base import Sampler
+
+__all__ = ["IDLE", "Journal", "Recovery"]
+
+IDLE, ADD, TREE, RESET, OTHER = 0, 1, 2, 3, 4
+_STATE, _COUNT, _ADDED, _DETAIL = 0, 1, 2, 3
+_OPS = {ADD: "add", TREE: "update_weight", RESET: "reset", OTHER: "a whole-buffer operation"}
+# Names of the whole-buffer operations (stored as their index in the journal head).
+OTHER_OPS = ("set_batch", "update", "load_state_dict", "set_array_at_key", "dropnull", "other")
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """What a rollback found: the operation a dead process left half-way, and its cost.
+
+    Attributes
+    ----------
+    operation:
+        ``"add"``, ``"update_weight"`` or ``"reset"``.
+    dropped:
+        Transitions that operation was adding, now absent.
+    slots:
+        Slots written back to what they held before it.
+    """
+
+    operation: str
+    dropped: int
+    slots: int
+
+
+class Journal:
+    """Keeps what an operation overwrites until it has finished (see the module docstring)."""
+
+    def __init__(
+        self, backing: Backing, lanes: LaneState, storage: ColumnStorage, sampler: Sampler
+    ) -> None:
+        self.backing = backing
+        self.lanes = lanes
+        self.storage = storage
+        self.sampler = sampler
+        self.head = backing.allocate("journal/head", (4,), np.int64)
+        self._columns: list[tuple[str, np.ndarray, np.ndarray]] = []
+        self._version = -1
+        self._rebind()
+
+    def _rebind(self) -> None:
+        """Take the journal's arrays from the backing again (another process grew them)."""
+        shape = self.backing.shape_of("journal/slots")
+        cap = shape[0] if shape else 64
+        self.slots = self._array("journal/slots", (cap,), np.int64)
+        self.prio = self._array("journal/sampler", (cap,), np.float64)
+        self.table = self._array("journal/table", self.lanes.table.shape, np.int64)
+        self.returns = self._array("journal/returns", self.lanes.returns.shape, np.float64)
+        self._version = -1
+
+    def _array(self, name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+        try:
+            arr = self.backing[name]
+        except KeyError:
+            return self.backing.allocate(name, shape, dtype)
+        if arr.shape == tuple(shape) and arr.dtype == np.dtype(dtype):
+            return arr
+        return self.backing.allocate(name, shape, dtype)
+
+    @property
+    def capacity(self) -> int:
+        return int(self.slots.shape[0])
+
+    def _column_pairs(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """(path, column, its journal rows) for every leaf column, made as needed."""
+        storage = self.storage
+        if self._version == storage.version:
+            return self._columns
+        cap = self.capacity
+        self._columns = [
+            (
+                path,
+                column,
+                self._array(f"journal/columns/{path}", (cap, *column.shape[1:]), column.dtype),
+            )
+            for path, column in storage.leaves()
+        ]
+        self._version = storage.version
+        return self._columns
+
+    def _grow(self, need: int) -> None:
+        """Room for ``need`` kept rows (what is kept so far stays)."""
+        cap = self.capacity
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        n = int(self.head[_COUNT]) if self.head[_STATE] == ADD else 0
+        old = [(path, column, rows[:n].copy()) for path, column, rows in self._column_pairs()]
+        kept_slots, kept_prio = self.slots[:n].copy(), self.prio[:n].copy()
+        slots = self.backing.allocate("journal/slots", (new,), np.int64)
+        prio = self.backing.allocate("journal/sampler", (new,), np.float64)
+        slots[:n], prio[:n] = kept_slots, kept_prio
+        pairs = []
+        for path, column, rows in old:
+            arr = self.backing.allocate(
+                f"journal/columns/{path}", (new, *column.shape[1:]), column.dtype
+            )
+            arr[:n] = rows
+            pairs.append((path, column, arr))
+        self.slots, self.prio, self._columns = slots, prio, pairs
+
+    # -- writing ------------------------------------------------------------------------------
+
+    def next_slots(self, lanes: np.ndarray) -> np.ndarray:
+        """The slots the commit step will claim for rows going to ``lanes`` (in order)."""
+        state = self.lanes
+        edges, cursor, cap = state.edges, state.cursor, state.capacity
+        if lanes.size > 1 and np.unique(lanes).size != lanes.size:
+            seen: dict[int, int] = {}
+            rank = np.empty(lanes.size, dtype=np.int64)
+            for i, lane in enumerate(lanes.tolist()):
+                rank[i] = seen.get(lane, 0)
+                seen[lane] = rank[i] + 1
+        else:
+            rank = np.zeros(lanes.size, dtype=np.int64)
+        return edges[lanes] + (cursor[lanes] + rank) % np.maximum(cap[lanes], 1)
+
+    def touch(self, slots: np.ndarray, added: int) -> None:
+        """Keep the rows at ``slots`` before they are written; ``added`` new transitions."""
+        head = self.head
+        if head[_STATE] == IDLE:
+            if self.returns.shape != self.lanes.returns.shape:
+                self.returns = self.backing.allocate(
+                    "journal/returns", self.lanes.returns.shape, np.float64
+                )
+            self.table[...] = self.lanes.table
+            self.returns[...] = self.lanes.returns
+            head[_COUNT] = 0
+            head[_ADDED] = 0
+        n = int(head[_COUNT])
+        k = int(slots.shape[0])
+        self._grow(n + k)
+        for _, column, rows in self._column_pairs():
+            rows[n : n + k] = column[slots]
+        self.slots[n : n + k] = slots
+        state = self.sampler.slot_state(slots)
+        if state is not None:
+            self.prio[n : n + k] = state
+        head[_ADDED] += added
+        head[_COUNT] = n + k  # the kept rows are complete before they count
+        head[_STATE] = ADD
+
+    def mark(self, op: int, detail: int = 0) -> None:
+        """An operation other than an add begins (``TREE``, ``RESET``, ``OTHER``)."""
+        head = self.head
+        if head[_STATE] == IDLE:
+            head[_DETAIL] = detail
+            head[_STATE] = op
+
+    def mark_tree(self) -> None:
+        """Priorities are about to change outside an add (``update_weight``)."""
+        if self.head[_STATE] == IDLE:
+            self.head[_STATE] = TREE
+
+    def done_tree(self) -> None:
+        if self.head[_STATE] == TREE:
+            self.head[_STATE] = IDLE
+
+    def done(self) -> None:
+        """The operation has finished: nothing to roll back."""
+        self.head[_STATE] = IDLE
+
+    @contextmanager
+    def operation(self) -> Iterator[None]:
+        """Mark the end of the operation inside; roll it back if it raises half-way."""
+        try:
+            yield
+        except BaseException:
+            if self.head[_STATE] != IDLE:
+                self.recover()
+            raise
+        self.head[_STATE] = IDLE
+
+    # -- rolling back -------------------------------------------------------------------------
+
+    @property
+    def pending(self) -> bool:
+        return int(self.head[_STATE]) != IDLE
+
+    def recover(self) -> Recovery | None:
+        """Roll back (or finish) the operation left half-way; None if there is none.
+
+        A reset is *not* finished here: the caller does it (it knows the sampler).
+        Raises ValueError for an interrupted whole-buffer operation.
+        """
+        head = self.head
+        state = int(head[_STATE])
+        if state == IDLE:
+            return None
+        if state == OTHER:
+            detail = int(head[_DETAIL])
+            name = OTHER_OPS[detail] if 0 <= detail < len(OTHER_OPS) else "an operation"
+            raise ValueError(
+                f"a process died during {name} of this buffer, which cannot be rolled back: "
+                "the buffer is damaged"
+            )
+        if state == TREE:
+            self.sampler.rebuild()
+            head[_STATE] = IDLE
+            return Recovery("update_weight", 0, 0)
+        if state == RESET:
+            return Recovery("reset", 0, 0)  # the caller resets again, then calls done()
+        if state != ADD:
+            raise ValueError(f"the buffer's journal holds an unknown state {state}")
+        n = int(head[_COUNT])
+        if not 0 <= n <= self.capacity:
+            raise ValueError(f"the buffer's journal holds {n} rows, more than it keeps")
+        slots = self.slots[:n].copy()
+        if n and (slots.min() < 0 or slots.max() >= self.lanes.total):
+            raise ValueError("the buffer's journal names slots outside the buffer")
+        # The first kept copy of a slot is what it held before the operation.
+        uniq, first = np.unique(slots, return_index=True)
+        kept = {id(column): rows for _, column, rows in self._column_pairs()}
+        for _, column in self.storage.leaves():
+            rows = kept.get(id(column))
+            if rows is not None and rows.shape[1:] == column.shape[1:]:
+                column[uniq] = rows[first]
+            else:  # a column the operation itself added: those rows held nothing
+                column[uniq] = 0
+        self.lanes.table[...] = self.table
+        if self.returns.shape == self.lanes.returns.shape:
+            self.lanes.returns[...] = self.returns
+        self.sampler.restore_slot_state(uniq, self.prio[first])
+        self.lanes.bump(uniq)
+        dropped = int(head[_ADDED])
+        head[_STATE] = IDLE
+        return Recovery("add", dropped, int(uniq.size))
