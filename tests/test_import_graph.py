@@ -235,7 +235,7 @@ def test_import_does_not_import_heavy_dependencies() -> None:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([src, os.environ.get("PYTHONPATH", "")]))
     code = (
         "import sys, replaybuf\n"
-        "heavy = [m for m in ('numba', 'h5py', 'torch') if m in sys.modules]\n"
+        "heavy = [m for m in ('numba', 'h5py', 'torch', 'ray') if m in sys.modules]\n"
         "assert not heavy, f'import replaybuf imported {heavy}'\n"
     )
     proc = subprocess.run(

@@ -1,0 +1,359 @@
+"""replaybuf.ray on a real local Ray cluster: layout, exact global sampling, writers, updates.
+
+One cluster per module (started and shut down here, loopback only). The
+statistical tests use fixed seeds; their chi-square thresholds are checked
+to reject a sharded sampler with per-shard-local priorities and equal
+per-shard counts.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from replaybuf import (  # noqa: E402
+    Batch,
+    PrioritizedVectorReplayBuffer,
+    VectorReplayBuffer,
+)
+from replaybuf.ray import DistributedReplayBuffer  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cluster() -> Iterator[None]:
+    # The writer tasks below are defined here: Ray's workers get them by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        configure_logging=False,
+        _node_ip_address="127.0.0.1",
+    )
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
+def steps(lanes: np.ndarray, t: int) -> Batch:
+    """One transition per lane; ``obs`` encodes (lane, step) so rows can be told apart."""
+    n = len(lanes)
+    return Batch(
+        obs=lanes * 1000 + t,
+        act=np.zeros(n, dtype=np.int64),
+        rew=np.ones(n),
+        terminated=np.zeros(n, dtype=bool),
+        truncated=(np.full(n, t % 7 == 6)),
+        obs_next=lanes * 1000 + t + 1,
+    )
+
+
+def fill(buf: object, fills: dict[int, int], start: int = 0) -> None:
+    """Add ``fills[lane]`` steps to each lane (lanes added together while they have steps)."""
+    for t in range(max(fills.values())):
+        lanes = np.array([j for j, n in fills.items() if n > t])
+        buf.add(steps(lanes, start + t), buffer_ids=lanes)  # type: ignore[attr-defined]
+
+
+# -- construction -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"num_shards": 5}, ValueError, "num_shards"),
+        ({"num_shards": 0}, ValueError, "num_shards"),
+        ({"prioritized": True}, TypeError, "alpha and beta"),
+        ({"alpha": 0.6, "beta": 0.4}, ValueError, "prioritized=True"),
+        ({"stack_num": 0}, ValueError, "stack_num"),
+        ({"frobnicate": 1}, TypeError, "frobnicate"),
+        ({"weight_norm": False}, TypeError, "weight_norm"),
+        ({"max_restarts": -2}, ValueError, "max_restarts"),
+        ({"shard_options": {"max_restarts": 3}}, ValueError, "max_restarts"),
+        ({"add_batch_rows": 0}, ValueError, "add_batch_rows"),
+    ],
+)
+def test_bad_arguments_are_refused(
+    kwargs: dict[str, object], error: type[Exception], match: str
+) -> None:
+    args: dict[str, object] = {"total_size": 40, "buffer_num": 4, "num_shards": 2}
+    args.update(kwargs)
+    with pytest.raises(error, match=match):
+        DistributedReplayBuffer(**args)  # type: ignore[arg-type]
+
+
+def test_lanes_are_dealt_to_shards_in_contiguous_ranges() -> None:
+    buf = DistributedReplayBuffer(70, buffer_num=7, num_shards=3)
+    try:
+        assert buf.lane_start.tolist() == [0, 3, 5, 7]
+        assert buf.offsets.tolist() == [0, 30, 50, 70]
+        assert buf.shard_of_lane([0, 2, 3, 4, 5, 6]).tolist() == [0, 0, 1, 1, 2, 2]
+        fill(buf, dict.fromkeys(range(7), 4))
+        assert len(buf) == 28
+        # global index = lane * lane_size + position, as in one VectorReplayBuffer
+        assert buf.get([0, 31, 63]).obs.tolist() == [0, 3001, 6003]
+        assert [s["transitions"] for s in buf.stats()] == [12, 8, 8]
+    finally:
+        buf.close()
+
+
+# -- one shard is one buffer ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("weight_norm", [True, False])
+def test_one_shard_samples_and_weighs_as_one_prioritized_buffer(weight_norm: bool) -> None:
+    kwargs = {"alpha": 0.7, "beta": 0.5, "weight_norm": weight_norm, "random_seed": 3}
+    dist = DistributedReplayBuffer(48, 4, 1, prioritized=True, **kwargs)  # type: ignore[arg-type]
+    ref = PrioritizedVectorReplayBuffer(48, 4, **kwargs)  # type: ignore[arg-type]
+    try:
+        fills = {0: 12, 1: 5, 2: 9, 3: 15}  # lane 3 wraps around
+        fill(dist, fills)
+        fill(ref, fills)
+        for round_ in range(3):
+            got, got_idx = dist.sample(32)
+            want, want_idx = ref.sample(32)
+            np.testing.assert_array_equal(got_idx, want_idx)
+            np.testing.assert_array_equal(got.obs, want.obs)
+            np.testing.assert_allclose(got.weight, want.weight, rtol=1e-12, atol=0)
+            td = np.linspace(0.1, 3.0, 32) * (round_ + 1)
+            dist.update_weight(got_idx, td)
+            ref.update_weight(want_idx, td)
+    finally:
+        dist.close()
+
+
+def test_one_shard_samples_as_one_uniform_buffer() -> None:
+    dist = DistributedReplayBuffer(30, 3, 1, random_seed=11)
+    ref = VectorReplayBuffer(30, 3, random_seed=11)
+    try:
+        fill(dist, {0: 4, 1: 10, 2: 13})
+        fill(ref, {0: 4, 1: 10, 2: 13})
+        for _ in range(2):
+            got, got_idx = dist.sample(20)
+            want, want_idx = ref.sample(20)
+            np.testing.assert_array_equal(got_idx, want_idx)
+            np.testing.assert_array_equal(got.obs_next, want.obs_next)
+        nstep, _ = dist.sample_nstep(0, n_step=3, gamma=0.9)
+        want_nstep, _ = ref.sample_nstep(0, n_step=3, gamma=0.9)
+        np.testing.assert_allclose(nstep.returns, want_nstep.returns)
+    finally:
+        dist.close()
+
+
+# -- exact global sampling ----------------------------------------------------------------------
+
+FILLS = {0: 10, 1: 10, 2: 2, 3: 3, 4: 8, 5: 1}  # shards of 20, 5 and 9 transitions
+DRAWS = 60_000
+
+
+def chi_square(counts: np.ndarray, expected: np.ndarray) -> float:
+    """Pearson's statistic over the cells expected to be hit."""
+    keep = expected > 0
+    assert counts[~keep].sum() == 0, "a slot that holds nothing (or priority 0) was drawn"
+    return float((((counts - expected) ** 2)[keep] / expected[keep]).sum())
+
+
+def chi_square_limit(cells: int) -> float:
+    """A critical value at about p = 1e-4 (Wilson-Hilferty) for ``cells - 1`` dof."""
+    dof = cells - 1
+    z = 3.72
+    return dof * (1 - 2 / (9 * dof) + z * np.sqrt(2 / (9 * dof))) ** 3
+
+
+def priorities_of(buf: DistributedReplayBuffer) -> tuple[np.ndarray, np.ndarray]:
+    """Give every stored slot a distinct TD error; the slots and their priority ** alpha."""
+    _, every = buf.sample(0)
+    slots = np.sort(np.asarray(every))
+    rng = np.random.default_rng(5)
+    td = rng.uniform(0.05, 4.0, slots.size)
+    td[slots >= buf.offsets[1]] *= 3.0  # the smaller shards hold the larger priorities
+    buf.update_weight(slots, td)
+    return slots, (np.abs(td) + np.finfo(np.float32).eps) ** 0.8
+
+
+def draw_counts(buf: DistributedReplayBuffer, batch: int = 1000) -> tuple[np.ndarray, list]:
+    counts = np.zeros(buf.maxsize)
+    batches = []
+    for _ in range(DRAWS // batch):
+        sampled, idx = buf.sample(batch)
+        counts += np.bincount(idx, minlength=buf.maxsize)
+        batches.append((sampled, idx))
+    return counts, batches
+
+
+def test_prioritized_sharded_distribution_matches_one_buffer() -> None:
+    buf = DistributedReplayBuffer(
+        60, 6, 3, prioritized=True, alpha=0.8, beta=0.6, weight_norm=False, random_seed=1
+    )
+    try:
+        fill(buf, FILLS)
+        slots, prio = priorities_of(buf)
+        expected = np.zeros(buf.maxsize)
+        expected[slots] = DRAWS * prio / prio.sum()
+        counts, batches = draw_counts(buf)
+        stat, limit = chi_square(counts, expected), chi_square_limit(slots.size)
+        assert stat < limit, (stat, limit)
+        # Weights as one buffer: (p / global min p) ** -beta, from the global minimum.
+        p_of = np.zeros(buf.maxsize)
+        p_of[slots] = prio
+        sampled, idx = batches[0]
+        np.testing.assert_allclose(sampled.weight, (p_of[idx] / prio.min()) ** -0.6, rtol=1e-6)
+
+        # The negative check: local priorities with equal per-shard counts (what
+        # independent shards behind a load balancer give) fail the same test.
+        local = np.zeros(buf.maxsize)
+        for k, shard in enumerate(buf.shards):
+            for _ in range(DRAWS // 999):
+                _, got, _, _ = ray.get(shard.sample.remote("sample", 333, {}))
+                local += np.bincount(got + buf.offsets[k], minlength=buf.maxsize)
+        scaled = expected * local.sum() / DRAWS
+        assert chi_square(local, scaled) > 10 * limit
+    finally:
+        buf.close()
+
+
+def test_uniform_sharded_distribution_matches_one_buffer() -> None:
+    buf = DistributedReplayBuffer(60, 6, 3, random_seed=2)
+    try:
+        fill(buf, FILLS)
+        _, every = buf.sample(0)
+        expected = np.zeros(buf.maxsize)
+        expected[np.asarray(every)] = DRAWS / len(every)
+        counts, batches = draw_counts(buf)
+        stat, limit = chi_square(counts, expected), chi_square_limit(len(every))
+        assert stat < limit, (stat, limit)
+        # Rows of different shards are mixed within a batch (one buffer's rows are exchangeable).
+        owner = np.searchsorted(buf.offsets, batches[0][1], side="right") - 1
+        assert (np.diff(owner) != 0).sum() > 100
+    finally:
+        buf.close()
+
+
+def test_weight_norm_uses_the_batch_minimum_over_all_shards() -> None:
+    buf = DistributedReplayBuffer(40, 4, 2, prioritized=True, alpha=1.0, beta=0.5, random_seed=4)
+    try:
+        fill(buf, {0: 5, 1: 5, 2: 5, 3: 5})
+        _, every = buf.sample(0)
+        slots = np.sort(np.asarray(every))
+        td = np.where(slots < buf.offsets[1], 1.0, 4.0)  # shard 1 has four times the priority
+        buf.update_weight(slots, td)
+        sampled, idx = buf.sample(200)
+        owner = np.searchsorted(buf.offsets, idx, side="right") - 1
+        assert set(owner.tolist()) == {0, 1}
+        # weight = (p / min p of the batch) ** -beta: 1 on shard 0's rows, 0.5 on shard 1's
+        np.testing.assert_allclose(sampled.weight[owner == 0], 1.0, rtol=1e-6)
+        np.testing.assert_allclose(sampled.weight[owner == 1], 0.5, rtol=1e-6)
+        # and the shards' share of rows follows their total priority (1 : 4)
+        assert 0.1 < (owner == 0).mean() < 0.3
+    finally:
+        buf.close()
+
+
+def test_update_weight_ignores_slots_rewritten_since_sampled() -> None:
+    buf = DistributedReplayBuffer(16, 4, 2, prioritized=True, alpha=1.0, beta=0.0, random_seed=6)
+    try:
+        fill(buf, dict.fromkeys(range(4), 4))  # every lane full
+        _, idx = buf.sample(64)
+        fill(buf, {3: 4}, start=4)  # lane 3 (shard 1) is rewritten
+        buf.update_weight(idx, np.full(64, 50.0))
+        rewritten = np.asarray(idx) >= 12
+        assert rewritten.any() and (~rewritten).any()
+        assert buf.stale_updates == int(rewritten.sum())
+        assert buf.get(np.arange(12, 16)).obs.tolist() == [3004, 3005, 3006, 3007]
+        # the new transitions kept the priority new ones get; the others got 50
+        prio = np.zeros(16)
+        for k, shard in enumerate(buf.shards):
+            lo, hi = buf.offsets[k], buf.offsets[k + 1]
+            _, got, _, p = ray.get(shard.sample.remote("sample", 0, {}))
+            prio[got + lo] = p
+            assert got.max() < hi - lo
+        sampled_slots = np.unique(np.asarray(idx)[~rewritten])
+        np.testing.assert_allclose(prio[sampled_slots], 50.0 + np.finfo(np.float32).eps, rtol=1e-6)
+        assert (prio[12:] == 50.0 + np.finfo(np.float32).eps).sum() == 0
+    finally:
+        buf.close()
+
+
+def test_nstep_and_sequences_over_shards() -> None:
+    buf = DistributedReplayBuffer(80, 4, 2, prioritized=True, alpha=0.6, beta=0.4, random_seed=8)
+    try:
+        fill(buf, dict.fromkeys(range(4), 14))
+        nstep, _ = buf.sample_nstep(64, n_step=3, gamma=0.5)
+        assert nstep.returns.shape == (64,) and nstep.weight.shape == (64,)
+        # a window ends at the truncation every 7 steps (t % 7 == 6) and bootstraps there
+        t = nstep.obs % 1000
+        left = 6 - t % 7
+        m = np.minimum(left + 1, 3)
+        np.testing.assert_allclose(nstep.returns, (1 - 0.5**m) / 0.5)
+        np.testing.assert_allclose(nstep.bootstrap_discount, 0.5**m)
+        seq, starts = buf.sample_sequences(16, length=4, pad=False)
+        assert seq.obs.shape == (16, 4)
+        np.testing.assert_array_equal(np.diff(seq.obs, axis=1), 1)  # never crosses a lane
+        buf.update_weight(starts, np.ones((16, 4)))
+        buf.flush()
+    finally:
+        buf.close()
+
+
+# -- writers --------------------------------------------------------------------------------------
+
+
+@ray.remote(num_cpus=0)
+def write_lanes(buf: DistributedReplayBuffer, lanes: list[int], count: int) -> int:
+    ids = np.array(lanes)
+    for t in range(count):
+        buf.add(steps(ids, t), buffer_ids=ids)
+        assert len(buf._in_flight) <= 2  # back-pressure: at most max_adds_in_flight calls
+    buf.flush()
+    return count * len(lanes)
+
+
+def test_writer_actors_add_through_the_handle_with_bounded_calls_in_flight() -> None:
+    buf = DistributedReplayBuffer(120, 6, 3, add_batch_rows=2, max_adds_in_flight=2, random_seed=9)
+    try:
+        # writer 0's lanes span two shards; writers 1 and 2 one shard each
+        jobs = [write_lanes.remote(buf, [1, 2], 15), write_lanes.remote(buf, [0], 9)]
+        jobs.append(write_lanes.remote(buf, [4, 5, 3], 20))
+        assert sum(ray.get(jobs)) == 30 + 9 + 60
+        assert len(buf) == 99
+        expected = {0: 9, 1: 15, 2: 15, 3: 20, 4: 20, 5: 20}
+        slots = np.concatenate([lane * 20 + np.arange(n) for lane, n in expected.items()])
+        want = np.concatenate([lane * 1000 + np.arange(n) for lane, n in expected.items()])
+        assert buf.get(slots).obs.tolist() == want.tolist()
+    finally:
+        buf.close()
+
+
+def test_add_checks_ids_now_and_a_shard_refusal_names_the_shard() -> None:
+    buf = DistributedReplayBuffer(40, 4, 2, add_batch_rows=1)
+    try:
+        with pytest.raises(IndexError, match="buffer id 4"):
+            buf.add(steps(np.array([0, 4]), 0), buffer_ids=[0, 4])
+        with pytest.raises(ValueError, match="2 rows for 3 buffer ids"):
+            buf.add(steps(np.array([0, 1]), 0), buffer_ids=[0, 1, 2])
+        with pytest.raises(ValueError, match="repeat"):
+            buf.add(steps(np.array([1, 1]), 0), buffer_ids=[1, 1])
+        buf.add(steps(np.array([2, 3]), 0), buffer_ids=[2, 3])
+        bad = steps(np.array([2, 3]), 1)
+        bad.obs = np.zeros((2, 5))  # a different shape from the stored column's
+        buf.add(bad, buffer_ids=[2, 3])
+        with pytest.raises(ValueError, match="shard 1 refused add 1 of 1"):
+            buf.flush()
+        assert len(buf) == 2  # the refused add stored nothing
+    finally:
+        buf.close()
+
+
+def test_no_actor_is_left_after_close() -> None:
+    buf = DistributedReplayBuffer(20, 2, 2)
+    shards = buf.shards
+    buf.close()
+    for shard in shards:
+        with pytest.raises(ray.exceptions.RayActorError):
+            ray.get(shard.status.remote(), timeout=30)
