@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import time
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -45,6 +46,8 @@ __all__ = ["DistributedReplayBuffer", "ShardRestartedWarning", "ShardUnavailable
 # The keyword arguments every shard's buffer takes (as VectorReplayBuffer's).
 _SETTINGS = ("stack_num", "ignore_obs_next", "save_only_last_obs", "sample_avail")
 _DEFAULT_SHARD_OPTIONS: dict[str, Any] = {"num_cpus": 0}
+# How long a call waits for a shard that Ray is restarting before giving up.
+_RESTART_TIMEOUT = 60.0
 
 
 class ShardUnavailableError(ReplayBufError, RuntimeError):
@@ -62,6 +65,10 @@ class ShardUnavailableError(ReplayBufError, RuntimeError):
     def __init__(self, shard: int, why: str) -> None:
         super().__init__(f"shard {shard} is unavailable: {why}")
         self.shard = shard
+
+
+class _Restarting(ShardUnavailableError):
+    """The shard's actor is being restarted by Ray (a call may be tried again)."""
 
 
 class ShardRestartedWarning(UserWarning):
@@ -335,7 +342,7 @@ class DistributedReplayBuffer:
         self._shards: tuple[Any, ...] = tuple(
             actor.remote(k, layout.shard_spec(k), folder, restore) for k in range(layout.num_shards)
         )
-        reports = self._gather([s.report.remote() for s in self._shards])
+        reports = self._ask([(k, "report", ()) for k in range(layout.num_shards)])
         self._tokens = [r["token"] for r in reports]
         self._seen_inserted = [r["inserted_at_checkpoint"] for r in reports]
 
@@ -459,7 +466,7 @@ class DistributedReplayBuffer:
     def _result(self, k: int, ref: Any) -> Any:
         """``ray.get(ref)`` of a call to shard ``k``; errors say which shard."""
         import ray
-        from ray.exceptions import RayActorError, RayTaskError
+        from ray.exceptions import ActorUnavailableError, RayActorError, RayTaskError
 
         try:
             return ray.get(ref)
@@ -468,6 +475,8 @@ class DistributedReplayBuffer:
             if isinstance(cause, Exception):
                 raise cause from None
             raise
+        except ActorUnavailableError:
+            raise _Restarting(k, "Ray is restarting its actor") from None
         except RayActorError as exc:
             restarts = (
                 "Ray does not restart it (max_restarts=0)"
@@ -481,17 +490,38 @@ class DistributedReplayBuffer:
                 f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
             ) from None
 
-    def _gather(self, refs: Sequence[Any]) -> list[Any]:
-        """Results of one call per shard, in shard order (the first failure raises)."""
+    def _ask(self, calls: Sequence[tuple[int, str, tuple[Any, ...]]]) -> list[Any]:
+        """Results of calls ``(shard, method, args)``, made at once; errors name the shard.
+
+        A call that finds its shard being restarted by Ray is made again once
+        the shard is back (for up to a minute): every method asked this way
+        only reads, or writes what it would write again.
+        """
         import ray
 
-        ray.wait(list(refs), num_returns=len(refs))
-        return [self._result(k, ref) for k, ref in enumerate(refs)]
+        refs = [getattr(self._shards[k], name).remote(*args) for k, name, args in calls]
+        ray.wait(refs, num_returns=len(refs))
+        out = []
+        for (k, name, args), ref in zip(calls, refs, strict=True):
+            deadline, pause = time.monotonic() + _RESTART_TIMEOUT, 0.02
+            while True:
+                try:
+                    out.append(self._result(k, ref))
+                    break
+                except _Restarting:
+                    if time.monotonic() > deadline:
+                        raise ShardUnavailableError(
+                            k, f"Ray did not bring its actor back within {_RESTART_TIMEOUT:g} s"
+                        ) from None
+                    time.sleep(pause)
+                    pause = min(2 * pause, 1.0)
+                    ref = getattr(self._shards[k], name).remote(*args)
+        return out
 
     def _statuses(self) -> list[dict[str, Any]]:
         """Every shard's status after this handle's buffered adds; restarts are reported."""
         self._send_all()
-        statuses = self._gather([s.status.remote() for s in self._shards])
+        statuses = self._ask([(k, "status", ()) for k in range(self.num_shards)])
         for k, status in enumerate(statuses):
             if status["token"] != self._tokens[k]:
                 self._restarted(k)
@@ -500,7 +530,7 @@ class DistributedReplayBuffer:
 
     def _restarted(self, k: int) -> None:
         """Shard ``k`` is a new incarnation: record and warn what it holds and what was lost."""
-        report = self._result(k, self._shards[k].report.remote())
+        report = self._ask([(k, "report", ())])[0]
         before = self._seen_inserted[k]
         kept = report["inserted_at_checkpoint"]
         if report["checkpoint"] is not None:
@@ -544,14 +574,13 @@ class DistributedReplayBuffer:
         for kind, k, ref, rows in answered:
             try:
                 self._result(k, ref)
-            except ShardUnavailableError:
-                if self._max_restarts == 0 or kind != "add":
-                    raise
-                self.lost_rows += rows  # the shard died with it; Ray restarts the shard
+            except _Restarting:  # the shard died with the call in it; Ray restarts the shard
+                what = f"{rows} rows sent" if kind == "add" else "priority updates sent"
+                self.lost_rows += rows
                 warnings.warn(
                     ShardRestartedWarning(
-                        f"{rows} rows sent to shard {k} were lost: the shard died before "
-                        "storing them (Ray restarts it)"
+                        f"{what} to shard {k} were lost: the shard died before applying "
+                        "them (Ray restarts it)"
                     ),
                     stacklevel=4,
                 )
@@ -720,13 +749,9 @@ class DistributedReplayBuffer:
             per = dict.fromkeys(asked, 0)
         else:
             per = {k: int(c) for k, c in enumerate(counts) if c} or {0: int(counts.sum())}
-        refs = [self._shards[k].sample.remote(method, c, kwargs) for k, c in per.items()]
-        import ray
-
-        ray.wait(refs, num_returns=len(refs))
+        answers = self._ask([(k, "sample", (method, c, kwargs)) for k, c in per.items()])
         parts, slots, generations, priorities = [], [], [], []
-        for k, ref in zip(per, refs, strict=True):
-            part, local, gen, prio = self._result(k, ref)
+        for k, (part, local, gen, prio) in zip(per, answers, strict=True):
             parts.append(part)
             slots.append(local + self._offsets[k])
             generations.append(gen)
@@ -814,7 +839,7 @@ class DistributedReplayBuffer:
     def stats(self) -> list[dict[str, Any]]:
         """Each shard's counters (transitions, inserts, stale updates), after :meth:`flush`."""
         self.flush()
-        return self._gather([s.stats.remote() for s in self._shards])
+        return self._ask([(k, "stats", ()) for k in range(self.num_shards)])
 
     @property
     def stale_updates(self) -> int:
@@ -830,11 +855,12 @@ class DistributedReplayBuffer:
         owner = np.searchsorted(self._offsets, idx, side="right") - 1
         shards = np.unique(owner)
         rows = [np.flatnonzero(owner == k) for k in shards]
-        refs = [
-            self._shards[k].get.remote(idx[r] - self._offsets[k])
-            for k, r in zip(shards, rows, strict=True)
-        ]
-        parts = [self._result(int(k), ref) for k, ref in zip(shards, refs, strict=True)]
+        parts = self._ask(
+            [
+                (int(k), "get", (idx[r] - self._offsets[k],))
+                for k, r in zip(shards, rows, strict=True)
+            ]
+        )
         batch = parts[0] if len(parts) == 1 else Batch.cat(parts)
         where = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
         return batch[np.argsort(where, kind="stable")] if len(parts) > 1 else batch
@@ -860,10 +886,7 @@ class DistributedReplayBuffer:
         self.flush()
         checkpoint = _manifest.new_checkpoint_id()
         names = [_manifest.shard_file(k, checkpoint) for k in range(self.num_shards)]
-        refs = [
-            s.save.remote(os.path.join(folder, n)) for s, n in zip(self._shards, names, strict=True)
-        ]
-        entries = self._gather(refs)
+        entries = self._ask([(k, "save", (os.path.join(folder, n),)) for k, n in enumerate(names)])
         manifest = {
             "checkpoint": checkpoint,
             "layout": self._layout.to_json(),
