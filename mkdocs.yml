@@ -16,6 +16,7 @@ nav:
       - Batch: api/batch.md
       - Buffers: api/buffers.md
       - Sampling: api/sampling.md
+      - Rate limiting: api/limiter.md
       - Collector: api/collector.md
       - Files, datasets and errors: api/io.md
       - Segment tree: api/segtree.md

@@ -29,6 +29,7 @@ from replaybuf.buffer.presets import (
 from replaybuf.converters import to_numpy, to_torch, to_torch_as
 from replaybuf.core.segtree import SegmentTree
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError, ReplayBufError
+from replaybuf.limiter import MinSize, RateLimiter, SampleToInsertRatio
 
 __version__ = "0.2.0.dev0"
 
@@ -59,13 +60,16 @@ __all__ = [
     "HERReplayBuffer",
     "HERReplayBufferManager",
     "HERVectorReplayBuffer",
+    "MinSize",
     "MixedReplay",
     "PrioritizedReplayBuffer",
     "PrioritizedReplayBufferManager",
     "PrioritizedVectorReplayBuffer",
+    "RateLimiter",
     "ReplayBufError",
     "ReplayBuffer",
     "ReplayBufferManager",
+    "SampleToInsertRatio",
     "SegmentTree",
     "VectorReplayBuffer",
     "__version__",

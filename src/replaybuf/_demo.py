@@ -32,9 +32,9 @@ class _TimedAdd:
         self.calls = 0
         self.rows = 0
 
-    def __call__(self, batch: Any, buffer_ids: Any = None) -> Any:
+    def __call__(self, batch: Any, buffer_ids: Any = None, *, timeout: Any = None) -> Any:
         start = time.perf_counter()
-        out = self.add(batch, buffer_ids=buffer_ids)
+        out = self.add(batch, buffer_ids=buffer_ids, timeout=timeout)
         self.seconds += time.perf_counter() - start
         self.calls += 1
         self.rows += len(out[0])

@@ -48,6 +48,7 @@ from replaybuf.core.generators import Streams
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.lazy import kernels
 from replaybuf.core.storage import ColumnStorage
+from replaybuf.limiter import RateLimiter, timeout_seconds
 from replaybuf.sampling import (
     Sampler,
     SamplerContext,
@@ -62,6 +63,7 @@ __all__ = ["ComposedReplayBuffer", "LaneView"]
 
 IndexLike = int | slice | np.ndarray | Sequence[int]
 _B = TypeVar("_B", bound="ComposedReplayBuffer")
+_R = TypeVar("_R")
 # Set on the instance; __getattr__ must never look these up as columns.
 _OWN = frozenset({"config", "sampler", "maxsize", "stack_num"})
 
@@ -86,6 +88,9 @@ class ComposedReplayBuffer:
         Lane 0 is the main lane, the others cache episodes until they end.
     storage:
         Where the arrays live (``"ram"``).
+    rate_limiter:
+        A :class:`~replaybuf.SampleToInsertRatio` or :class:`~replaybuf.MinSize`:
+        sampling and adding then wait as it says (:mod:`replaybuf.limiter`).
 
     Examples
     --------
@@ -128,6 +133,7 @@ class ComposedReplayBuffer:
         rows_per_lane: bool | None = None,
         cached: bool = False,
         storage: str = "ram",
+        rate_limiter: RateLimiter | None = None,
     ) -> None:
         lanes: tuple[int, ...] = (
             (capacity(capacities, "capacities"),)
@@ -151,6 +157,7 @@ class ComposedReplayBuffer:
                 storage=storage,
             )
         )
+        self._bind_limiter(rate_limiter)
 
     @classmethod
     def from_config(cls: type[_B], config: BufferConfig) -> _B:
@@ -217,7 +224,30 @@ class ComposedReplayBuffer:
             _writer=writer,
             _api=api,
             _settable={n: t for t in transforms for n in t.settable},
+            _limiter=RateLimiter.reopened(ctx),
         )
+
+    def _bind_limiter(self, limiter: RateLimiter | None) -> None:
+        """Make ``limiter`` this buffer's rate limiter (its state moves to the backing)."""
+        if limiter is None:
+            return
+        if not isinstance(limiter, RateLimiter):
+            raise TypeError(
+                "rate_limiter must be a replaybuf.SampleToInsertRatio or MinSize, got "
+                f"{type(limiter).__name__}"
+            )
+        if self._limiter is not None:
+            raise ValueError(
+                f"this buffer already has a rate limiter ({self._limiter!r}): change its "
+                "settings instead"
+            )
+        limiter._bind(self._ctx)
+        self.__dict__["_limiter"] = limiter
+
+    @property
+    def rate_limiter(self) -> RateLimiter | None:
+        """The buffer's rate limiter (None: sampling and adding never wait)."""
+        return self._limiter
 
     # -- plain facts --------------------------------------------------------------------------
 
@@ -295,7 +325,13 @@ class ComposedReplayBuffer:
 
     # -- adding -------------------------------------------------------------------------------
 
-    def add(self, batch: Batch | Mapping[str, Any], buffer_ids: Any = None) -> AddResult:
+    def add(
+        self,
+        batch: Batch | Mapping[str, Any],
+        buffer_ids: Any = None,
+        *,
+        timeout: float | None = None,
+    ) -> AddResult:
         """Add one transition, or one per lane with ``buffer_ids``.
 
         Parameters
@@ -308,6 +344,9 @@ class ComposedReplayBuffer:
             For a one-transition buffer, None (one transition) or ``[0]`` (a
             batch with a leading dimension of 1). For a many-lane buffer, the
             lane of each row (default: every lane in order).
+        timeout:
+            With a rate limiter: seconds to wait for it at most (None: as long as
+            it takes), then TimeoutError, with nothing added.
 
         Returns
         -------
@@ -324,8 +363,32 @@ class ComposedReplayBuffer:
             data = batch.__dict__
         else:
             raise TypeError(f"add() takes a Batch or a dict, got {type(batch).__name__}")
-        with self._lock:
-            return self._writer.add(data, buffer_ids)
+        limiter = self._limiter
+        if limiter is None and timeout is None:
+            with self._lock:
+                return self._writer.add(data, buffer_ids)
+        return self._limited(limiter, "insert", self._writer.add, (data, buffer_ids), timeout)
+
+    def _limited(
+        self,
+        limiter: RateLimiter | None,
+        side: str,
+        run: Callable[..., _R],
+        args: tuple[Any, ...],
+        timeout: Any,
+    ) -> _R:
+        """``run(*args)`` under the lock, once ``limiter`` allows it (``side``: insert or sample).
+
+        The hot paths call this only with a limiter or a timeout (a closure in
+        them would cost every call its cells).
+        """
+        if limiter is None:
+            timeout_seconds(timeout)  # checked though unused: a typo should not pass
+            with self._lock:
+                return run(*args)
+        if side == "insert":
+            return limiter._insert(run, args, timeout)
+        return limiter._sample(run, args, timeout)
 
     def end_episodes(self, buffer_ids: Any = None) -> np.ndarray:
         """End the episodes under way in the lanes ``buffer_ids`` (default: all) as truncated.
@@ -495,17 +558,23 @@ class ComposedReplayBuffer:
 
     # -- sampling -----------------------------------------------------------------------------
 
-    def sample_indices(self, batch_size: int | None) -> np.ndarray:
+    def sample_indices(self, batch_size: int | None, *, timeout: float | None = None) -> np.ndarray:
         """Slots to sample.
 
         ``batch_size > 0``: that many, with replacement (uniformly, or as the
         sampler weighs them); ``None``: every sampleable transition exactly
         once, in random order; ``0``: all of them in insertion order; ``< 0``:
-        none. Empty when nothing can be sampled.
+        none. Empty when nothing can be sampled. With a rate limiter it waits
+        for it as :meth:`sample` does.
         """
         size = _batch_size(batch_size)
-        with self._lock:
-            return self._indices(size)
+        limiter = self._limiter
+        if limiter is None and timeout is None:
+            with self._lock:
+                return self._indices(size)
+        if size is not None and size < 0:
+            limiter = None  # nothing is sampled: nothing to wait for or count
+        return self._limited(limiter, "sample", self._indices, (size,), timeout)
 
     def _indices(self, size: int | None) -> np.ndarray:
         if size is not None and size < 0:
@@ -518,21 +587,35 @@ class ComposedReplayBuffer:
                 return rs.permutation(sampler.candidates())
         return sampler.draw_slots(size)
 
-    def sample(self, batch_size: int | None) -> tuple[Batch, np.ndarray]:
+    def sample(
+        self, batch_size: int | None, *, timeout: float | None = None
+    ) -> tuple[Batch, np.ndarray]:
         """``(batch, indices)``: a sample of transitions and the slots they came from.
 
         A prioritized buffer adds the importance weights as ``batch.weight``;
         transforms (hindsight relabelling) act on the batch, never on the storage.
+        With a rate limiter the call waits until it allows a sample, at most
+        ``timeout`` seconds (None: as long as it takes), then raises
+        TimeoutError with nothing sampled; the rows returned are counted
+        (every row of ``batch_size`` 0 or None too).
         """
         size = _batch_size(batch_size)
-        with self._lock:
-            indices, extras = self._draw(size)
-            batch = reading.batch_at(self._ctx, indices)
-            if extras:
-                batch.__dict__.update(extras)
-            for transform in self._transforms:
-                transform.apply(batch, indices)
-            return batch, indices
+        limiter = self._limiter
+        if limiter is None and timeout is None:
+            with self._lock:
+                return self._sample(size)
+        if size is not None and size < 0:
+            limiter = None  # nothing is sampled: nothing to wait for or count
+        return self._limited(limiter, "sample", self._sample, (size,), timeout)
+
+    def _sample(self, size: int | None) -> tuple[Batch, np.ndarray]:
+        indices, extras = self._draw(size)
+        batch = reading.batch_at(self._ctx, indices)
+        if extras:
+            batch.__dict__.update(extras)
+        for transform in self._transforms:
+            transform.apply(batch, indices)
+        return batch, indices
 
     def _draw(self, size: int | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Indices as ``sample_indices`` gives them, with the sampler's per-row extras."""
@@ -542,7 +625,7 @@ class ComposedReplayBuffer:
         return indices, self.sampler.extras(indices)
 
     def sample_nstep(
-        self, batch_size: int | None, n_step: int, gamma: float
+        self, batch_size: int | None, n_step: int, gamma: float, *, timeout: float | None = None
     ) -> tuple[Batch, np.ndarray]:
         """``(batch, indices)``: a sample with n-step returns computed now, from the stored rewards.
 
@@ -553,7 +636,8 @@ class ComposedReplayBuffer:
         (``gamma ** m`` for a window of ``m`` steps, or 0 when it ends in a
         termination). A truncation, or the newest transition of an unfinished
         episode, ends the window early and bootstraps. ``batch_size`` is as
-        for :meth:`sample`. See :mod:`replaybuf.sampling.nstep`.
+        for :meth:`sample`, and so is ``timeout`` (with a rate limiter). See
+        :mod:`replaybuf.sampling.nstep`.
 
         Examples
         --------
@@ -568,10 +652,16 @@ class ComposedReplayBuffer:
         """
         from replaybuf.buffer import windowed
 
-        return windowed.sample_nstep(self, batch_size, n_step, gamma)
+        return windowed.sample_nstep(self, batch_size, n_step, gamma, timeout)
 
     def sample_sequences(
-        self, batch_size: int, length: int, burn_in: int = 0, pad: bool = True
+        self,
+        batch_size: int,
+        length: int,
+        burn_in: int = 0,
+        pad: bool = True,
+        *,
+        timeout: float | None = None,
     ) -> tuple[Batch, np.ndarray]:
         """``(seq, starts)``: ``batch_size`` sequences of ``length`` consecutive steps.
 
@@ -586,7 +676,8 @@ class ComposedReplayBuffer:
         a recurrent model only warms its state on. With priorities, starts are
         drawn by priority, ``seq.weight`` has one weight per sequence, and
         ``update_weight(starts, td)`` takes TD errors of shape
-        ``(batch_size, length)`` (R2D2's mix, see ``update_weight``).
+        ``(batch_size, length)`` (R2D2's mix, see ``update_weight``). A rate
+        limiter counts each sequence as one sample (``timeout`` as for :meth:`sample`).
 
         Examples
         --------
@@ -600,7 +691,7 @@ class ComposedReplayBuffer:
         """
         from replaybuf.buffer import windowed
 
-        return windowed.sample_sequences(self, batch_size, length, burn_in, pad)
+        return windowed.sample_sequences(self, batch_size, length, burn_in, pad, timeout)
 
     def iter_batches(
         self,
@@ -626,7 +717,8 @@ class ComposedReplayBuffer:
         of each episode (default ``length``: with ``pad=True`` every
         transition is then a real step of exactly one sequence). The epoch
         covers what was stored when it began: a write to the buffer during it
-        makes the next step raise RuntimeError.
+        makes the next step raise RuntimeError. A rate limiter neither holds an
+        epoch back nor counts it (it could not wait for adds that end it).
 
         Examples
         --------
@@ -649,12 +741,15 @@ class ComposedReplayBuffer:
         """Forget every transition (the columns stay allocated, zeroed).
 
         With ``keep_statistics`` the running episode return and length carry on.
-        Everything is cleared in place: lane views stay true.
+        Everything is cleared in place: lane views stay true. A rate limiter
+        counts from zero again (its waiting statistics carry on).
         """
         with self._lock:
             self._lanes.reset(keep_statistics)
             self._storage.clear_rows()
             self.sampler.on_reset()
+            if self._limiter is not None:
+                self._limiter._on_reset()
 
     def update(self, buffer: ComposedReplayBuffer) -> np.ndarray:
         """Append every transition of ``buffer`` (in insertion order); return their slots.
@@ -828,6 +923,7 @@ class ComposedReplayBuffer:
         compute_reward_fn: Any = None,
         max_bytes: int | None = None,
         drop_unknown: bool = False,
+        rate_limiter: RateLimiter | None = None,
     ) -> Any:
         """Load a buffer saved by :meth:`save_hdf5` or by Tianshou's; adding continues from there.
 
@@ -844,16 +940,26 @@ class ComposedReplayBuffer:
         it or a base of it). A key holding something outside the allow-list
         is a :class:`~replaybuf.BufferFileError` naming it; ``drop_unknown=True``
         drops such keys instead (it does nothing for replaybuf's own files).
+
+        Files hold no rate limiter: ``rate_limiter`` binds one to the loaded
+        buffer (its stored rows count towards ``min_size_to_sample``).
         """
         from replaybuf.io import hdf5
 
-        return hdf5.load(
+        if rate_limiter is not None and not isinstance(rate_limiter, RateLimiter):
+            raise TypeError(
+                "rate_limiter must be a replaybuf.SampleToInsertRatio or MinSize, got "
+                f"{type(rate_limiter).__name__}"
+            )
+        buf = hdf5.load(
             cls,
             path,
             compute_reward_fn=compute_reward_fn,
             max_bytes=max_bytes,
             drop_unknown=drop_unknown,
         )
+        buf._bind_limiter(rate_limiter)
+        return buf
 
     # -- lanes as buffers -----------------------------------------------------------------------
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from replaybuf.buffer.composed import ComposedReplayBuffer
 from replaybuf.buffer.config import MAX_LANES, MAX_SLOTS, BufferConfig, capacity, positive_int
+from replaybuf.limiter import RateLimiter
 from replaybuf.sampling import Hindsight, Prioritized
 from replaybuf.sampling.hindsight import RewardFn
 
@@ -35,7 +36,14 @@ __all__ = [
 ]
 
 # The settings every face takes as keyword arguments (as ReplayBuffer's).
-_SETTINGS = ("stack_num", "ignore_obs_next", "save_only_last_obs", "sample_avail", "random_seed")
+_SETTINGS = (
+    "stack_num",
+    "ignore_obs_next",
+    "save_only_last_obs",
+    "sample_avail",
+    "random_seed",
+    "rate_limiter",
+)
 
 
 def _settings(face: str, kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -82,6 +90,11 @@ def _from_list(
             raise ValueError(f"buffer_list[{j}] is configured differently from buffer_list[0]")
         if len(buf) or buf._storage.tree:
             raise ValueError(f"buffer_list[{j}] is not empty; a {face} starts from empty buffers")
+        if buf.rate_limiter is not None:
+            raise ValueError(
+                f"buffer_list[{j}] has a rate limiter, which would limit none of the "
+                f"{face}'s calls: pass rate_limiter= to the {face}"
+            )
     return first.config.replace(capacities=tuple(b.maxsize for b in buffers), rows_per_lane=True)
 
 
@@ -104,6 +117,9 @@ class ReplayBuffer(ComposedReplayBuffer):
     random_seed:
         Seed of the sampling generator (NumPy's ``RandomState`` stream, so that
         draws match the reference's).
+    rate_limiter:
+        A :class:`~replaybuf.SampleToInsertRatio` or :class:`~replaybuf.MinSize`
+        (every face takes one): ``sample`` and ``add`` then wait as it says.
 
     Examples
     --------
@@ -123,6 +139,8 @@ class ReplayBuffer(ComposedReplayBuffer):
         save_only_last_obs: bool = False,
         sample_avail: bool = False,
         random_seed: int = 42,
+        *,
+        rate_limiter: RateLimiter | None = None,
     ) -> None:
         ComposedReplayBuffer.__init__(
             self,
@@ -133,6 +151,7 @@ class ReplayBuffer(ComposedReplayBuffer):
             sample_avail=sample_avail,
             random_seed=random_seed,
             rows_per_lane=False,
+            rate_limiter=rate_limiter,
         )
 
 
@@ -149,6 +168,8 @@ class ReplayBufferManager(ReplayBuffer):
         Empty ``ReplayBuffer`` objects with the same configuration; lane ``j``
         gets the capacity of ``buffer_list[j]``. The buffers themselves are not
         used afterwards.
+    rate_limiter:
+        As for :class:`ReplayBuffer` (the lane buffers must have none).
 
     Examples
     --------
@@ -157,8 +178,11 @@ class ReplayBufferManager(ReplayBuffer):
     array([0, 3, 6])
     """
 
-    def __init__(self, buffer_list: Sequence[ReplayBuffer]) -> None:
+    def __init__(
+        self, buffer_list: Sequence[ReplayBuffer], *, rate_limiter: RateLimiter | None = None
+    ) -> None:
         self._build(_from_list("ReplayBufferManager", buffer_list, ReplayBuffer))
+        self._bind_limiter(rate_limiter)
 
 
 class VectorReplayBuffer(ReplayBufferManager):
@@ -175,7 +199,7 @@ class VectorReplayBuffer(ReplayBufferManager):
         Number of lanes.
     **kwargs:
         ``stack_num``, ``ignore_obs_next``, ``save_only_last_obs``,
-        ``sample_avail``, ``random_seed``, as for :class:`ReplayBuffer`.
+        ``sample_avail``, ``random_seed``, ``rate_limiter``, as for :class:`ReplayBuffer`.
 
     Examples
     --------
@@ -258,10 +282,16 @@ class PrioritizedReplayBufferManager(PrioritizedReplayBuffer, ReplayBufferManage
     8
     """
 
-    def __init__(self, buffer_list: Sequence[PrioritizedReplayBuffer]) -> None:
+    def __init__(
+        self,
+        buffer_list: Sequence[PrioritizedReplayBuffer],
+        *,
+        rate_limiter: RateLimiter | None = None,
+    ) -> None:
         self._build(
             _from_list("PrioritizedReplayBufferManager", buffer_list, PrioritizedReplayBuffer)
         )
+        self._bind_limiter(rate_limiter)
 
 
 class PrioritizedVectorReplayBuffer(PrioritizedReplayBufferManager):
@@ -315,6 +345,9 @@ class CachedReplayBuffer(ReplayBufferManager):
     max_episode_length:
         Capacity of each cache lane. A longer episode keeps only its last
         ``max_episode_length`` steps when it is committed.
+    rate_limiter:
+        As for :class:`ReplayBuffer` (``main_buffer`` must have none); the rows
+        cached and the rows in the main lane count alike.
 
     Notes
     -----
@@ -331,7 +364,12 @@ class CachedReplayBuffer(ReplayBufferManager):
     """
 
     def __init__(
-        self, main_buffer: ReplayBuffer, cached_buffer_num: int, max_episode_length: int
+        self,
+        main_buffer: ReplayBuffer,
+        cached_buffer_num: int,
+        max_episode_length: int,
+        *,
+        rate_limiter: RateLimiter | None = None,
     ) -> None:
         caches = positive_int(cached_buffer_num, "cached_buffer_num")
         if caches > MAX_LANES:
@@ -351,6 +389,10 @@ class CachedReplayBuffer(ReplayBufferManager):
             )
         if len(main_buffer) or main_buffer._storage.tree:
             raise ValueError("main_buffer must be empty")
+        if main_buffer.rate_limiter is not None:
+            raise ValueError(
+                "main_buffer has a rate limiter: pass rate_limiter= to the CachedReplayBuffer"
+            )
         self._build(
             main_buffer.config.replace(
                 capacities=(main_buffer.maxsize, *(length,) * caches),
@@ -358,6 +400,7 @@ class CachedReplayBuffer(ReplayBufferManager):
                 cached=True,
             )
         )
+        self._bind_limiter(rate_limiter)
 
 
 class HERReplayBuffer(ReplayBuffer):
@@ -422,8 +465,11 @@ class HERReplayBufferManager(HERReplayBuffer, ReplayBufferManager):
     2
     """
 
-    def __init__(self, buffer_list: Sequence[HERReplayBuffer]) -> None:
+    def __init__(
+        self, buffer_list: Sequence[HERReplayBuffer], *, rate_limiter: RateLimiter | None = None
+    ) -> None:
         self._build(_from_list("HERReplayBufferManager", buffer_list, HERReplayBuffer))
+        self._bind_limiter(rate_limiter)
 
 
 class HERVectorReplayBuffer(HERReplayBufferManager):

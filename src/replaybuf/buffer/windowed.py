@@ -65,7 +65,7 @@ def nstep_batch(ctx: SamplerContext, slots: np.ndarray, n_step: int, gamma: floa
 
 
 def sample_nstep(
-    buf: ComposedReplayBuffer, batch_size: Any, n_step: Any, gamma: Any
+    buf: ComposedReplayBuffer, batch_size: Any, n_step: Any, gamma: Any, timeout: Any = None
 ) -> tuple[Batch, np.ndarray]:
     """``buf.sample_nstep``: see :meth:`ComposedReplayBuffer.sample_nstep`."""
     from replaybuf.buffer.composed import _batch_size
@@ -73,13 +73,17 @@ def sample_nstep(
     size = _batch_size(batch_size)
     n_step, gamma = check_nstep(n_step, gamma)
     _refuse_transforms(buf, "sample_nstep")
-    with buf._lock:
+
+    def draw() -> tuple[Batch, np.ndarray]:
         _refuse_collisions(buf, NSTEP_KEYS, "sample_nstep")
         indices, extras = buf._draw(size)
         batch = nstep_batch(buf._ctx, indices, n_step, gamma)
         if extras:
             batch.__dict__.update(extras)
         return batch, indices
+
+    limiter = None if size is not None and size < 0 else buf._limiter
+    return buf._limited(limiter, "sample", draw, (), timeout)
 
 
 # -- sequences ---------------------------------------------------------------------------------
@@ -114,7 +118,12 @@ def _zero(node: Batch, mask: np.ndarray, steps: np.ndarray) -> None:
 
 
 def sample_sequences(
-    buf: ComposedReplayBuffer, batch_size: Any, length: Any, burn_in: Any, pad: Any
+    buf: ComposedReplayBuffer,
+    batch_size: Any,
+    length: Any,
+    burn_in: Any,
+    pad: Any,
+    timeout: Any = None,
 ) -> tuple[Batch, np.ndarray]:
     """``buf.sample_sequences``: see :meth:`ComposedReplayBuffer.sample_sequences`."""
     from replaybuf.buffer.composed import _batch_size
@@ -124,7 +133,8 @@ def sample_sequences(
         raise ValueError(f"batch_size must be an int >= 0 for sequences, got {batch_size!r}")
     length, burn_in, pad = check_sequence_args(length, burn_in, pad)
     _refuse_transforms(buf, "sample_sequences")
-    with buf._lock:
+
+    def draw() -> tuple[Batch, np.ndarray]:
         _refuse_collisions(buf, SEQUENCE_KEYS, "sample_sequences")
         if size == 0:
             starts = np.zeros(0, dtype=np.int64)
@@ -135,6 +145,9 @@ def sample_sequences(
         if extras:
             seq.__dict__.update(extras)
         return seq, starts
+
+    # Each sequence counts as one sample; zero sequences neither wait nor count.
+    return buf._limited(buf._limiter if size else None, "sample", draw, (), timeout)
 
 
 # -- epochs ------------------------------------------------------------------------------------

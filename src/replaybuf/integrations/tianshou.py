@@ -102,12 +102,12 @@ def to_tianshou_batch(batch: Batch) -> Any:
 class _TianshouFace:
     """Tianshou ``Batch`` in and out; everything else is the replaybuf buffer's."""
 
-    def add(self, batch: Any, buffer_ids: Any = None) -> Any:
+    def add(self, batch: Any, buffer_ids: Any = None, *, timeout: float | None = None) -> Any:
         data = from_tianshou_batch(batch) if isinstance(batch, _TsBatch) else batch
-        return super().add(data, buffer_ids)  # type: ignore[misc]
+        return super().add(data, buffer_ids, timeout=timeout)  # type: ignore[misc]
 
-    def sample(self, batch_size: int | None) -> tuple[Any, Any]:
-        batch, indices = super().sample(batch_size)  # type: ignore[misc]
+    def sample(self, batch_size: int | None, *, timeout: float | None = None) -> tuple[Any, Any]:
+        batch, indices = super().sample(batch_size, timeout=timeout)  # type: ignore[misc]
         return to_tianshou_batch(batch), indices
 
     def __getitem__(self, index: Any) -> Any:
