@@ -32,6 +32,7 @@ thread writes is not synchronised. Lane views share their owner's lock.
 
 from __future__ import annotations
 
+import shutil
 import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -40,10 +41,11 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from replaybuf.batch import Batch
-from replaybuf.buffer import columnops, indexing, reading, whole
+from replaybuf.buffer import columnops, filebacked, indexing, reading, whole
 from replaybuf.buffer.config import BufferConfig, capacity, positive_int
 from replaybuf.buffer.writing import AddResult, EpisodeCacheWriter, LaneWriter
-from replaybuf.core.backing import make_backing
+from replaybuf.core.backing import Backing, make_backing
+from replaybuf.core.filebacking import FileBacking
 from replaybuf.core.generators import Streams
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.lazy import kernels
@@ -134,6 +136,7 @@ class ComposedReplayBuffer:
         cached: bool = False,
         storage: str = "ram",
         rate_limiter: RateLimiter | None = None,
+        path: str | None = None,
     ) -> None:
         lanes: tuple[int, ...] = (
             (capacity(capacities, "capacities"),)
@@ -155,7 +158,8 @@ class ComposedReplayBuffer:
                 rows_per_lane=rows_per_lane,
                 cached=cached,
                 storage=storage,
-            )
+            ),
+            path=path,
         )
         self._bind_limiter(rate_limiter)
 
@@ -166,21 +170,45 @@ class ComposedReplayBuffer:
         buf._build(config)
         return buf
 
-    def _build(self, config: BufferConfig) -> None:
+    def _build(
+        self, config: BufferConfig, path: str | None = None, backing: Backing | None = None
+    ) -> None:
         """Make every part of the buffer from ``config`` (the only place that does).
 
-        Raises MemoryError naming the size asked for when the arrays do not fit.
+        ``path``: the directory of a memory-mapped or shared buffer; ``backing``:
+        an existing one to build on (a buffer reopened). Raises MemoryError
+        naming the size asked for when the arrays do not fit.
         """
+        if backing is None:
+            try:
+                backing = make_backing(config.storage, path)
+            except MemoryError as exc:
+                raise MemoryError(f"cannot make the buffer's storage: {exc}") from None
         try:
-            backing = make_backing(config.storage)
+            self._make_parts(config, backing)
+        except BaseException:
+            if isinstance(backing, FileBacking) and backing.get_meta("class") is None:
+                backing.close()  # a new directory that never held a buffer: not left behind
+                if backing.kind == "shared":
+                    shutil.rmtree(backing.root, ignore_errors=True)
+            raise
+
+    def _make_parts(self, config: BufferConfig, backing: Backing) -> None:
+        try:
+            lock: Any = threading.RLock()
+            if isinstance(backing, FileBacking):
+                lock = self.__dict__["_lock"] = filebacked.make_lock(self, backing)
+                if backing.attaching:  # other processes may use it: build under the lock
+                    lock.acquire()
             lanes = LaneState(np.array(config.capacities, dtype=np.int64), backing)
             storage = ColumnStorage(lanes.total, backing)
             streams = Streams(config.random_seed, 1 if lanes.num == 1 else lanes.num + 1, backing)
-            lock = threading.RLock()
             ctx = SamplerContext(
                 backing, lanes, storage, streams, config.stack_num, not config.ignore_obs_next, lock
             )
             self._assemble(config, ctx)
+            if isinstance(backing, FileBacking):
+                filebacked.finish(self, backing, type(self).__name__)
         except MemoryError as exc:
             raise MemoryError(
                 f"cannot allocate a buffer of size {config.maxsize} (transitions, in "
@@ -518,7 +546,8 @@ class ComposedReplayBuffer:
 
     def dropnull(self) -> None:
         """Drop the stored transitions that hold a null (see :func:`columnops.dropnull`)."""
-        columnops.dropnull(self)
+        with self._lock, filebacked.whole_operation(self, "dropnull"):
+            columnops.dropnull(self)
 
     def set_array_at_key(
         self, seq: Any, key: str, index: Any = None, default_value: float | None = None
@@ -535,7 +564,8 @@ class ComposedReplayBuffer:
         >>> buf.ret[:4].tolist()
         [3.0, 2.0, 1.0, nan]
         """
-        columnops.set_array_at_key(self, seq, key, index, default_value)
+        with self._lock, filebacked.whole_operation(self, "set_array_at_key"):
+            columnops.set_array_at_key(self, seq, key, index, default_value)
 
     def stored_indices(self) -> np.ndarray:
         """Slots of every stored transition, lane by lane, oldest first."""
@@ -744,7 +774,10 @@ class ComposedReplayBuffer:
         Everything is cleared in place: lane views stay true. A rate limiter
         counts from zero again (its waiting statistics carry on).
         """
-        with self._lock:
+        with (
+            self._lock,
+            filebacked.whole_operation(self, "reset_keep" if keep_statistics else "reset"),
+        ):
             self._lanes.reset(keep_statistics)
             self._storage.clear_rows()
             self.sampler.on_reset()
@@ -789,6 +822,7 @@ class ComposedReplayBuffer:
         tree = whole.batch_columns(batch, self.maxsize, self._reserved_keys)
         with self._lock:
             whole.check_batch_columns(tree, self._lanes)
+        with self._lock, filebacked.whole_operation(self, "set_batch"):
             # Rows of slots that hold nothing stay zero, as everywhere.
             self._storage.load_columns(tree, self._lanes.stored_ranges())
             stored = self._lanes.stored_in_order()
@@ -864,7 +898,7 @@ class ComposedReplayBuffer:
         naming the field) this buffer is unchanged.
         """
         staged = type(self).from_state(self.config, state)
-        with self._lock:
+        with self._lock, filebacked.whole_operation(self, "load_state_dict"):
             self._lanes.load_state_dict(staged._lanes.state_dict())
             self._storage.load_columns(staged._storage.state_dict(copy=False))
             self._streams.load_state_dict(staged._streams.state_dict())
@@ -877,7 +911,8 @@ class ComposedReplayBuffer:
         Column leaves may be arrays or array sources with ``read_direct(out)``
         (h5py datasets), which are read straight into the buffer's memory.
         """
-        buf = cls.from_config(config)
+        # Staged in RAM: a memory-mapped or shared buffer is made by its constructor or open().
+        buf = cls.from_config(filebacked.config_for(config, "ram"))
         for part in ("lanes", "data", "rng", "sampler"):
             if part not in state:
                 raise KeyError(f"state lacks '{part}'")
@@ -898,12 +933,84 @@ class ComposedReplayBuffer:
         return buf
 
     def __getstate__(self) -> dict[str, Any]:
+        if "_backing" in self.__dict__:  # memory-mapped or shared: a handle, not the data
+            return filebacked.handle_state(self)
         with self._lock:
             return {"config": self.config, "state": self._state(copy=True)}
 
     def __setstate__(self, saved: dict[str, Any]) -> None:
+        if "attach" in saved:
+            filebacked.from_handle(self, saved)
+            return
         staged = type(self).from_state(saved["config"], saved["state"])
         self.__dict__.update(staged.__dict__)
+
+    # -- memory-mapped and shared buffers --------------------------------------------------------
+
+    @classmethod
+    def open(cls: type[_B], path: str, compute_reward_fn: Any = None) -> _B:
+        """Reopen the memory-mapped (or shared) buffer in directory ``path``; adding continues.
+
+        The buffer comes back as the face that made it (which must be this
+        class or a subclass). If the process that wrote it died in the middle
+        of an add, that add is rolled back: each transition is wholly there or
+        absent, and a :class:`~replaybuf.buffer.filebacked.RecoveryWarning`
+        says how many trailing transitions were dropped (also in
+        :attr:`recoveries`). Raises :class:`~replaybuf.BufferFileError` for a
+        directory that is not a buffer, or a damaged one.
+
+        Examples
+        --------
+        >>> import tempfile, os
+        >>> from replaybuf import ReplayBuffer
+        >>> folder = os.path.join(tempfile.mkdtemp(), "buf")
+        >>> buf = ReplayBuffer(100, storage="memmap", path=folder)
+        >>> _ = buf.add(Batch(obs=1.0, act=0, rew=1.0, terminated=False, truncated=False))
+        >>> buf.close()
+        >>> again = ReplayBuffer.open(folder)
+        >>> len(again), again.obs[0]
+        (1, np.float64(1.0))
+        >>> again.close()
+        """
+        return filebacked.open_buffer(cls, path, compute_reward_fn)
+
+    @property
+    def path(self) -> str | None:
+        """The directory of a memory-mapped or shared buffer (None in RAM)."""
+        backing = self.__dict__.get("_backing")
+        return None if backing is None else backing.root
+
+    @property
+    def recoveries(self) -> list[Any]:
+        """Operations of dead processes rolled back so far by this handle
+        (:class:`~replaybuf.core.journal.Recovery`: operation, transitions dropped)."""
+        return filebacked.recoveries(self)
+
+    def flush(self) -> None:
+        """Make everything written so far durable (memory-mapped: ``msync`` every file).
+
+        Without it, what was written survives the death of the process (the
+        pages are the kernel's), not a crash of the machine. RAM: nothing to do.
+        """
+        backing = self.__dict__.get("_backing")
+        if backing is not None:
+            with self._lock:
+                backing.flush()
+
+    def close(self) -> None:
+        """Let go of the files (memory-mapped, shared); a shared buffer's memory is
+        released when its last handle, in any process, closes. RAM: nothing to do."""
+        backing = self.__dict__.get("_backing")
+        if backing is not None and not backing.closed:
+            with self._lock:
+                backing.close()
+            self._lock.close()
+
+    def __enter__(self: _B) -> _B:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def save_hdf5(self, path: str, compression: str | None = None) -> None:
         """Save the configuration and whole state to an HDF5 file.

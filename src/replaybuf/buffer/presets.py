@@ -43,6 +43,8 @@ _SETTINGS = (
     "sample_avail",
     "random_seed",
     "rate_limiter",
+    "storage",
+    "path",
 )
 
 
@@ -141,6 +143,8 @@ class ReplayBuffer(ComposedReplayBuffer):
         random_seed: int = 42,
         *,
         rate_limiter: RateLimiter | None = None,
+        storage: str = "ram",
+        path: str | None = None,
     ) -> None:
         ComposedReplayBuffer.__init__(
             self,
@@ -152,6 +156,8 @@ class ReplayBuffer(ComposedReplayBuffer):
             random_seed=random_seed,
             rows_per_lane=False,
             rate_limiter=rate_limiter,
+            storage=storage,
+            path=path,
         )
 
 
@@ -179,9 +185,15 @@ class ReplayBufferManager(ReplayBuffer):
     """
 
     def __init__(
-        self, buffer_list: Sequence[ReplayBuffer], *, rate_limiter: RateLimiter | None = None
+        self,
+        buffer_list: Sequence[ReplayBuffer],
+        *,
+        rate_limiter: RateLimiter | None = None,
+        storage: str = "ram",
+        path: str | None = None,
     ) -> None:
-        self._build(_from_list("ReplayBufferManager", buffer_list, ReplayBuffer))
+        config = _from_list("ReplayBufferManager", buffer_list, ReplayBuffer)
+        self._build(config.replace(storage=storage), path=path)
         self._bind_limiter(rate_limiter)
 
 
@@ -287,10 +299,11 @@ class PrioritizedReplayBufferManager(PrioritizedReplayBuffer, ReplayBufferManage
         buffer_list: Sequence[PrioritizedReplayBuffer],
         *,
         rate_limiter: RateLimiter | None = None,
+        storage: str = "ram",
+        path: str | None = None,
     ) -> None:
-        self._build(
-            _from_list("PrioritizedReplayBufferManager", buffer_list, PrioritizedReplayBuffer)
-        )
+        config = _from_list("PrioritizedReplayBufferManager", buffer_list, PrioritizedReplayBuffer)
+        self._build(config.replace(storage=storage), path=path)
         self._bind_limiter(rate_limiter)
 
 
@@ -370,6 +383,8 @@ class CachedReplayBuffer(ReplayBufferManager):
         max_episode_length: int,
         *,
         rate_limiter: RateLimiter | None = None,
+        storage: str = "ram",
+        path: str | None = None,
     ) -> None:
         caches = positive_int(cached_buffer_num, "cached_buffer_num")
         if caches > MAX_LANES:
@@ -398,7 +413,9 @@ class CachedReplayBuffer(ReplayBufferManager):
                 capacities=(main_buffer.maxsize, *(length,) * caches),
                 rows_per_lane=True,
                 cached=True,
-            )
+                storage=storage,
+            ),
+            path=path,
         )
         self._bind_limiter(rate_limiter)
 
@@ -466,9 +483,15 @@ class HERReplayBufferManager(HERReplayBuffer, ReplayBufferManager):
     """
 
     def __init__(
-        self, buffer_list: Sequence[HERReplayBuffer], *, rate_limiter: RateLimiter | None = None
+        self,
+        buffer_list: Sequence[HERReplayBuffer],
+        *,
+        rate_limiter: RateLimiter | None = None,
+        storage: str = "ram",
+        path: str | None = None,
     ) -> None:
-        self._build(_from_list("HERReplayBufferManager", buffer_list, HERReplayBuffer))
+        config = _from_list("HERReplayBufferManager", buffer_list, HERReplayBuffer)
+        self._build(config.replace(storage=storage), path=path)
         self._bind_limiter(rate_limiter)
 
 

@@ -57,6 +57,9 @@ class Backing(ABC):
         """The array allocated as ``name`` (KeyError if none)."""
         raise KeyError(name)
 
+    def __contains__(self, name: object) -> bool:
+        return name in self.names()
+
     def get_meta(self, key: str) -> Any:
         """What :meth:`set_meta` kept under ``key`` (None if nothing)."""
         return None

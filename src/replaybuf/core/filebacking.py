@@ -249,7 +249,7 @@ class FileBacking(Backing):
     def __getitem__(self, name: str) -> np.ndarray:
         return self._arrays[name]
 
-    def __contains__(self, name: str) -> bool:
+    def __contains__(self, name: object) -> bool:
         return name in self._arrays
 
     def shape_of(self, name: str) -> tuple[int, ...] | None:

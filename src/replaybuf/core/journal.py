@@ -27,6 +27,7 @@ and an interruption of one is reported as a damaged buffer.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -80,12 +81,17 @@ class Journal:
         self.storage = storage
         self.sampler = sampler
         self.head = backing.allocate("journal/head", (4,), np.int64)
+        # A snapshot in progress (snapshot.py): [process id or 0, invalidated], and one
+        # flag per slot written since it began.
+        self.snap = backing.allocate("snapshot/state", (2,), np.int64)
+        self.dirty: np.ndarray | None = None
         self._columns: list[tuple[str, np.ndarray, np.ndarray]] = []
         self._version = -1
         self._rebind()
 
     def _rebind(self) -> None:
         """Take the journal's arrays from the backing again (another process grew them)."""
+        self.dirty = self.backing["snapshot/dirty"] if "snapshot/dirty" in self.backing else None
         shape = self.backing.shape_of("journal/slots")
         cap = shape[0] if shape else 64
         self.slots = self._array("journal/slots", (cap,), np.int64)
@@ -182,16 +188,51 @@ class Journal:
         state = self.sampler.slot_state(slots)
         if state is not None:
             self.prio[n : n + k] = state
+        if self.snap[0]:
+            self.mark_dirty(slots)
         head[_ADDED] += added
         head[_COUNT] = n + k  # the kept rows are complete before they count
         head[_STATE] = ADD
 
     def mark(self, op: int, detail: int = 0) -> None:
         """An operation other than an add begins (``TREE``, ``RESET``, ``OTHER``)."""
+        if self.snap[0]:
+            self.snap[1] = 1  # a snapshot under way cannot follow a whole-buffer change
         head = self.head
         if head[_STATE] == IDLE:
             head[_DETAIL] = detail
             head[_STATE] = op
+
+    # -- snapshots ----------------------------------------------------------------------------
+
+    def mark_dirty(self, slots: np.ndarray) -> None:
+        """``slots`` change while a snapshot is under way: it copies them again at its end."""
+        if self.snap[0]:
+            if self.dirty is None or self.dirty.shape[0] != self.lanes.total:
+                self.dirty = self.backing["snapshot/dirty"]
+            total = self.lanes.total
+            self.dirty[slots[(slots >= 0) & (slots < total)]] = 1
+
+    def begin_snapshot(self) -> None:
+        """Start recording the slots written from now on (held lock; one snapshot at a time)."""
+        owner = int(self.snap[0])
+        if owner and owner != os.getpid() and _alive(owner):
+            raise RuntimeError(f"process {owner} is taking a snapshot of this buffer")
+        if self.dirty is None or self.dirty.shape[0] != self.lanes.total:
+            self.dirty = self.backing.allocate("snapshot/dirty", (self.lanes.total,), np.uint8)
+        else:
+            self.dirty[...] = 0
+        self.snap[1] = 0
+        self.snap[0] = os.getpid()
+
+    def end_snapshot(self) -> tuple[np.ndarray, bool]:
+        """Stop recording: the slots written since :meth:`begin_snapshot`, and whether a
+        whole-buffer operation (reset, ``set_batch``...) made the snapshot void."""
+        assert self.dirty is not None
+        written = np.flatnonzero(self.dirty)
+        void = bool(self.snap[1])
+        self.snap[0] = 0
+        return written, void
 
     def mark_tree(self) -> None:
         """Priorities are about to change outside an add (``update_weight``)."""
@@ -271,3 +312,13 @@ class Journal:
         dropped = int(head[_ADDED])
         head[_STATE] = IDLE
         return Recovery("add", dropped, int(uniq.size))
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -84,6 +84,9 @@ def save(
     if compression not in _COMPRESSIONS:
         raise ValueError(f"compression must be one of {_COMPRESSIONS}, got {compression!r}")
     target = os.fspath(path)
+    if buffer.path is not None:  # memory-mapped or shared: others may be writing
+        _save_live(buffer, target, compression)
+        return
     with buffer.locked_state() as state:
         columns = _columns_to_save(state["data"])
         ranges = [(lo, hi) for lo, hi in _stored_ranges(state["lanes"]) if hi > lo]
@@ -94,6 +97,28 @@ def save(
             seal(tmp)
 
         replace_atomically(target, write)
+
+
+def _save_live(buffer: ComposedReplayBuffer, target: str, compression: str | None) -> None:
+    """A snapshot of a buffer other processes may be writing (:mod:`replaybuf.io.snapshot`)."""
+    from replaybuf.io import snapshot
+
+    name = type(buffer).__name__
+
+    def from_state(f: h5py.File, state: dict[str, Any], ranges: list[tuple[int, int]]) -> None:
+        _write(f, name, buffer.config, state, _columns_to_save(state["data"]), ranges, compression)
+
+    def locked(tmp: str) -> None:
+        state = buffer._state(copy=False)
+        ranges = [(lo, hi) for lo, hi in _stored_ranges(state["lanes"]) if hi > lo]
+        with h5py.File(tmp, "w", userblock_size=SEAL_BYTES) as f:
+            from_state(f, state, ranges)
+
+    def write(tmp: str) -> None:
+        snapshot.write_live(buffer, tmp, from_state, locked)
+        seal(tmp)
+
+    replace_atomically(target, write)
 
 
 def _stored_ranges(lanes: Mapping[str, Any]) -> list[tuple[int, int]]:

@@ -315,6 +315,7 @@ class PrioritizedSampler(Sampler):
             journal = self.ctx.journal
             if journal is not None:
                 journal.mark_tree()
+                journal.mark_dirty(idx)
             try:
                 status, bad, largest, smallest, stale = kernels.update_priorities(
                     tree._sum,
@@ -422,6 +423,8 @@ class PrioritizedSampler(Sampler):
             empty = ~lanes.is_stored(slots)
             if empty.any():
                 raise IndexError(f"index {int(slots[np.argmax(empty)])} holds no transition")
+            if self.ctx.journal is not None:
+                self.ctx.journal.mark_dirty(slots)
             self.weight[slots] = self.max_prio**self.alpha
 
     def get_weight(self, index: int | np.ndarray) -> Any:

@@ -1,0 +1,182 @@
+"""Shared buffers: writer processes (fork and spawn), a learner, a killed writer, /dev/shm."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+from _file_workers import EPISODE, add_count, add_forever, check_whole, row
+from replaybuf import Batch, PrioritizedVectorReplayBuffer, ReplayBuffer, VectorReplayBuffer
+from replaybuf.buffer.filebacked import RecoveryWarning
+
+
+def _rows_are_whole(batch: Batch) -> None:
+    """A sampled batch holds no torn row: every column agrees with the row's counter."""
+    k = batch.act
+    np.testing.assert_array_equal(batch.obs[:, 0], k)
+    np.testing.assert_array_equal(batch.obs[:, -1], k)
+    np.testing.assert_array_equal(batch.obs_next[:, 0], k + 1)
+    np.testing.assert_array_equal(batch.rew, k)
+    np.testing.assert_array_equal(batch.terminated, k % EPISODE == EPISODE - 1)
+
+
+@pytest.mark.parametrize("method", ["fork", "spawn"])
+def test_writer_processes_and_a_learner_share_one_prioritized_buffer(method: str) -> None:
+    count = 300
+    buf = PrioritizedVectorReplayBuffer(3 * 200, 3, alpha=0.6, beta=0.4, storage="shared")
+    folder = buf.path
+    assert folder is not None and os.path.isdir(folder)
+    ctx = mp.get_context(method)
+    writers = [ctx.Process(target=add_count, args=(buf, lane, count)) for lane in (1, 2)]
+    try:
+        for w in writers:
+            w.start()
+        buf.add(Batch(**row(0, 0, 1)), buffer_ids=[0])  # the learner adds too
+        updates = 0
+        deadline = time.monotonic() + 60
+        while any(w.is_alive() for w in writers) and time.monotonic() < deadline:
+            if len(buf) > 8:
+                batch, idx = buf.sample(16)
+                _rows_are_whole(batch)
+                buf.update_weight(idx, np.full(16, 2.0 + updates % 3))
+                updates += 1
+            time.sleep(0.001)
+        for w in writers:
+            w.join(30)
+            assert w.exitcode == 0
+        assert len(buf) == 1 + 2 * 200  # each lane keeps its newest 200
+        check_whole(buf)
+        # New transitions entered at the maximum priority of the learner's updates.
+        if updates:
+            assert buf.sampler.max_prio >= 2.0
+        # One global sum tree: the learner's draws cover every lane.
+        _, idx = buf.sample(2000)
+        assert set(np.unique(buf._lanes.lane_of(idx))) == {0, 1, 2}
+        total = buf.weight.reduce()
+        stored = buf._lanes.stored_in_order()
+        assert total == pytest.approx(buf.weight[stored].sum())
+    finally:
+        for w in writers:
+            if w.is_alive():
+                w.kill()
+        buf.close()
+    assert not os.path.exists(folder)
+
+
+def test_a_priority_update_for_a_slot_another_process_rewrote_is_ignored() -> None:
+    buf = PrioritizedVectorReplayBuffer(2 * 4, 2, alpha=0.6, beta=0.4, storage="shared")
+    try:
+        for k in range(4):
+            buf.add(Batch(**row(k, 1, 1)), buffer_ids=[1])
+        _, idx = buf.sample(4)
+        ctx = mp.get_context("fork")
+        w = ctx.Process(target=add_count, args=(buf, 1, 4))  # rewrites every slot of lane 1
+        w.start()
+        w.join(30)
+        assert w.exitcode == 0
+        before = buf.weight[idx].copy()
+        buf.update_weight(idx, np.full(4, 50.0))
+        assert buf.stale_updates == 4
+        np.testing.assert_array_equal(buf.weight[idx], before)
+    finally:
+        buf.close()
+
+
+def test_a_writer_killed_mid_add_leaves_the_others_and_the_learner_working() -> None:
+    buf = VectorReplayBuffer(2 * 100, 2, storage="shared")
+    folder = buf.path
+    ctx = mp.get_context("fork")
+    victim = ctx.Process(target=add_forever, args=(buf, 1, 0))
+    try:
+        victim.start()
+        time.sleep(0.3)
+        for _ in range(20):  # kill it at some moment, likely inside an add (holding the lock)
+            os.kill(victim.pid, signal.SIGKILL)  # type: ignore[arg-type]
+            break
+        victim.join(10)
+        assert victim.exitcode == -signal.SIGKILL
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RecoveryWarning)
+            other = ctx.Process(target=add_count, args=(buf, 0, 150))
+            other.start()
+            other.join(30)
+            assert other.exitcode == 0
+            batch, _ = buf.sample(64)
+        _rows_are_whole(batch)
+        check_whole(buf)
+        assert int(buf._lanes.lengths[0]) == 100 and int(buf._lanes.lengths[1]) > 0
+        for found in buf.recoveries:
+            assert found.operation == "add" and found.dropped <= 1
+    finally:
+        if victim.is_alive():
+            victim.kill()
+        buf.close()
+    assert not os.path.exists(folder)  # type: ignore[arg-type]
+
+
+def test_a_full_dev_shm_is_a_clear_error_and_nothing_is_lost() -> None:
+    buf = ReplayBuffer(1 << 20, storage="shared")
+    folder = buf.path
+    try:
+        buf.add(Batch(**row(0, 0)))
+        huge = row(1, 0)
+        huge["big"] = np.zeros(1 << 22, dtype=np.float64)  # 2**20 rows of 32 MiB: 32 TiB
+        with pytest.raises(MemoryError, match=r"no room in .*'columns/big'"):
+            buf.add(Batch(**huge))
+        assert len(buf) == 1 and "big" not in buf._storage
+        buf.add(Batch(**row(1, 0)))
+        assert buf.act[:2].tolist() == [0, 1]
+    finally:
+        buf.close()
+    assert not os.path.exists(folder)  # type: ignore[arg-type]
+
+
+def test_a_closed_handle_refuses_and_the_last_one_removes_the_memory() -> None:
+    buf = ReplayBuffer(8, storage="shared")
+    folder = buf.path
+    buf.add(Batch(**row(0, 0)))
+    import pickle
+
+    other = pickle.loads(pickle.dumps(buf))  # a second handle, as a spawned process gets
+    assert other.path == folder and len(other) == 1
+    buf.close()
+    assert os.path.isdir(folder)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="closed"):
+        buf.add(Batch(**row(1, 0)))
+    other.add(Batch(**row(1, 0)))
+    assert len(other) == 2
+    with other:
+        pass  # a context manager closes the handle
+    assert not os.path.exists(folder)  # type: ignore[arg-type]
+
+
+def test_save_hdf5_of_a_buffer_being_written_is_a_consistent_snapshot(tmp_path: object) -> None:
+    buf = PrioritizedVectorReplayBuffer(2 * 300, 2, alpha=0.6, beta=0.4, storage="shared")
+    writer = mp.get_context("fork").Process(target=add_forever, args=(buf, 1, 0, True))
+    try:
+        for k in range(40):
+            buf.add(Batch(**row(k, 0, 1)), buffer_ids=[0])
+        writer.start()
+        time.sleep(0.3)
+        seen = []
+        for i in range(3):
+            target = os.path.join(str(tmp_path), f"snap{i}.h5")
+            buf.save_hdf5(target)
+            snap = PrioritizedVectorReplayBuffer.load_hdf5(target)
+            check_whole(snap)  # every row whole, pointers and statistics agree, priorities too
+            assert int(snap._lanes.lengths[0]) == 40
+            seen.append(int(snap._lanes.lengths[1]) + int(snap.act[snap.last_index[1]]))
+        assert writer.is_alive()  # the writer was never stopped
+        assert seen == sorted(seen) and len(set(seen)) == 3  # each a later state
+    finally:
+        writer.kill()
+        writer.join()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RecoveryWarning)
+            buf.close()
