@@ -566,16 +566,20 @@ def _writer_process(path: str, first: int, count: int) -> None:
         buf.close()
 
 
-def _sampler_process(path: str, batch: int, stop_after: float) -> None:
+def _sampler_process(path: str, batch: int, total: int) -> None:
+    """Samples until every row of the writers is in and the ratio allows no more."""
     buf = ReplayBuffer.open(path)
+    limiter = buf.rate_limiter
+    assert limiter is not None, "the reopened buffer lost its limiter"
+    deadline = time.monotonic() + 60
     try:
-        quiet_since = time.monotonic()
-        while time.monotonic() - quiet_since < stop_after:
+        while time.monotonic() < deadline:
             try:
                 buf.sample(batch, timeout=0.05)
-                quiet_since = time.monotonic()
             except TimeoutError:
-                pass
+                if limiter.inserts >= total:
+                    return
+        raise SystemExit("the writers did not finish")
     finally:
         buf.close()
 
@@ -590,7 +594,7 @@ def test_two_writer_processes_and_a_sampler_process_hold_the_ratio() -> None:
     procs = [
         context.Process(target=_writer_process, args=(path, 0, 150)),
         context.Process(target=_writer_process, args=(path, 1000, 150)),
-        context.Process(target=_sampler_process, args=(path, batch, 1.0)),
+        context.Process(target=_sampler_process, args=(path, batch, 300)),
     ]
     try:
         for proc in procs:
