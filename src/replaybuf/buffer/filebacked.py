@@ -48,8 +48,14 @@ class JournaledWriter:
         writer.journal = journal
 
     def add(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult:
-        with self.journal.operation():
-            return self.inner.add(data, buffer_ids)
+        journal = self.journal
+        try:
+            result = self.inner.add(data, buffer_ids)
+        except BaseException:
+            journal.abort()
+            raise
+        journal.done()  # the add is whole
+        return result
 
     def end_episodes(self, buffer_ids: Any) -> Any:
         with self.journal.operation():

@@ -157,34 +157,46 @@ class Journal:
         """The slots the commit step will claim for rows going to ``lanes`` (in order)."""
         state = self.lanes
         edges, cursor, cap = state.edges, state.cursor, state.capacity
-        if lanes.size > 1 and np.unique(lanes).size != lanes.size:
+        if lanes.size == 1:  # the per-step case
+            lane = int(lanes[0])
+            return np.array([edges[lane] + cursor[lane] % max(int(cap[lane]), 1)])
+        if np.unique(lanes).size != lanes.size:  # rows appended to one lane
             seen: dict[int, int] = {}
             rank = np.empty(lanes.size, dtype=np.int64)
             for i, lane in enumerate(lanes.tolist()):
                 rank[i] = seen.get(lane, 0)
                 seen[lane] = rank[i] + 1
-        else:
-            rank = np.zeros(lanes.size, dtype=np.int64)
-        return edges[lanes] + (cursor[lanes] + rank) % np.maximum(cap[lanes], 1)
+            return edges[lanes] + (cursor[lanes] + rank) % np.maximum(cap[lanes], 1)
+        return edges[lanes] + cursor[lanes] % np.maximum(cap[lanes], 1)
 
     def touch(self, slots: np.ndarray, added: int) -> None:
         """Keep the rows at ``slots`` before they are written; ``added`` new transitions."""
         head = self.head
         if head[_STATE] == IDLE:
-            if self.returns.shape != self.lanes.returns.shape:
+            lanes = self.lanes
+            if self.returns.shape != lanes.returns.shape:
                 self.returns = self.backing.allocate(
-                    "journal/returns", self.lanes.returns.shape, np.float64
+                    "journal/returns", lanes.returns.shape, np.float64
                 )
-            self.table[...] = self.lanes.table
-            self.returns[...] = self.lanes.returns
-            head[_COUNT] = 0
+            self.table[...] = lanes.table
+            self.returns[...] = lanes.returns
+            n = 0
             head[_ADDED] = 0
-        n = int(head[_COUNT])
-        k = int(slots.shape[0])
-        self._grow(n + k)
-        for _, column, rows in self._column_pairs():
-            rows[n : n + k] = column[slots]
-        self.slots[n : n + k] = slots
+        else:
+            n = int(head[_COUNT])
+        k = slots.shape[0]
+        if n + k > self.slots.shape[0]:
+            self._grow(n + k)
+        pairs = self._columns if self._version == self.storage.version else self._column_pairs()
+        if k == 1:  # basic indexing: several times cheaper than fancy indexing for one row
+            slot = int(slots[0])
+            for _, column, rows in pairs:
+                rows[n] = column[slot]
+            self.slots[n] = slot
+        else:
+            for _, column, rows in pairs:
+                rows[n : n + k] = column[slots]
+            self.slots[n : n + k] = slots
         state = self.sampler.slot_state(slots)
         if state is not None:
             self.prio[n : n + k] = state
@@ -246,6 +258,11 @@ class Journal:
     def done(self) -> None:
         """The operation has finished: nothing to roll back."""
         self.head[_STATE] = IDLE
+
+    def abort(self) -> None:
+        """An operation raised half-way: roll back what it wrote, in this process."""
+        if self.head[_STATE] != IDLE:
+            self.recover()
 
     @contextmanager
     def operation(self) -> Iterator[None]:

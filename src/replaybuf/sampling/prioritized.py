@@ -445,7 +445,8 @@ class PrioritizedSampler(Sampler):
         self.weight[slots] = 0.0
 
     def slot_state(self, slots: np.ndarray) -> np.ndarray | None:
-        return self.weight[slots]
+        tree = self.weight  # slots come from the commit step: in range
+        return tree._sum[tree._bound + slots]
 
     def restore_slot_state(self, slots: np.ndarray, values: np.ndarray) -> None:
         self.weight[slots] = values
