@@ -169,6 +169,16 @@ def test_a_directory_that_is_not_a_buffer_is_refused(tmp_path: object) -> None:
         json.dump(bad, open(manifest, "w"))
         with pytest.raises(BufferFileError, match=match):
             ReplayBuffer.open(folder)
+    json.dump(doc, open(manifest, "w"))
+    entry = next(e for e in doc["arrays"] if e["name"] == "columns/obs")
+    with open(os.path.join(folder, entry["file"]), "r+b") as fh:
+        fh.truncate(0)
+        fh.truncate(8 * 8 * 12 * 4 // 8)  # its size again
+    table = next(e for e in doc["arrays"] if e["name"] == "lanes/table")
+    with open(os.path.join(folder, table["file"]), "r+b") as fh:
+        fh.write(np.array([99], dtype=np.int64).tobytes())  # a cursor outside its lane
+    with pytest.raises(BufferFileError, match="inconsistent buffer: lane cursors out of range"):
+        ReplayBuffer.open(folder)
     open(manifest, "w").write("{not json")
     with pytest.raises(BufferFileError, match="not valid JSON"):
         ReplayBuffer.open(folder)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import subprocess
+import sys
 import time
 import warnings
 
@@ -180,3 +182,16 @@ def test_save_hdf5_of_a_buffer_being_written_is_a_consistent_snapshot(tmp_path: 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RecoveryWarning)
             buf.close()
+
+
+def test_a_process_that_exits_without_closing_leaves_nothing_in_dev_shm() -> None:
+    code = (
+        "from replaybuf import ReplayBuffer, Batch\n"
+        "buf = ReplayBuffer(1000, storage='shared')\n"
+        "buf.add(Batch(obs=1.0, act=0, rew=0.0, terminated=False, truncated=False))\n"
+        "print(buf.path)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    folder = out.stdout.strip()
+    assert folder.startswith(("/dev/shm/", "/tmp/")) and "replaybuf-" in folder
+    assert not os.path.exists(folder)

@@ -188,6 +188,7 @@ def open_buffer(cls: type[_B], path: str, compute_reward_fn: Any = None) -> _B:
             backing.finish_attach()
             buf._storage.attach()
             sync(buf)  # rolls back what a dead process left half-way (and says so)
+            _check_small_state(buf)
             buf.sampler.check_loaded()
         except (KeyError, TypeError, ValueError) as exc:
             raise BufferFileError(f"{target} holds an inconsistent buffer: {exc}") from None
@@ -199,6 +200,23 @@ def open_buffer(cls: type[_B], path: str, compute_reward_fn: Any = None) -> _B:
         raise
     buf._lock.release()
     return buf
+
+
+def _check_small_state(buf: ComposedReplayBuffer) -> None:
+    """ValueError (naming the field) unless the lane and generator states make sense;
+    reads only the small arrays (no slot is scanned)."""
+    lanes = buf._lanes
+    state = {name: getattr(lanes, name) for name in ("cursor", "lengths", "last", "ep_len")}
+    state.update(
+        ep_start=lanes.ep_start,
+        ep_return=lanes.ep_return,
+        capacity=lanes.capacity,
+        writes=int(lanes.clock[0]),
+    )
+    lanes.check_state(state)
+    buf._streams.check_state(
+        {"keys": buf._streams.keys, "pos": buf._streams.pos, "gauss": buf._streams.gauss}
+    )
 
 
 def handle_state(buf: ComposedReplayBuffer) -> dict[str, Any]:
