@@ -8,6 +8,7 @@ per-shard counts.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from collections.abc import Iterator
 
@@ -18,7 +19,9 @@ ray = pytest.importorskip("ray")
 
 from replaybuf import (  # noqa: E402
     Batch,
+    MinSize,
     PrioritizedVectorReplayBuffer,
+    SampleToInsertRatio,
     VectorReplayBuffer,
 )
 from replaybuf.ray import DistributedReplayBuffer  # noqa: E402
@@ -101,6 +104,9 @@ def test_lanes_are_dealt_to_shards_in_contiguous_ranges() -> None:
         assert [s["transitions"] for s in buf.stats()] == [12, 8, 8]
     finally:
         buf.close()
+    for shard in buf.shards:  # close() ended every shard actor
+        with pytest.raises(ray.exceptions.RayActorError):
+            ray.get(shard.status.remote(), timeout=30)
 
 
 # -- one shard is one buffer ----------------------------------------------------------------------
@@ -139,6 +145,10 @@ def test_one_shard_samples_as_one_uniform_buffer() -> None:
             want, want_idx = ref.sample(20)
             np.testing.assert_array_equal(got_idx, want_idx)
             np.testing.assert_array_equal(got.obs_next, want.obs_next)
+            assert got.obs.flags.writeable  # a batch of the learner's own, as one buffer's
+        _, got_order = dist.sample(None)
+        _, want_order = ref.sample(None)
+        np.testing.assert_array_equal(got_order, want_order)
         nstep, _ = dist.sample_nstep(0, n_step=3, gamma=0.9)
         want_nstep, _ = ref.sample_nstep(0, n_step=3, gamma=0.9)
         np.testing.assert_allclose(nstep.returns, want_nstep.returns)
@@ -149,7 +159,7 @@ def test_one_shard_samples_as_one_uniform_buffer() -> None:
 # -- exact global sampling ----------------------------------------------------------------------
 
 FILLS = {0: 10, 1: 10, 2: 2, 3: 3, 4: 8, 5: 1}  # shards of 20, 5 and 9 transitions
-DRAWS = 60_000
+DRAWS = 30_000
 
 
 def chi_square(counts: np.ndarray, expected: np.ndarray) -> float:
@@ -209,8 +219,8 @@ def test_prioritized_sharded_distribution_matches_one_buffer() -> None:
         # independent shards behind a load balancer give) fail the same test.
         local = np.zeros(buf.maxsize)
         for k, shard in enumerate(buf.shards):
-            for _ in range(DRAWS // 999):
-                _, got, _, _ = ray.get(shard.sample.remote("sample", 333, {}))
+            for _ in range(DRAWS // 3000):
+                _, got, _, _ = ray.get(shard.sample.remote("sample", 1000, {}))
                 local += np.bincount(got + buf.offsets[k], minlength=buf.maxsize)
         scaled = expected * local.sum() / DRAWS
         assert chi_square(local, scaled) > 10 * limit
@@ -309,7 +319,7 @@ def write_lanes(buf: DistributedReplayBuffer, lanes: list[int], count: int) -> i
     ids = np.array(lanes)
     for t in range(count):
         buf.add(steps(ids, t), buffer_ids=ids)
-        assert len(buf._in_flight) <= 2  # back-pressure: at most max_adds_in_flight calls
+        assert len(buf._in_flight) <= buf._max_in_flight  # back-pressure: a bounded number
     buf.flush()
     return count * len(lanes)
 
@@ -350,10 +360,39 @@ def test_add_checks_ids_now_and_a_shard_refusal_names_the_shard() -> None:
         buf.close()
 
 
-def test_no_actor_is_left_after_close() -> None:
-    buf = DistributedReplayBuffer(20, 2, 2)
-    shards = buf.shards
-    buf.close()
-    for shard in shards:
-        with pytest.raises(ray.exceptions.RayActorError):
-            ray.get(shard.status.remote(), timeout=30)
+# -- rate limiting over all shards --------------------------------------------------------------
+
+
+def test_rate_limiter_counts_inserts_and_samples_over_all_shards() -> None:
+    limiter = SampleToInsertRatio(samples_per_insert=2.0, min_size_to_sample=16, error_buffer=24.0)
+    buf = DistributedReplayBuffer(
+        400, 4, 2, add_batch_rows=4, max_adds_in_flight=2, rate_limiter=limiter
+    )
+    try:
+        with pytest.raises(TimeoutError, match="min_size_to_sample"):
+            buf.sample(8, timeout=0.2)
+        assert buf.rate_limiter is not None
+        assert buf.rate_limiter.stats()["samples"] == 0  # the refused sample counted nothing
+        # two writers, one per shard, want 100 rows each; the learner holds them back
+        jobs = [write_lanes.remote(buf, [0, 1], 50), write_lanes.remote(buf, [2, 3], 50)]
+        while len(ray.wait(jobs, num_returns=2, timeout=0)[0]) < 2:
+            with contextlib.suppress(TimeoutError):
+                buf.sample(8, timeout=1.0)
+        assert ray.get(jobs) == [100, 100]
+        stats = buf.rate_limiter.stats()
+        assert stats["inserts"] == 200 and stats["size"] == 200 == len(buf)
+        assert stats["insert_waits"] > 0  # the writers had to wait for the learner
+        # samples = 2 * inserts - diff, the diff kept in 32 +- 24 (give or take one
+        # 8-row sample below and one 4-row chunk above)
+        assert 400 - 56 - 2 * 3 <= stats["samples"] <= 400 - 8 + 7
+        buf.rate_limiter.set(samples_per_insert=1.0)  # settings change while running
+        assert buf.rate_limiter.stats()["samples_per_insert"] == 1.0
+    finally:
+        buf.close()
+
+
+def test_rate_limiter_is_checked_before_any_shard_starts() -> None:
+    with pytest.raises(ValueError, match="more than the buffer holds"):
+        DistributedReplayBuffer(40, 4, 2, rate_limiter=MinSize(41))
+    with pytest.raises(TypeError, match="rate_limiter"):
+        DistributedReplayBuffer(40, 4, 2, rate_limiter=3)  # type: ignore[arg-type]

@@ -36,7 +36,9 @@ from replaybuf.batch import Batch
 from replaybuf.batch._convert import tensor_to_numpy
 from replaybuf.buffer.config import MAX_LANES, capacity, positive_int
 from replaybuf.errors import BufferFileError, ReplayBufError
+from replaybuf.limiter import RateLimiter, timeout_seconds
 from replaybuf.ray import _manifest
+from replaybuf.ray._limiter import MAX_WAITERS, LimiterServer, RemoteRateLimiter
 from replaybuf.ray._shard import ShardServer, buffer_config
 from replaybuf.sampling.prioritized import check_beta, check_number
 from replaybuf.sampling.stamps import stamp_of, stamped
@@ -46,6 +48,8 @@ __all__ = ["DistributedReplayBuffer", "ShardRestartedWarning", "ShardUnavailable
 # The keyword arguments every shard's buffer takes (as VectorReplayBuffer's).
 _SETTINGS = ("stack_num", "ignore_obs_next", "save_only_last_obs", "sample_avail")
 _DEFAULT_SHARD_OPTIONS: dict[str, Any] = {"num_cpus": 0}
+# Priority updates held per shard for the next status call before they are sent alone.
+_MAX_HELD_UPDATES = 8
 # How long a call waits for a shard that Ray is restarting before giving up.
 _RESTART_TIMEOUT = 60.0
 
@@ -206,6 +210,32 @@ def _learner_rng(seed: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, 2**32])))
 
 
+def _shard_options(given: Any, num_shards: int) -> list[dict[str, Any]]:
+    """One options dict per shard from ``shard_options`` (a dict, or one per shard)."""
+    if given is None:
+        given = _DEFAULT_SHARD_OPTIONS
+    if isinstance(given, Mapping):
+        given = [given] * num_shards
+    elif not isinstance(given, Sequence) or isinstance(given, str) or len(given) != num_shards:
+        raise TypeError(
+            f"shard_options must be a dict or a sequence of {num_shards} dicts (one per shard)"
+        )
+    out = []
+    for options in given:
+        if not isinstance(options, Mapping):
+            raise TypeError(f"shard_options must hold dicts, got {type(options).__name__}")
+        for key in ("max_restarts", "max_task_retries", "max_concurrency"):
+            if key in options:
+                raise ValueError(f"shard_options must not set {key!r}: the buffer sets it")
+        out.append(dict(options))
+    return out
+
+
+def _placement(options: Mapping[str, Any]) -> dict[str, Any]:
+    """The shard options that say where an actor runs (the coordinator goes there too)."""
+    return {k: v for k, v in options.items() if k in ("scheduling_strategy", "resources")}
+
+
 class DistributedReplayBuffer:
     """A vector replay buffer sharded over Ray actors, sampled exactly as one buffer.
 
@@ -249,8 +279,10 @@ class DistributedReplayBuffer:
         unanswered; the next one waits.
     shard_options:
         Options for the shard actors (``ray.remote(...).options(**)``:
-        ``num_cpus``, ``resources``, ``scheduling_strategy``, ...);
-        default ``{"num_cpus": 0}``.
+        ``num_cpus``, ``resources``, ``scheduling_strategy``, ...), or a
+        sequence of one such dict per shard (to pin each to a node);
+        default ``{"num_cpus": 0}``. A rate limiter's coordinator goes
+        where shard 0's ``resources`` / ``scheduling_strategy`` say.
     **buffer_kwargs:
         ``stack_num``, ``ignore_obs_next``, ``save_only_last_obs``,
         ``sample_avail``, ``random_seed`` (and ``weight_norm``) of every
@@ -291,7 +323,8 @@ class DistributedReplayBuffer:
         max_restarts: int = 0,
         add_batch_rows: int = 64,
         max_adds_in_flight: int = 8,
-        shard_options: Mapping[str, Any] | None = None,
+        shard_options: Mapping[str, Any] | Sequence[Mapping[str, Any]] | None = None,
+        rate_limiter: RateLimiter | None = None,
         **buffer_kwargs: Any,
     ) -> None:
         layout = _layout(
@@ -304,6 +337,7 @@ class DistributedReplayBuffer:
             add_batch_rows,
             max_adds_in_flight,
             shard_options,
+            rate_limiter,
             restore=False,
         )
 
@@ -314,18 +348,32 @@ class DistributedReplayBuffer:
         max_restarts: Any,
         add_batch_rows: Any,
         max_adds_in_flight: Any,
-        shard_options: Mapping[str, Any] | None,
+        shard_options: Any,
+        rate_limiter: RateLimiter | None,
         restore: bool,
     ) -> None:
         """Check the handle's options, then start the shard actors (the only place that does)."""
+        if rate_limiter is not None:
+            if not isinstance(rate_limiter, RateLimiter):
+                raise TypeError(
+                    "rate_limiter must be a replaybuf.SampleToInsertRatio or MinSize, got "
+                    f"{type(rate_limiter).__name__}"
+                )
+            if rate_limiter.bound:
+                raise ValueError(
+                    f"this {type(rate_limiter).__name__} already limits another buffer: make "
+                    "one limiter per buffer"
+                )
+            if rate_limiter.min_size_to_sample > layout.lane_size * layout.buffer_num:
+                raise ValueError(
+                    f"min_size_to_sample = {rate_limiter.min_size_to_sample} is more than the "
+                    f"buffer holds ({layout.lane_size * layout.buffer_num} transitions)"
+                )
         if isinstance(max_restarts, bool) or not isinstance(max_restarts, int | np.integer):
             raise TypeError(f"max_restarts must be an int, got {type(max_restarts).__name__}")
         if max_restarts < -1:
             raise ValueError(f"max_restarts must be >= -1, got {max_restarts}")
-        options = dict(_DEFAULT_SHARD_OPTIONS if shard_options is None else shard_options)
-        for key in ("max_restarts", "max_task_retries", "max_concurrency"):
-            if key in options:
-                raise ValueError(f"shard_options must not set {key!r}: the buffer sets it")
+        per_shard = _shard_options(shard_options, layout.num_shards)
         folder = None if checkpoint_dir is None else os.fspath(checkpoint_dir)
         self._configure(
             layout,
@@ -336,15 +384,52 @@ class DistributedReplayBuffer:
         )
         import ray
 
-        actor: Any = ray.remote(ShardServer).options(
-            max_restarts=int(max_restarts), max_task_retries=0, max_concurrency=1, **options
-        )
+        actor: Any = ray.remote(ShardServer)
         self._shards: tuple[Any, ...] = tuple(
-            actor.remote(k, layout.shard_spec(k), folder, restore) for k in range(layout.num_shards)
+            actor.options(
+                max_restarts=int(max_restarts), max_task_retries=0, max_concurrency=1, **options
+            ).remote(k, layout.shard_spec(k), folder, restore)
+            for k, options in enumerate(per_shard)
         )
         reports = self._ask([(k, "report", ()) for k in range(layout.num_shards)])
         self._tokens = [r["token"] for r in reports]
         self._seen_inserted = [r["inserted_at_checkpoint"] for r in reports]
+        self._coordinator: Any = None
+        if rate_limiter is not None:
+            lengths = np.concatenate(
+                self._ask([(k, "lane_lengths", ()) for k in range(layout.num_shards)])
+            )
+            self._coordinator = (
+                ray.remote(LimiterServer)
+                .options(num_cpus=0, max_concurrency=MAX_WAITERS, **_placement(per_shard[0]))
+                .remote(rate_limiter, layout.lane_size, lengths)
+            )
+            self._limited(self._coordinator.stats.remote())  # started, or its error now
+
+    def _limited(self, ref: Any) -> Any:
+        """``ray.get(ref)`` of a call to the limiter's coordinator; its errors as they are."""
+        import ray
+        from ray.exceptions import RayActorError, RayTaskError
+
+        try:
+            return ray.get(ref)
+        except RayTaskError as exc:
+            cause = getattr(exc, "cause", None)
+            if isinstance(cause, Exception):
+                raise cause from None
+            raise
+        except RayActorError as exc:
+            raise ReplayBufError(
+                f"the rate limiter's coordinator actor died ({type(exc).__name__}); the "
+                "buffer cannot add or sample under its limiter any more"
+            ) from None
+
+    @property
+    def rate_limiter(self) -> RemoteRateLimiter | None:
+        """The limiter counting over all shards (its stats and settings), or None."""
+        if self._coordinator is None:
+            return None
+        return RemoteRateLimiter(self._coordinator, self._limited)
 
     def _configure(
         self,
@@ -368,6 +453,7 @@ class DistributedReplayBuffer:
         self._rng = _learner_rng(layout.random_seed)
         self._pending: list[list[tuple[Batch, np.ndarray]]] = [[] for _ in per]
         self._pending_rows = [0] * layout.num_shards
+        self._updates: list[list[tuple[Any, ...]]] = [[] for _ in per]
         self._in_flight: list[tuple[str, int, Any, int]] = []
         self.lost_rows = 0
         self.fault_reports: list[dict[str, Any]] = []
@@ -387,6 +473,7 @@ class DistributedReplayBuffer:
                 self._checkpoint_dir,
             ),
             "beta": self._beta,
+            "coordinator": self._coordinator,
         }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -396,6 +483,7 @@ class DistributedReplayBuffer:
         self._tokens = list(state["tokens"])
         self._seen_inserted = list(state["seen_inserted"])
         self._beta = state["beta"]
+        self._coordinator = state["coordinator"]
         # A copy's counts come from a stream of its own, not a replay of the original's.
         self._rng = np.random.default_rng()
 
@@ -500,7 +588,10 @@ class DistributedReplayBuffer:
         import ray
 
         refs = [getattr(self._shards[k], name).remote(*args) for k, name, args in calls]
-        ray.wait(refs, num_returns=len(refs))
+        try:
+            return list(ray.get(refs))  # the usual case: every call answered
+        except Exception:
+            pass
         out = []
         for (k, name, args), ref in zip(calls, refs, strict=True):
             deadline, pause = time.monotonic() + _RESTART_TIMEOUT, 0.02
@@ -521,7 +612,9 @@ class DistributedReplayBuffer:
     def _statuses(self) -> list[dict[str, Any]]:
         """Every shard's status after this handle's buffered adds; restarts are reported."""
         self._send_all()
-        statuses = self._ask([(k, "status", ()) for k in range(self.num_shards)])
+        # Priority updates ride on the status call: the masses then include them.
+        updates, self._updates = self._updates, [[] for _ in self._updates]
+        statuses = self._ask([(k, "status", (updates[k],)) for k in range(self.num_shards)])
         for k, status in enumerate(statuses):
             if status["token"] != self._tokens[k]:
                 self._restarted(k)
@@ -618,7 +711,9 @@ class DistributedReplayBuffer:
             raise ValueError(f"the batch has {rows} rows for {ids.size} buffer ids")
         return ids
 
-    def add(self, batch: Batch | Mapping[str, Any], buffer_ids: Any = None) -> None:
+    def add(
+        self, batch: Batch | Mapping[str, Any], buffer_ids: Any = None, *, timeout: Any = None
+    ) -> None:
         """Add one transition per lane of ``buffer_ids`` (default: every lane in order).
 
         ``batch`` holds one row per id, with the keys a vector buffer takes.
@@ -628,8 +723,11 @@ class DistributedReplayBuffer:
         nothing). The ids and row count are checked here; a shard that
         refuses the data raises at a later ``add``, ``flush`` or ``sample``
         of this handle, with the shard named (a refused add stores nothing;
-        the adds sent with it before it are stored).
+        the adds sent with it before it are stored). With a rate limiter,
+        buffered rows wait for admission before they are sent (``timeout``
+        seconds at most, then ``TimeoutError``, the rows still buffered).
         """
+        limit = timeout_seconds(timeout)
         if isinstance(batch, Batch):
             data = batch
         elif isinstance(batch, Mapping):
@@ -646,42 +744,51 @@ class DistributedReplayBuffer:
         owners = self._shard_of_lane[ids]
         first = int(owners[0])
         if (owners == first).all():  # the usual case: a writer's lanes on one shard
-            self._queue(first, data, ids - self._lane_start[first])
+            self._queue(first, data, ids - self._lane_start[first], limit)
             return
         for k in np.unique(owners):
             take = np.flatnonzero(owners == k)
-            self._queue(int(k), data[take], ids[take] - self._lane_start[k])
+            self._queue(int(k), data[take], ids[take] - self._lane_start[k], limit)
 
-    def _queue(self, k: int, part: Batch, local: np.ndarray) -> None:
+    def _queue(self, k: int, part: Batch, local: np.ndarray, timeout: float | None) -> None:
         self._pending[k].append((part, local))
         self._pending_rows[k] += local.size
         if self._pending_rows[k] >= self._add_batch_rows:
-            self._send(k)
+            self._send(k, timeout)
 
-    def _send(self, k: int) -> None:
+    def _send(self, k: int, timeout: float | None = None) -> None:
         chunks, rows = self._pending[k], self._pending_rows[k]
         if not chunks:
             return
+        if self._coordinator is not None:  # admitted first: a refusal leaves them buffered
+            lanes = np.concatenate([ids for _, ids in chunks]) + self._lane_start[k]
+            per_lane = np.bincount(lanes, minlength=self._layout.buffer_num)
+            self._limited(self._coordinator.insert.remote(per_lane, timeout))
+        self._send_updates(k)  # held updates came first: keep this handle's order
         self._make_room()
         self._pending[k], self._pending_rows[k] = [], 0
         self._submit("add", k, self._shards[k].add_many.remote(chunks), rows)
 
-    def _send_all(self) -> None:
+    def _send_all(self, timeout: float | None = None) -> None:
         for k in range(self._layout.num_shards):
-            self._send(k)
+            self._send(k, timeout)
 
-    def flush(self) -> None:
+    def flush(self, timeout: float | None = None) -> None:
         """Send this handle's buffered adds and wait until every call it made is answered.
 
         Raises the first error a shard gave (naming it). A writer calls it
-        before it finishes, so that nothing it added is left buffered.
+        before it finishes, so that nothing it added is left buffered. With a
+        rate limiter, ``timeout`` bounds each wait for admission
+        (``TimeoutError``; the rows not admitted stay buffered).
         """
-        self._send_all()
+        self._send_all(timeout_seconds(timeout))
+        for k in range(self.num_shards):
+            self._send_updates(k)
         self._reap(wait_for=len(self._in_flight))
 
     # -- sampling ------------------------------------------------------------------------------
 
-    def sample(self, batch_size: int | None) -> tuple[Batch, np.ndarray]:
+    def sample(self, batch_size: int | None, *, timeout: Any = None) -> tuple[Batch, np.ndarray]:
         """``(batch, indices)`` drawn as one buffer of all shards' transitions would draw them.
 
         ``batch_size > 0`` rows with replacement: per-shard counts from the
@@ -692,22 +799,33 @@ class DistributedReplayBuffer:
         ``batch.weight``, the importance weights of one buffer (the minimum
         over the batch with ``weight_norm``, else over every shard).
         ``indices`` are global and remember the generations of their slots,
-        so ``update_weight(indices, td)`` skips slots rewritten since.
+        so ``update_weight(indices, td)`` skips slots rewritten since. With a
+        rate limiter, a sample of ``batch_size > 0`` rows waits until the
+        limiter (counting over all shards) allows it (``timeout`` seconds at
+        most, then ``TimeoutError`` with nothing drawn); ``0`` and ``None``
+        are not limited.
         """
-        return self._sample("sample", batch_size, {})
+        return self._sample("sample", batch_size, {}, timeout)
 
     def sample_nstep(
-        self, batch_size: int | None, n_step: int, gamma: float
+        self, batch_size: int | None, n_step: int, gamma: float, *, timeout: Any = None
     ) -> tuple[Batch, np.ndarray]:
         """``(batch, indices)`` of :meth:`~replaybuf.ReplayBuffer.sample_nstep`, over all shards.
 
         Windows never cross lanes, so each shard computes its rows' returns;
         slots are drawn as by :meth:`sample`.
         """
-        return self._sample("sample_nstep", batch_size, {"n_step": n_step, "gamma": gamma})
+        args = {"n_step": n_step, "gamma": gamma}
+        return self._sample("sample_nstep", batch_size, args, timeout)
 
     def sample_sequences(
-        self, batch_size: int, length: int, burn_in: int = 0, pad: bool = True
+        self,
+        batch_size: int,
+        length: int,
+        burn_in: int = 0,
+        pad: bool = True,
+        *,
+        timeout: Any = None,
     ) -> tuple[Batch, np.ndarray]:
         """``(seq, starts)`` of :meth:`~replaybuf.ReplayBuffer.sample_sequences`, over all shards.
 
@@ -717,7 +835,7 @@ class DistributedReplayBuffer:
         shards with many short episodes are slightly over-represented.
         """
         args = {"length": length, "burn_in": burn_in, "pad": pad}
-        return self._sample("sample_sequences", batch_size, args)
+        return self._sample("sample_sequences", batch_size, args, timeout)
 
     def _counts(self, batch_size: Any, masses: np.ndarray) -> np.ndarray | None:
         """Rows per shard: multinomial over the masses; None for "every transition"."""
@@ -738,15 +856,21 @@ class DistributedReplayBuffer:
         return self._rng.multinomial(int(batch_size), masses / total).astype(np.int64)
 
     def _sample(
-        self, method: str, batch_size: Any, kwargs: dict[str, Any]
+        self, method: str, batch_size: Any, kwargs: dict[str, Any], timeout: Any
     ) -> tuple[Batch, np.ndarray]:
+        limit = timeout_seconds(timeout)
         self._reap()
+        if self._coordinator is not None and isinstance(batch_size, int | np.integer):
+            if batch_size > 0 and not isinstance(batch_size, bool):
+                self._send_all()  # this handle's own rows count before it waits for them
+                self._limited(self._coordinator.sample.remote(int(batch_size), limit))
         statuses = self._statuses()
         masses = np.array([s["mass"] for s in statuses], dtype=np.float64)
         counts = self._counts(batch_size, masses)
-        if counts is None:  # every transition
+        per: dict[int, int | None]
+        if counts is None:  # every transition (0: in insertion order, None: shuffled)
             asked = [k for k in range(len(statuses)) if statuses[k]["transitions"]] or [0]
-            per = dict.fromkeys(asked, 0)
+            per = dict.fromkeys(asked, batch_size)
         else:
             per = {k: int(c) for k, c in enumerate(counts) if c} or {0: int(counts.sum())}
         answers = self._ask([(k, "sample", (method, c, kwargs)) for k, c in per.items()])
@@ -759,17 +883,13 @@ class DistributedReplayBuffer:
         batch = parts[0] if len(parts) == 1 else Batch.cat(parts)
         flat = np.concatenate(slots) if slots else np.zeros(0, dtype=np.int64)
         gens = np.concatenate(generations) if generations else np.zeros(0, dtype=np.int64)
-        order = None
-        if len(parts) > 1 and (counts is not None or batch_size is None):
+        if len(parts) > 1 and batch_size != 0:
             order = self._rng.permutation(flat.size)  # shards' rows mixed, as one buffer's are
-        elif batch_size is None:
-            order = self._rng.permutation(flat.size)
-        if order is not None:
-            batch, flat, gens = batch[order], flat[order], gens[order]
+        else:
+            order = np.arange(flat.size)  # a copy: Ray hands out read-only arrays
+        batch, flat, gens = batch[order], flat[order], gens[order]
         if self._layout.prioritized:
-            prio = np.concatenate(priorities) if priorities else np.zeros(0)
-            if order is not None:
-                prio = prio[order]
+            prio = (np.concatenate(priorities) if priorities else np.zeros(0))[order]
             batch.__dict__["weight"] = self._weights(prio, statuses)
         indices, stamp = stamped(flat.size, -1)  # clock -1: always compare generations
         indices[:] = flat
@@ -832,9 +952,16 @@ class DistributedReplayBuffer:
             rows = np.flatnonzero(owner == k)
             local = idx[rows] - self._offsets[k]
             generation = None if known is None else known[rows]
+            self._updates[k].append((local, errors[rows], generation, eta))
+            if len(self._updates[k]) >= _MAX_HELD_UPDATES:
+                self._send_updates(int(k))
+
+    def _send_updates(self, k: int) -> None:
+        """Send shard ``k`` the priority updates held for it (else the next status takes them)."""
+        if self._updates[k]:
+            items, self._updates[k] = self._updates[k], []
             self._make_room()
-            ref = self._shards[k].update_weight.remote(local, errors[rows], generation, eta)
-            self._submit("update", int(k), ref, 0)
+            self._submit("update", k, self._shards[k].update_many.remote(items), 0)
 
     def stats(self) -> list[dict[str, Any]]:
         """Each shard's counters (transitions, inserts, stale updates), after :meth:`flush`."""
@@ -904,7 +1031,8 @@ class DistributedReplayBuffer:
         max_restarts: int = 0,
         add_batch_rows: int = 64,
         max_adds_in_flight: int = 8,
-        shard_options: Mapping[str, Any] | None = None,
+        shard_options: Mapping[str, Any] | Sequence[Mapping[str, Any]] | None = None,
+        rate_limiter: RateLimiter | None = None,
     ) -> DistributedReplayBuffer:
         """A buffer with new shard actors holding the checkpoint saved in folder ``path``.
 
@@ -912,6 +1040,8 @@ class DistributedReplayBuffer:
         checked before any actor starts (:class:`~replaybuf.BufferFileError`
         naming the problem). ``path`` becomes the buffer's ``checkpoint_dir``:
         restarted shards load from it and :meth:`save` writes there by default.
+        Checkpoints hold no rate limiter: ``rate_limiter`` binds a new one, the
+        restored transitions counting towards its minimum size.
         """
         folder = os.path.abspath(os.fspath(path))
         manifest = _manifest.read(folder)
@@ -935,7 +1065,14 @@ class DistributedReplayBuffer:
             )
         buf = cls.__new__(cls)
         buf._start(
-            layout, folder, max_restarts, add_batch_rows, max_adds_in_flight, shard_options, True
+            layout,
+            folder,
+            max_restarts,
+            add_batch_rows,
+            max_adds_in_flight,
+            shard_options,
+            rate_limiter,
+            True,
         )
         learner = manifest["learner"]
         if learner.get("beta") is not None:
@@ -958,3 +1095,5 @@ class DistributedReplayBuffer:
         finally:
             for shard in self._shards:
                 ray.kill(shard, no_restart=True)
+            if self._coordinator is not None:
+                ray.kill(self._coordinator, no_restart=True)

@@ -169,8 +169,14 @@ class ShardServer:
         """How this incarnation started: fresh, restarted from a checkpoint, or restarted empty."""
         return dict(self._report, token=self.token, transitions=len(self.buffer))
 
-    def status(self) -> dict[str, Any]:
-        """What global sampling needs: the shard's mass (size or total priority) and minimum."""
+    def status(self, updates: Sequence[tuple[Any, ...]] = ()) -> dict[str, Any]:
+        """What global sampling needs: the shard's mass (size or total priority) and minimum.
+
+        ``updates`` (as for :meth:`update_many`) are applied first, so the
+        mass includes them: the learner sends its priority updates with the
+        status call of its next sample instead of in calls of their own.
+        """
+        self.update_many(updates)
         buf = self.buffer
         if self.spec["prioritized"]:
             mass = float(buf.weight.reduce())
@@ -186,6 +192,10 @@ class ShardServer:
             "min": lowest,
             "inserted": self.inserted,
         }
+
+    def lane_lengths(self) -> np.ndarray:
+        """Transitions each of the shard's lanes holds."""
+        return np.array([len(lane) for lane in self.buffer.buffers], dtype=np.int64)
 
     def stats(self) -> dict[str, Any]:
         """Counters: transitions stored and inserted, stale priority updates skipped."""
@@ -223,26 +233,22 @@ class ShardServer:
             rows += len(ids)
         return rows
 
-    def update_weight(
-        self, index: np.ndarray, td: np.ndarray, generation: np.ndarray, eta: float
-    ) -> int:
-        """Priority updates for this shard's ``index`` sampled at ``generation``; stale ones skip.
+    def update_many(self, updates: Sequence[tuple[Any, ...]]) -> None:
+        """Priority updates ``(index, td, generation, eta)`` in order; stale slots are skipped.
 
-        Returns how many were skipped as stale.
+        ``generation`` is what the slots had when sampled (None: apply as given).
         """
-        buf = self.buffer
-        before = int(buf.stale_updates)
-        buf.update_weight(index, td, generation=generation, eta=eta)
-        return int(buf.stale_updates) - before
+        for index, td, generation, eta in updates:
+            self.buffer.update_weight(index, td, generation=generation, eta=eta)
 
     # -- reads ---------------------------------------------------------------------------------
 
     def sample(
-        self, method: str, count: int, kwargs: dict[str, Any]
+        self, method: str, count: int | None, kwargs: dict[str, Any]
     ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray | None]:
         """``(batch, slots, generations, priorities)`` of ``count`` rows drawn by ``method``.
 
-        ``count == 0`` gives every sampleable transition (``sample(0)``).
+        ``count`` 0 or None gives every sampleable transition (as ``sample``).
         Priorities are the tree's (``priority ** alpha``), from which the
         learner computes importance weights over all shards.
         """
