@@ -183,7 +183,7 @@ class RateLimiter:
     def __init__(self) -> None:
         if type(self) is RateLimiter:
             raise TypeError("RateLimiter is abstract: use SampleToInsertRatio or MinSize")
-        self._state = np.zeros(STATE_SIZE, dtype=np.float64)
+        self._adopt(np.zeros(STATE_SIZE, dtype=np.float64))
         self._state[KIND] = self.kind
         self._state[LAYOUT_AT] = LAYOUT
         self._ctx: SamplerContext | None = None
@@ -333,27 +333,35 @@ class RateLimiter:
     def can_sample(self) -> bool:
         """Whether a sample would go ahead now (without waiting)."""
         with self._lock:
-            return self._ctx is not None and self._may_sample(self._size())
+            return self._ctx is not None and self._may_sample()
 
     def can_insert(self) -> bool:
         """Whether an ``add`` would go ahead now (without waiting)."""
         with self._lock:
-            return self._ctx is not None and self._may_insert(self._size())
+            return self._ctx is not None and self._may_insert()
 
-    def _may_sample(self, size: int) -> bool:
-        state = self._state
-        if size < state[MIN_SIZE]:
+    # The gate reads the state through ``_cells`` (Python floats, no numpy scalars) and
+    # counts the stored transitions only when the ratio alone does not decide.
+
+    def _may_sample(self) -> bool:
+        cells = self._cells
+        if cells[EARNED] - cells[SAMPLES] - 1.0 < cells[LOW]:
             return False
-        return bool(state[EARNED] - state[SAMPLES] - 1.0 >= state[LOW])
+        return self._size() >= cells[MIN_SIZE]
 
-    def _may_insert(self, size: int) -> bool:
-        state = self._state
-        if size + 1 <= state[MIN_SIZE]:  # filling up to the minimum size is always allowed
+    def _may_insert(self) -> bool:
+        cells = self._cells
+        if cells[EARNED] + cells[SPI] - cells[SAMPLES] <= cells[HIGH]:
             return True
-        return bool(state[EARNED] + state[SPI] - state[SAMPLES] <= state[HIGH])
+        return self._size() + 1 <= cells[MIN_SIZE]  # filling up to the minimum size is free
 
     def _size(self) -> int:
         return 0 if self._ctx is None else len(self._ctx.lanes)
+
+    def _adopt(self, state: np.ndarray) -> None:
+        self._state = state
+        # Typed Any: typeshed has a memoryview's items as ints; these are doubles.
+        self._cells: Any = memoryview(state)
 
     # -- binding ------------------------------------------------------------------------------
 
@@ -375,7 +383,7 @@ class RateLimiter:
             with ctx.lock:
                 state = ctx.backing.allocate(STATE_NAME, (STATE_SIZE,), np.float64)
                 state[:] = self._state
-                self._state = state
+                self._adopt(state)
                 self._lock = ctx.lock
                 self._start_counting()
         except BaseException:
@@ -408,7 +416,7 @@ class RateLimiter:
             raise ValueError(f"{STATE_NAME} names no known limiter kind ({state[KIND]!r})")
         limiter = kind.__new__(kind)
         RateLimiter.__init__(limiter)
-        limiter._state = state
+        limiter._adopt(state)
         limiter._ctx = ctx
         limiter._lock = ctx.lock
         return limiter
@@ -457,17 +465,17 @@ class RateLimiter:
         # add returns (index, ...), sample_indices the indices, sample* (batch, indices).
         rows = out if isinstance(out, np.ndarray) else out[0 if side == "insert" else 1]
         n = len(rows)
-        state = self._state
+        cells = self._cells
         if side == "insert":
-            state[INSERTS] += n
-            state[EARNED] += state[SPI] * n
+            cells[INSERTS] += n
+            cells[EARNED] += cells[SPI] * n
         else:
-            state[SAMPLES] += n
+            cells[SAMPLES] += n
 
     def _admit(
         self,
         side: str,
-        allowed: Callable[[int], bool],
+        allowed: Callable[[], bool],
         run: Callable[..., _T],
         args: tuple[Any, ...],
         timeout: float | None,
@@ -475,7 +483,7 @@ class RateLimiter:
         ctx = self._ctx
         assert ctx is not None, "the buffer calls only its bound limiter"
         with ctx.lock:
-            if allowed(len(ctx.lanes)):
+            if allowed():
                 out = run(*args)
                 self._count(side, out)
                 self._wake()
@@ -485,7 +493,7 @@ class RateLimiter:
     def _wait(
         self,
         side: str,
-        allowed: Callable[[int], bool],
+        allowed: Callable[[], bool],
         run: Callable[..., _T],
         args: tuple[Any, ...],
         timeout: float | None,
@@ -502,7 +510,7 @@ class RateLimiter:
             while True:
                 with ctx.lock:
                     seen = self._wakeups
-                    if allowed(len(ctx.lanes)):
+                    if allowed():
                         out = run(*args)
                         self._count(side, out)
                         self._waited(side, time.monotonic() - start, timed_out=False)
@@ -525,11 +533,11 @@ class RateLimiter:
 
     def _waited(self, side: str, seconds: float, timed_out: bool) -> None:
         waits, total, timeouts = _WAITS[side]
-        state = self._state
-        state[waits] += 1
-        state[total] += seconds
+        cells = self._cells
+        cells[waits] += 1
+        cells[total] += seconds
         if timed_out:
-            state[timeouts] += 1
+            cells[timeouts] += 1
 
     def _wake(self) -> None:
         """Tell this process's waiters the counts moved (called under the buffer's lock)."""
