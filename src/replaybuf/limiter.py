@@ -361,7 +361,7 @@ class RateLimiter:
     def _adopt(self, state: np.ndarray) -> None:
         self._state = state
         # Typed Any: typeshed has a memoryview's items as ints; these are doubles.
-        self._cells: Any = memoryview(state)
+        self._cells: Any = state.data
 
     # -- binding ------------------------------------------------------------------------------
 
