@@ -22,6 +22,7 @@ nav:
       - Segment tree: api/segtree.md
       - Stable-Baselines3: api/sb3.md
       - Tianshou: api/tianshou.md
+      - Ray: api/ray.md
 validation:
   omitted_files: warn
   absolute_links: warn

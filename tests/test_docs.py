@@ -26,7 +26,13 @@ import replaybuf
 
 ROOT = Path(__file__).resolve().parents[1]
 API_PAGES = ROOT / "docs" / "api"
-PUBLIC_MODULES = ("replaybuf", "replaybuf.sampling", "replaybuf.sb3", "replaybuf.tianshou")
+PUBLIC_MODULES = (
+    "replaybuf",
+    "replaybuf.sampling",
+    "replaybuf.sb3",
+    "replaybuf.tianshou",
+    "replaybuf.ray",
+)
 # Examples that need an optional dependency run only where it is installed.
 NEEDS = {"replaybuf.io.minari": "minari", "replaybuf.collector": "gymnasium"}
 

@@ -72,6 +72,8 @@ def _reconstructed() -> bool:
 
     import ray
 
+    if not ray.is_initialized():  # not inside an actor (and asking would start Ray)
+        return False
     try:
         with warnings.catch_warnings():  # Ray's property calls a deprecated one of its own
             warnings.simplefilter("ignore", DeprecationWarning)
