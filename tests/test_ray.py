@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -97,16 +98,21 @@ def test_lanes_are_dealt_to_shards_in_contiguous_ranges() -> None:
         assert buf.lane_start.tolist() == [0, 3, 5, 7]
         assert buf.offsets.tolist() == [0, 30, 50, 70]
         assert buf.shard_of_lane([0, 2, 3, 4, 5, 6]).tolist() == [0, 0, 1, 1, 2, 2]
+        assert len(buf.sample(8)[1]) == 0  # nothing stored: nothing drawn, as in one buffer
         fill(buf, dict.fromkeys(range(7), 4))
+        assert len(buf.sample(-1)[1]) == 0 and len(buf.sample(0)[1]) == 28
         assert len(buf) == 28
         # global index = lane * lane_size + position, as in one VectorReplayBuffer
         assert buf.get([0, 31, 63]).obs.tolist() == [0, 3001, 6003]
         assert [s["transitions"] for s in buf.stats()] == [12, 8, 8]
     finally:
         buf.close()
-    for shard in buf.shards:  # close() ended every shard actor
+    for shard in buf.shards:  # close() ended every shard actor (ray.kill lands soon after)
+        deadline = time.monotonic() + 30
         with pytest.raises(ray.exceptions.RayActorError):
-            ray.get(shard.status.remote(), timeout=30)
+            while time.monotonic() < deadline:
+                ray.get(shard.status.remote(), timeout=30)
+                time.sleep(0.05)
 
 
 # -- one shard is one buffer ----------------------------------------------------------------------

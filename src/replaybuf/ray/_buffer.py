@@ -872,7 +872,8 @@ class DistributedReplayBuffer:
             asked = [k for k in range(len(statuses)) if statuses[k]["transitions"]] or [0]
             per = dict.fromkeys(asked, batch_size)
         else:
-            per = {k: int(c) for k, c in enumerate(counts) if c} or {0: int(counts.sum())}
+            # No count at all: batch_size < 0, which shard 0 answers with no rows.
+            per = {k: int(c) for k, c in enumerate(counts) if c} or {0: int(batch_size)}
         answers = self._ask([(k, "sample", (method, c, kwargs)) for k, c in per.items()])
         parts, slots, generations, priorities = [], [], [], []
         for k, (part, local, gen, prio) in zip(per, answers, strict=True):
