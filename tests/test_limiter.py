@@ -4,7 +4,7 @@ The single-thread tests drive a limiter with ``timeout=0`` calls and
 ``can_sample``/``can_insert``, and check each step against the rule written
 out in :func:`_allowed` (Reverb's, with the first-row admission of a call of
 many rows). The thread tests run a writer and a sampler for real; the process
-test shares one buffer between processes and needs the shared backing.
+test shares one ``storage="shared"`` buffer between processes.
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from replaybuf import (
     SampleToInsertRatio,
     VectorReplayBuffer,
 )
-from replaybuf.core import backing as backing_module
 
 
 def _row(t: int, done: bool = False) -> Batch:
@@ -531,6 +530,35 @@ def test_load_hdf5_binds_a_limiter_whose_rows_count() -> None:
     assert (limiter.inserts, limiter.diff) == (0, 2.0 * 10)
 
 
+def test_a_memory_mapped_buffer_keeps_its_limiter() -> None:
+    with tempfile.TemporaryDirectory() as folder:
+        path = os.path.join(folder, "buf")
+        limiter = SampleToInsertRatio(2.0, 3, 4.0)
+        buf = ReplayBuffer(50, storage="memmap", path=path, rate_limiter=limiter)
+        for t in range(5):
+            buf.add(_row(t))
+        buf.sample(2)
+        expected = limiter.stats()
+        buf.close()
+        again = ReplayBuffer.open(path)
+        try:
+            kept = again.rate_limiter
+            assert isinstance(kept, SampleToInsertRatio) and kept is not limiter
+            assert kept.stats() == expected and (kept.inserts, kept.samples) == (5, 2)
+            assert repr(kept) == repr(limiter)
+            with pytest.raises(ValueError, match="already has a rate limiter"):
+                again._bind_limiter(MinSize(1))
+            kept.samples_per_insert = 1.0  # a setting written there stays
+        finally:
+            again.close()
+        reopened = ReplayBuffer.open(path)
+        try:
+            assert reopened.rate_limiter is not None
+            assert reopened.rate_limiter.samples_per_insert == 1.0
+        finally:
+            reopened.close()
+
+
 def test_a_second_limiter_for_one_buffer_is_refused() -> None:
     buf = ReplayBuffer(10, rate_limiter=MinSize(1))
     with pytest.raises(ValueError, match="already has a rate limiter"):
@@ -548,13 +576,6 @@ def test_the_tianshou_faces_pass_the_timeout() -> None:
 
 
 # -- processes -------------------------------------------------------------------------------
-
-
-def _shared_available() -> bool:
-    kinds = set(getattr(backing_module, "_BACKINGS", ())) | set(
-        getattr(backing_module, "STORAGES", ())
-    )
-    return "shared" in kinds and hasattr(ComposedReplayBuffer, "open")
 
 
 def _writer_process(path: str, first: int, count: int) -> None:
@@ -584,12 +605,11 @@ def _sampler_process(path: str, batch: int, total: int) -> None:
         buf.close()
 
 
-@pytest.mark.skipif(not _shared_available(), reason="needs storage='shared' (the shared backing)")
 def test_two_writer_processes_and_a_sampler_process_hold_the_ratio() -> None:
     spi, min_size, eb, batch = 2.0, 20, 8.0, 4
     limiter = SampleToInsertRatio(spi, min_size, eb)
-    buf = ReplayBuffer(1000, storage="shared", rate_limiter=limiter)  # type: ignore[call-arg]
-    path = buf.path  # type: ignore[attr-defined]
+    buf = ReplayBuffer(1000, storage="shared", rate_limiter=limiter)
+    path = buf.path
     context = multiprocessing.get_context("spawn")
     procs = [
         context.Process(target=_writer_process, args=(path, 0, 150)),
@@ -612,4 +632,4 @@ def test_two_writer_processes_and_a_sampler_process_hold_the_ratio() -> None:
             if proc.is_alive():
                 proc.kill()
                 proc.join()
-        buf.close()  # type: ignore[attr-defined]
+        buf.close()
