@@ -98,7 +98,7 @@ class FileBacking(Backing):
         self.epoch = 0
         self._kept: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._handle_fd = -1
-        self.header: np.ndarray = np.zeros(4, dtype=np.int64)
+        self.header = np.zeros(4, dtype=np.int64)
         self.closed = False
 
     # -- making -------------------------------------------------------------------------------
@@ -305,7 +305,17 @@ class FileBacking(Backing):
 
     def stale(self) -> bool:
         """Whether another handle changed the manifest since this one read it."""
-        return int(self.header[_EPOCH]) != self.epoch
+        return self._epoch_view[_EPOCH] != self.epoch
+
+    @property
+    def header(self) -> np.ndarray:
+        """``sync/header``: the manifest epoch (the first array of every directory)."""
+        return self._header
+
+    @header.setter
+    def header(self, arr: np.ndarray) -> None:
+        self._header = arr
+        self._epoch_view = arr.data
 
     def reload(self) -> None:
         """Read the manifest again and map what changed (another process allocated)."""

@@ -80,10 +80,11 @@ class Journal:
         self.lanes = lanes
         self.storage = storage
         self.sampler = sampler
-        self.head = backing.allocate("journal/head", (4,), np.int64)
+        # Read and written through memoryviews: Python ints, no NumPy scalar per access.
+        self.head = backing.allocate("journal/head", (4,), np.int64).data
         # A snapshot in progress (snapshot.py): [process id or 0, invalidated], and one
         # flag per slot written since it began.
-        self.snap = backing.allocate("snapshot/state", (2,), np.int64)
+        self.snap = backing.allocate("snapshot/state", (2,), np.int64).data
         self.dirty: np.ndarray | None = None
         self._columns: list[tuple[str, np.ndarray, np.ndarray]] = []
         self._version = -1

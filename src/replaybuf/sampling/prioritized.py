@@ -446,6 +446,8 @@ class PrioritizedSampler(Sampler):
 
     def slot_state(self, slots: np.ndarray) -> np.ndarray | None:
         tree = self.weight  # slots come from the commit step: in range
+        if slots.shape[0] == 1:
+            return tree._sum[tree._bound + int(slots[0])]
         return tree._sum[tree._bound + slots]
 
     def restore_slot_state(self, slots: np.ndarray, values: np.ndarray) -> None:
