@@ -57,7 +57,9 @@ none). Loops that do both in one thread pass a ``timeout`` or ask
 A limiter is not part of a buffer's saved state: HDF5 files and pickles of
 the buffer do not hold it (``load_hdf5(..., rate_limiter=...)`` binds a new
 one). A memory-mapped or shared buffer's directory does hold it, as one more
-array: ``open`` brings the limiter back with its settings and counts. ``iter_batches`` is not limited and not counted: an epoch reads the
+array: ``open`` brings the limiter back with its settings and counts.
+
+``iter_batches`` is not limited and not counted: an epoch reads the
 transitions stored when it began, and a write during it ends it, so it
 cannot wait for adds.
 """
