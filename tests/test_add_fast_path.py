@@ -38,8 +38,28 @@ FACES = {
 }
 
 # One transition's value of each key, in the forms users pass (some refused).
-_SCALAR_FLAGS = [False, True, np.array(False), np.array(True), 0, np.int64(1), "yes", 1.5]
-_SCALAR_REWARDS = [1.0, -2.5, np.array(0.5), np.float32(2.0), 3, True, np.array([1.0, 2.0]), "r"]
+_SCALAR_FLAGS = [
+    False,
+    True,
+    np.array(False),
+    np.array(True),
+    np.bool_(True),
+    0,
+    np.int64(1),
+    "yes",
+    1.5,
+]
+_SCALAR_REWARDS = [
+    1.0,
+    -2.5,
+    np.array(0.5),
+    np.float32(2.0),
+    np.float64(-1.5),
+    3,
+    True,
+    np.array([1.0, 2.0]),
+    "r",
+]
 # Numbers at the edges of float32/float16 columns: overflow (refused), underflow and
 # rounding (accepted), NaN and infinities (stored as given).
 _EDGE_FLOATS = [1e300, -3.5e38, 3.4e38, 1e-50, 1e-40, float("nan"), float("inf"), 7e4, 65519.0]
@@ -244,3 +264,21 @@ def _compare_paths(face: str, data: Any) -> None:
         b = _outcome(general, batch_b, ids)
         assert a == b, (payload, ids)
         assert_states_equal(fast.state_dict(), general.state_dict())
+
+
+def test_numpy_scalar_flags_and_rewards_take_the_fast_path() -> None:
+    """What ``env.step`` gives (np.bool_, np.float64/np.float32) is one-transition fast."""
+    _taken.clear()
+    with _counting_fast_paths():
+        for rew in (np.float64(0.25), np.float32(-2.0), np.float64(1e300)):
+            fast, general = ReplayBuffer(4), ReplayBuffer(4)
+            general._writer.fast = False
+            for t in range(6):
+                row = {"obs": np.full(2, t, np.float32), "act": 1, "rew": rew,
+                       "terminated": np.bool_(t == 2), "truncated": np.bool_(False)}  # fmt: skip
+                out_a, out_b = fast.add(row), general.add(row)
+                for a, b in zip(out_a, out_b, strict=True):
+                    np.testing.assert_array_equal(a, b)
+            for key in ("obs", "rew", "terminated", "done"):
+                np.testing.assert_array_equal(getattr(fast, key), getattr(general, key))
+    assert _taken[("_add_one_fast", True)] == 15  # all but each buffer's first add

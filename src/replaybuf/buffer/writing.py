@@ -48,6 +48,7 @@ _SCATTER_DTYPES = frozenset(
         *(np.float32, np.float64, np.complex64, np.complex128),
     )
 )
+_FLOAT_SCALARS = frozenset({np.float64, np.float32})
 _REQUIRED = frozenset({"obs", "act", "rew", "terminated", "truncated"})
 # Reward columns the commit kernels write (numba has no float16 or longdouble arrays).
 _KERNEL_REWARDS = frozenset({np.dtype(np.float32), np.dtype(np.float64)})
@@ -254,15 +255,21 @@ class LaneWriter:
         """
         term, trunc, rew = data.get("terminated"), data.get("truncated"), data.get("rew")
         if type(term) is not bool:
-            if type(term) is not np.ndarray or term.dtype is not _BOOL or term.shape:
+            if type(term) is not np.bool_ and (
+                type(term) is not np.ndarray or term.dtype is not _BOOL or term.shape
+            ):
                 return None
             term = bool(term)
         if type(trunc) is not bool:
-            if type(trunc) is not np.ndarray or trunc.dtype is not _BOOL or trunc.shape:
+            if type(trunc) is not np.bool_ and (
+                type(trunc) is not np.ndarray or trunc.dtype is not _BOOL or trunc.shape
+            ):
                 return None
             trunc = bool(trunc)
         if type(rew) is not float:
-            if (
+            if type(rew) in _FLOAT_SCALARS:
+                pass  # NumPy's float64/float32 scalars (what env.step often gives)
+            elif (
                 type(rew) is not np.ndarray
                 or rew.shape
                 or rew.dtype.kind != "f"
