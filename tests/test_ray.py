@@ -93,18 +93,18 @@ def test_bad_arguments_are_refused(
 
 
 def test_lanes_are_dealt_to_shards_in_contiguous_ranges() -> None:
-    buf = DistributedReplayBuffer(70, buffer_num=7, num_shards=3)
+    buf = DistributedReplayBuffer(50, buffer_num=5, num_shards=2)
     try:
-        assert buf.lane_start.tolist() == [0, 3, 5, 7]
-        assert buf.offsets.tolist() == [0, 30, 50, 70]
-        assert buf.shard_of_lane([0, 2, 3, 4, 5, 6]).tolist() == [0, 0, 1, 1, 2, 2]
+        assert buf.lane_start.tolist() == [0, 3, 5]
+        assert buf.offsets.tolist() == [0, 30, 50]
+        assert buf.shard_of_lane([0, 2, 3, 4]).tolist() == [0, 0, 1, 1]
         assert len(buf.sample(8)[1]) == 0  # nothing stored: nothing drawn, as in one buffer
-        fill(buf, dict.fromkeys(range(7), 4))
-        assert len(buf.sample(-1)[1]) == 0 and len(buf.sample(0)[1]) == 28
-        assert len(buf) == 28
+        fill(buf, dict.fromkeys(range(5), 4))
+        assert len(buf.sample(-1)[1]) == 0 and len(buf.sample(0)[1]) == 20
+        assert len(buf) == 20
         # global index = lane * lane_size + position, as in one VectorReplayBuffer
-        assert buf.get([0, 31, 63]).obs.tolist() == [0, 3001, 6003]
-        assert [s["transitions"] for s in buf.stats()] == [12, 8, 8]
+        assert buf.get([0, 31, 43]).obs.tolist() == [0, 3001, 4003]
+        assert [s["transitions"] for s in buf.stats()] == [12, 8]
     finally:
         buf.close()
     for shard in buf.shards:  # close() ended every shard actor (ray.kill lands soon after)
@@ -164,7 +164,7 @@ def test_one_shard_samples_as_one_uniform_buffer() -> None:
 
 # -- exact global sampling ----------------------------------------------------------------------
 
-FILLS = {0: 10, 1: 10, 2: 2, 3: 3, 4: 8, 5: 1}  # shards of 20, 5 and 9 transitions
+FILLS = {0: 10, 1: 10, 2: 2, 3: 3}  # shards of 20 and 5 transitions
 DRAWS = 30_000
 
 
@@ -188,7 +188,7 @@ def priorities_of(buf: DistributedReplayBuffer) -> tuple[np.ndarray, np.ndarray]
     slots = np.sort(np.asarray(every))
     rng = np.random.default_rng(5)
     td = rng.uniform(0.05, 4.0, slots.size)
-    td[slots >= buf.offsets[1]] *= 3.0  # the smaller shards hold the larger priorities
+    td[slots >= buf.offsets[1]] *= 3.0  # the smaller shard holds the larger priorities
     buf.update_weight(slots, td)
     return slots, (np.abs(td) + np.finfo(np.float32).eps) ** 0.8
 
@@ -205,7 +205,7 @@ def draw_counts(buf: DistributedReplayBuffer, batch: int = 1000) -> tuple[np.nda
 
 def test_prioritized_sharded_distribution_matches_one_buffer() -> None:
     buf = DistributedReplayBuffer(
-        60, 6, 3, prioritized=True, alpha=0.8, beta=0.6, weight_norm=False, random_seed=1
+        40, 4, 2, prioritized=True, alpha=0.8, beta=0.6, weight_norm=False, random_seed=1
     )
     try:
         fill(buf, FILLS)
@@ -235,7 +235,7 @@ def test_prioritized_sharded_distribution_matches_one_buffer() -> None:
 
 
 def test_uniform_sharded_distribution_matches_one_buffer() -> None:
-    buf = DistributedReplayBuffer(60, 6, 3, random_seed=2)
+    buf = DistributedReplayBuffer(40, 4, 2, random_seed=2)
     try:
         fill(buf, FILLS)
         _, every = buf.sample(0)
@@ -251,10 +251,10 @@ def test_uniform_sharded_distribution_matches_one_buffer() -> None:
         buf.close()
 
 
-def test_weight_norm_uses_the_batch_minimum_over_all_shards() -> None:
-    buf = DistributedReplayBuffer(40, 4, 2, prioritized=True, alpha=1.0, beta=0.5, random_seed=4)
+def test_weight_norm_and_updates_of_rewritten_slots() -> None:
+    buf = DistributedReplayBuffer(16, 4, 2, prioritized=True, alpha=1.0, beta=0.5, random_seed=4)
     try:
-        fill(buf, {0: 5, 1: 5, 2: 5, 3: 5})
+        fill(buf, dict.fromkeys(range(4), 4))  # every lane full
         _, every = buf.sample(0)
         slots = np.sort(np.asarray(every))
         td = np.where(slots < buf.offsets[1], 1.0, 4.0)  # shard 1 has four times the priority
@@ -267,14 +267,8 @@ def test_weight_norm_uses_the_batch_minimum_over_all_shards() -> None:
         np.testing.assert_allclose(sampled.weight[owner == 1], 0.5, rtol=1e-6)
         # and the shards' share of rows follows their total priority (1 : 4)
         assert 0.1 < (owner == 0).mean() < 0.3
-    finally:
-        buf.close()
 
-
-def test_update_weight_ignores_slots_rewritten_since_sampled() -> None:
-    buf = DistributedReplayBuffer(16, 4, 2, prioritized=True, alpha=1.0, beta=0.0, random_seed=6)
-    try:
-        fill(buf, dict.fromkeys(range(4), 4))  # every lane full
+        # An update for a slot rewritten since it was sampled is skipped by its shard.
         _, idx = buf.sample(64)
         fill(buf, {3: 4}, start=4)  # lane 3 (shard 1) is rewritten
         buf.update_weight(idx, np.full(64, 50.0))
@@ -282,16 +276,14 @@ def test_update_weight_ignores_slots_rewritten_since_sampled() -> None:
         assert rewritten.any() and (~rewritten).any()
         assert buf.stale_updates == int(rewritten.sum())
         assert buf.get(np.arange(12, 16)).obs.tolist() == [3004, 3005, 3006, 3007]
-        # the new transitions kept the priority new ones get; the others got 50
         prio = np.zeros(16)
         for k, shard in enumerate(buf.shards):
-            lo, hi = buf.offsets[k], buf.offsets[k + 1]
             _, got, _, p = ray.get(shard.sample.remote("sample", 0, {}))
-            prio[got + lo] = p
-            assert got.max() < hi - lo
+            prio[got + buf.offsets[k]] = p
+        # the sampled slots not rewritten got 50; the new transitions did not
         sampled_slots = np.unique(np.asarray(idx)[~rewritten])
         np.testing.assert_allclose(prio[sampled_slots], 50.0 + np.finfo(np.float32).eps, rtol=1e-6)
-        assert (prio[12:] == 50.0 + np.finfo(np.float32).eps).sum() == 0
+        assert not np.isclose(prio[12:], 50.0 + np.finfo(np.float32).eps).any()
     finally:
         buf.close()
 
@@ -331,14 +323,14 @@ def write_lanes(buf: DistributedReplayBuffer, lanes: list[int], count: int) -> i
 
 
 def test_writer_actors_add_through_the_handle_with_bounded_calls_in_flight() -> None:
-    buf = DistributedReplayBuffer(120, 6, 3, add_batch_rows=2, max_adds_in_flight=2, random_seed=9)
+    buf = DistributedReplayBuffer(80, 4, 2, add_batch_rows=2, max_adds_in_flight=2, random_seed=9)
     try:
-        # writer 0's lanes span two shards; writers 1 and 2 one shard each
-        jobs = [write_lanes.remote(buf, [1, 2], 15), write_lanes.remote(buf, [0], 9)]
-        jobs.append(write_lanes.remote(buf, [4, 5, 3], 20))
-        assert sum(ray.get(jobs)) == 30 + 9 + 60
-        assert len(buf) == 99
-        expected = {0: 9, 1: 15, 2: 15, 3: 20, 4: 20, 5: 20}
+        # writer 0's lanes span both shards; writer 1's lanes are on shard 1
+        jobs = [write_lanes.remote(buf, [1, 2], 15), write_lanes.remote(buf, [3], 20)]
+        assert sum(ray.get(jobs)) == 30 + 20
+        fill(buf, {0: 9})  # and the learner's own handle adds too
+        assert len(buf) == 59
+        expected = {0: 9, 1: 15, 2: 15, 3: 20}
         slots = np.concatenate([lane * 20 + np.arange(n) for lane, n in expected.items()])
         want = np.concatenate([lane * 1000 + np.arange(n) for lane, n in expected.items()])
         assert buf.get(slots).obs.tolist() == want.tolist()

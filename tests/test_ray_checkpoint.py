@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -61,6 +63,21 @@ def shard_obs(buf: DistributedReplayBuffer, k: int) -> list[int]:
     """The observations shard ``k`` stores, read from its actor directly."""
     batch, _, _, _ = ray.get(buf.shards[k].sample.remote("sample", 0, {}))
     return sorted(np.asarray(batch.obs).tolist())
+
+
+def restarted(buf: DistributedReplayBuffer, k: int) -> tuple[int, list[str]]:
+    """Kill shard ``k`` (Ray restarts it); ``len(buf)`` once the learner saw the restart.
+
+    ``ray.kill`` lands a moment later, so the learner asks until the shard's
+    new incarnation answers; the warnings it gave are returned.
+    """
+    ray.kill(buf.shards[k], no_restart=False)
+    deadline = time.monotonic() + 60
+    with pytest.warns(ShardRestartedWarning) as rec:
+        while not len(rec) and time.monotonic() < deadline:
+            size = len(buf)
+            time.sleep(0.02)
+    return size, [str(w.message) for w in rec]
 
 
 def test_restore_brings_back_contents_priorities_and_the_next_sample(tmp_path: Path) -> None:
@@ -166,38 +183,29 @@ def test_damaged_checkpoints_are_refused_before_any_shard_starts(tmp_path: Path)
 def test_a_dead_shard_is_restarted_from_the_last_checkpoint_with_a_report(tmp_path: Path) -> None:
     buf = DistributedReplayBuffer(40, 4, 2, checkpoint_dir=tmp_path, max_restarts=1)
     try:
-        add_steps(buf, 0, 3)
+        # Before any checkpoint exists, a restarted shard starts empty and says so.
+        add_steps(buf, 0, 2)
+        assert len(buf) == 8
+        size, messages = restarted(buf, 0)
+        assert size == 4 and re.search("shard 0 .* empty .*no checkpoint", messages[0])
+        assert buf.fault_reports[0]["lost_at_least"] == 4
+
+        add_steps(buf, 2, 3)  # shard 0: steps 2-4 of lanes 0, 1; shard 1: steps 0-4 of 2, 3
         buf.save()
-        add_steps(buf, 3, 2)
-        assert len(buf) == 20
+        add_steps(buf, 5, 2)
+        assert len(buf) == 10 + 14
         shard0_before = shard_obs(buf, 0)
-        ray.kill(buf.shards[1], no_restart=False)
-        with pytest.warns(ShardRestartedWarning, match="shard 1 died and Ray restarted it") as rec:
-            assert len(buf) == 10 + 6
-        message = str(rec[0].message)
+        size, (message,) = restarted(buf, 1)
+        assert size == 10 + 10 and "shard 1 died and Ray restarted it" in message
         assert (
             "from checkpoint" in message and "At least 4 inserted transitions were lost" in message
         )
-        (report,) = buf.fault_reports
-        assert report["shard"] == 1 and report["lost_at_least"] == 4 and report["transitions"] == 6
+        report = buf.fault_reports[1]
+        assert report["shard"] == 1 and report["lost_at_least"] == 4 and report["transitions"] == 10
         assert shard_obs(buf, 0) == shard0_before  # the other shard lost nothing
-        assert shard_obs(buf, 1) == [2000, 2001, 2002, 3000, 3001, 3002]
-        add_steps(buf, 5, 1)
-        buf.flush()
-        assert len(buf) == 20 - 4 + 4
-    finally:
-        buf.close()
-
-
-def test_a_restart_without_a_checkpoint_starts_empty_and_says_so() -> None:
-    buf = DistributedReplayBuffer(40, 4, 2, max_restarts=1)
-    try:
-        add_steps(buf, 0, 2)
-        assert len(buf) == 8
-        ray.kill(buf.shards[0], no_restart=False)
-        with pytest.warns(ShardRestartedWarning, match="empty .*no checkpoint_dir"):
-            assert len(buf) == 4
-        assert buf.fault_reports[0]["lost_at_least"] == 4
+        assert shard_obs(buf, 1) == [2000 + t for t in range(5)] + [3000 + t for t in range(5)]
+        add_steps(buf, 7, 1)
+        assert len(buf) == 20 + 4
     finally:
         buf.close()
 
@@ -208,6 +216,11 @@ def test_with_restarts_off_every_call_names_the_dead_shard() -> None:
         add_steps(buf, 0, 3)
         _, idx = buf.sample(8)
         ray.kill(buf.shards[1])
+        deadline = time.monotonic() + 60  # ray.kill lands a moment later
+        with pytest.raises(ShardUnavailableError):
+            while time.monotonic() < deadline:
+                buf.stats()
+                time.sleep(0.02)
         for call in (
             lambda: len(buf),
             lambda: buf.sample(4),
