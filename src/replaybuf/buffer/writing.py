@@ -267,8 +267,8 @@ class LaneWriter:
                 return None
             trunc = bool(trunc)
         if type(rew) is not float:
-            if type(rew) in _FLOAT_SCALARS:
-                pass  # NumPy's float64/float32 scalars (what env.step often gives)
+            if isinstance(rew, np.floating) and type(rew) in _FLOAT_SCALARS:
+                rew = float(rew)  # NumPy's float64/float32 scalars (what env.step often gives)
             elif (
                 type(rew) is not np.ndarray
                 or rew.shape
@@ -276,7 +276,8 @@ class LaneWriter:
                 or rew.dtype.itemsize > 8
             ):
                 return None
-            rew = float(rew)
+            else:
+                rew = float(rew)
         if self.trims:
             if self.save_only_last_obs:
                 return None
