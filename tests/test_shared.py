@@ -195,3 +195,29 @@ def test_a_process_that_exits_without_closing_leaves_nothing_in_dev_shm() -> Non
     folder = out.stdout.strip()
     assert folder.startswith(("/dev/shm/", "/tmp/")) and "replaybuf-" in folder
     assert not os.path.exists(folder)
+
+
+def test_buffers_left_by_processes_that_all_died_are_swept() -> None:
+    from replaybuf.core.filebacking import sweep_orphans
+
+    code = (
+        "import os, signal\n"
+        "from replaybuf import ReplayBuffer\n"
+        "buf = ReplayBuffer(100, storage='shared')\n"
+        "print(buf.path, flush=True)\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    orphan = out.stdout.strip()
+    assert out.returncode == -signal.SIGKILL and os.path.isdir(orphan)
+    live = ReplayBuffer(10, storage="shared")
+    try:
+        old = time.time() - 3600
+        for root in (orphan, live.path):
+            os.utime(root, (old, old))  # both look old: only the one nobody holds goes
+        assert orphan in sweep_orphans(os.path.dirname(orphan))
+        assert not os.path.exists(orphan)
+        assert os.path.isdir(live.path)  # type: ignore[arg-type]
+        live.add(Batch(**row(0, 0)))
+    finally:
+        live.close()

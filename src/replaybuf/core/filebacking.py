@@ -42,6 +42,7 @@ import shutil
 import stat
 import tempfile
 import threading
+import time
 import weakref
 from collections.abc import Callable
 from typing import Any, ClassVar
@@ -110,6 +111,7 @@ class FileBacking(Backing):
         ``root=None`` (shared) makes a fresh directory under :func:`shared_root`.
         """
         if root is None:
+            sweep_orphans(shared_root())
             root = os.path.join(shared_root(), f"replaybuf-{os.getpid()}-{secrets.token_hex(6)}")
         root = os.fspath(root)
         if os.path.lexists(root):
@@ -467,23 +469,51 @@ def _sync_folder(folder: str) -> None:
             os.close(fd)
 
 
-def _remove_if_unused(root: str) -> None:
+def _remove_if_unused(root: str) -> bool:
     """Delete the shared directory ``root`` unless another handle holds it."""
     try:
         fd = os.open(os.path.join(root, "handles"), os.O_RDWR)
     except OSError:
-        return
+        return False
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            return  # someone still holds it
+            return False  # someone still holds it
         # Holding it exclusively: attachers wait on their shared lock, then find it gone.
         with contextlib.suppress(OSError):
             os.unlink(os.path.join(root, MANIFEST))
         shutil.rmtree(root, ignore_errors=True)
+        return True
     finally:
         os.close(fd)
+
+
+_ORPHAN_AGE = 60.0  # seconds: older than any create() between its mkdir and its flock
+
+
+def sweep_orphans(folder: str) -> list[str]:
+    """Delete the shared buffers in ``folder`` that no live process holds; return them.
+
+    Every live handle holds a shared ``flock`` on its directory's ``handles`` file, and
+    the kernel drops it with the process, so a directory whose lock can be taken
+    exclusively was left by processes that all died without closing (``kill -9``).
+    """
+    removed: list[str] = []
+    try:
+        with os.scandir(folder) as entries:
+            candidates = [e.path for e in entries if e.name.startswith("replaybuf-")]
+    except OSError:
+        return removed
+    for root in candidates:
+        try:
+            if time.time() - os.stat(root).st_mtime < _ORPHAN_AGE:
+                continue
+        except OSError:
+            continue
+        if _remove_if_unused(root):
+            removed.append(root)
+    return removed
 
 
 class ProcessLock:
