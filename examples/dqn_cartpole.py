@@ -129,10 +129,14 @@ class Learner:
         self.target_update = args.target_update
         self.updates = 0
 
-    def update(self) -> float:
+    def update(self, timeout: float | None = None) -> float:
+        """One gradient step; ``timeout``: how long a rate-limited buffer may hold the sample
+        back (then ``TimeoutError``, nothing done; ``apex_cartpole.py`` uses it)."""
         # n-step returns come from the buffer: the window stays in its episode, and
         # bootstrap_discount is 0 after a termination (gamma**m otherwise).
-        batch, idx = self.buffer.sample_nstep(self.batch_size, self.n_step, self.gamma)
+        batch, idx = self.buffer.sample_nstep(
+            self.batch_size, self.n_step, self.gamma, timeout=timeout
+        )
         obs = torch.as_tensor(batch.obs, dtype=torch.float32)
         act = torch.as_tensor(batch.act, dtype=torch.int64)
         obs_next = torch.as_tensor(batch.obs_next, dtype=torch.float32)  # to bootstrap from
