@@ -511,19 +511,25 @@ class RateLimiter:
             self._waiters += 1
         try:
             while True:
-                with ctx.lock:
-                    seen = self._wakeups
-                    if allowed():
-                        out = run(*args)
-                        self._count(side, out)
-                        self._waited(side, time.monotonic() - start, timed_out=False)
-                        self._wake()
-                        return out
-                    now = time.monotonic()
-                    if deadline is not None and now >= deadline:
-                        self._waited(side, now - start, timed_out=True)
-                        message = self._blocked(side, len(ctx.lanes), now - start)
-                        break
+                # Peek without the lock (the counts are in the backing, so other processes'
+                # progress shows there): a waiter takes the buffer's lock only to act or to
+                # give up, instead of taking it from the others on every pause.
+                seen = self._wakeups
+                now = time.monotonic()
+                if allowed() or (deadline is not None and now >= deadline):
+                    with ctx.lock:
+                        seen = self._wakeups
+                        if allowed():
+                            out = run(*args)
+                            self._count(side, out)
+                            self._waited(side, time.monotonic() - start, timed_out=False)
+                            self._wake()
+                            return out
+                        now = time.monotonic()
+                        if deadline is not None and now >= deadline:
+                            self._waited(side, now - start, timed_out=True)
+                            message = self._blocked(side, len(ctx.lanes), now - start)
+                            break
                 with cond:
                     if self._wakeups == seen:
                         left = pause if deadline is None else min(pause, deadline - now)
