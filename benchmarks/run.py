@@ -7,6 +7,8 @@ Usage (from the repository root)::
     python benchmarks/run.py --only sample,prio
     python benchmarks/run.py --scaling  # also the 1e7 size in the scaling table
     python benchmarks/run.py --python /path/to/venv/bin/python   # use an existing environment
+    python benchmarks/run.py shared [ARGS]   # a suite of its own: shared, memmap or ray
+                                             # (benchmarks/<suite>_bench.py, in the same venv)
 
 Without ``--python``/``--no-venv`` the script creates ``benchmarks/.venv`` if missing,
 installs ``torch==2.13.0`` first, then the anchors and replaybuf (``pip install -e .``)
@@ -202,9 +204,25 @@ def git_describe() -> str:
     return head + (" (with uncommitted changes)" if dirty else "")
 
 
+# Suites that start processes, Ray clusters or files larger than RAM: one script each.
+SUITES = {"memmap": "memmap_bench.py", "shared": "shared_bench.py", "ray": "ray_bench.py"}
+
+
+def run_suite(argv: list[str]) -> None:
+    """``run.py SUITE ARGS``: that suite's script, in the benchmark venv (built if needed)."""
+    if os.environ.get(INNER_ENV) != "1":
+        from rbbench import venv
+
+        reexec(str(venv.ensure(reinstall=False)), argv)
+    script = BENCH_DIR / SUITES[argv[0]]
+    os.execv(sys.executable, [sys.executable, str(script), *argv[1:]])
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] and argv[0] in SUITES:
+        run_suite(argv)
     args = parse_args(argv)
     bootstrap(args, argv)
 
