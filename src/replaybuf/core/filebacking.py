@@ -51,6 +51,7 @@ import numpy as np
 
 from replaybuf.core.backing import Backing
 from replaybuf.errors import BufferFileError
+from replaybuf.io.atomic import sync_folder
 
 __all__ = ["FORMAT", "FileBacking", "ProcessLock", "shared_root"]
 
@@ -273,7 +274,7 @@ class FileBacking(Backing):
         for mm in list(self._maps.values()):
             with contextlib.suppress(ValueError):  # closed
                 mm.flush()
-        _sync_folder(self.root)
+        sync_folder(self.root)
 
     def close(self) -> None:
         """Let go of this handle; a shared directory goes with its last handle."""
@@ -343,7 +344,7 @@ class FileBacking(Backing):
             os.close(fd)
         os.replace(tmp, os.path.join(self.root, MANIFEST))
         if not self.temporary:
-            _sync_folder(self.root)
+            sync_folder(self.root)
 
     def _load(self, doc: dict[str, Any]) -> None:
         entries: dict[str, dict[str, Any]] = {}
@@ -458,15 +459,6 @@ def _read_manifest(root: str) -> dict[str, Any]:
         seen.add(name)
         files.add(file)
     return doc
-
-
-def _sync_folder(folder: str) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 def _remove_if_unused(root: str) -> bool:

@@ -21,7 +21,7 @@ import re
 import secrets
 from collections.abc import Callable, Iterator
 
-__all__ = ["replace_atomically", "stale_temporaries"]
+__all__ = ["replace_atomically", "stale_temporaries", "sync_folder"]
 
 _TMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[0-9a-f]{16}\.tmp$")
 
@@ -69,7 +69,8 @@ def _temporary(folder: str, name: str) -> Iterator[str]:
             os.unlink(tmp)
 
 
-def _sync_folder(folder: str) -> None:
+def sync_folder(folder: str) -> None:
+    """``fsync`` a folder, so that names made or renamed in it survive a power cut."""
     try:
         fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     except OSError:
@@ -97,4 +98,4 @@ def replace_atomically(target: str, write: Callable[[str], None]) -> None:
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, real)
-    _sync_folder(folder)
+    sync_folder(folder)
