@@ -18,6 +18,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
+from _ray_local import local_ray  # noqa: E402
 from replaybuf import (  # noqa: E402
     Batch,
     MinSize,
@@ -32,17 +33,8 @@ from replaybuf.ray import DistributedReplayBuffer  # noqa: E402
 def cluster() -> Iterator[None]:
     # The writer tasks below are defined here: Ray's workers get them by value.
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    ray.init(
-        num_cpus=2,
-        include_dashboard=False,
-        log_to_driver=False,
-        configure_logging=False,
-        _node_ip_address="127.0.0.1",
-    )
-    try:
+    with local_ray():
         yield
-    finally:
-        ray.shutdown()
 
 
 def steps(lanes: np.ndarray, t: int) -> Batch:

@@ -19,6 +19,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
+from _ray_local import local_ray  # noqa: E402
 from replaybuf import Batch, BufferFileError, BufferFileNotFoundError  # noqa: E402
 from replaybuf.ray import (  # noqa: E402
     DistributedReplayBuffer,
@@ -30,17 +31,8 @@ from replaybuf.ray import (  # noqa: E402
 
 @pytest.fixture(scope="module", autouse=True)
 def cluster() -> Iterator[None]:
-    ray.init(
-        num_cpus=2,
-        include_dashboard=False,
-        log_to_driver=False,
-        configure_logging=False,
-        _node_ip_address="127.0.0.1",
-    )
-    try:
+    with local_ray():
         yield
-    finally:
-        ray.shutdown()
 
 
 LANES = np.arange(4)
