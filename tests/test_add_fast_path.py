@@ -1,9 +1,10 @@
-"""The add fast path accepts nothing the general plan refuses and writes exactly the same state.
+"""The compiled add path accepts nothing the planning path refuses and writes the same state.
 
-Two buffers get the same random sequence of adds, valid and not: one with
-the fast path (the default), one with it switched off, so every add takes
-the general plan. After every add, both raised the same error (type and
-message) or none, and their whole states are equal.
+Two buffers get the same random sequence of adds, valid and not, as Batches
+or plain dicts: one with the compiled path, compiling every layout at its
+first add (``COMPILE_AFTER = 1``), one with it switched off, so every add
+takes the planning path. After every add, both raised the same error (type
+and message) or none, and their whole states are equal.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -25,7 +27,8 @@ from replaybuf import (
     ReplayBuffer,
     VectorReplayBuffer,
 )
-from replaybuf.buffer import writing
+from replaybuf.buffer import layouts
+from replaybuf.core import commit
 
 FACES = {
     "plain": lambda: ReplayBuffer(5, random_seed=1),
@@ -101,7 +104,8 @@ def _single(draw: Any, usual: dict[str, Any]) -> dict[str, Any]:
     """Mostly the ``usual`` layout with new values, sometimes anything."""
     if draw(st.integers(0, 3)):
         data = dict(usual)
-        data["act"] = draw(st.integers(0, 5))
+        # Outside a narrow column's range sometimes: the compiled commit refuses those.
+        data["act"] = draw(st.integers(0, 5) | st.integers(-300, 300))
         data["rew"] = draw(st.floats(-3, 3) | st.sampled_from(_EDGE_FLOATS))
         if draw(st.integers(0, 4)) == 0:
             data["obs"] = np.full(2, draw(st.sampled_from(_EDGE_FLOATS)))
@@ -173,7 +177,7 @@ def _rows(draw: Any, n: int, usual: dict[str, Any]) -> dict[str, Any]:
 
 def _outcome(buf: Any, data: dict[str, Any], ids: Any) -> Any:
     try:
-        result = buf.add(Batch(data) if isinstance(data, dict) else data, buffer_ids=ids)
+        result = buf.add(data, buffer_ids=ids)
     except Exception as exc:  # the comparison is the point
         return type(exc), str(exc)
     return [repr(np.asarray(part).tolist()) for part in result]  # repr: NaN equals NaN
@@ -188,6 +192,16 @@ _USUAL_ONE = {
     "obs_next": np.ones(2, np.float32),
     "info": {"t": 1},
 }
+# Narrow columns (int8 actions, float32 rewards), which later Python ints and floats
+# may not fit.
+_USUAL_NARROW = {
+    "obs": np.zeros(2, np.float32),
+    "act": np.int8(0),
+    "rew": np.float32(0.0),
+    "terminated": False,
+    "truncated": False,
+    "info": {"t": np.int16(1)},
+}
 _USUAL_ROWS = {
     "obs": np.zeros((3, 2), np.float32),
     "act": np.arange(3),
@@ -200,37 +214,102 @@ _taken: collections.Counter[tuple[str, bool]] = collections.Counter()
 
 
 @contextmanager
-def _counting_fast_paths() -> Iterator[None]:
-    """Count how often each fast path took an add (True) or passed it on (False)."""
-    saved = {
-        name: getattr(writing.LaneWriter, name) for name in ("_add_one_fast", "_add_rows_fast")
-    }
+def _compiled_at_once() -> Iterator[None]:
+    """Compile every layout at its first add, and count how often each compiled entry
+    took an add (True) or passed it on (False)."""
+    saved = commit.entry
+    after = layouts.COMPILE_AFTER
 
-    def counted(name: str) -> Any:
-        def run(self: Any, *args: Any) -> Any:
-            result = saved[name](self, *args)
-            if self.fast:
-                _taken[(name, result is not None)] += 1
+    class Counted:
+        """An entry, counting its real calls (not the dry runs that compile it)."""
+
+        def __init__(self, name: str, dispatcher: Any) -> None:
+            self.name, self.dispatcher = name, dispatcher
+
+        def __getattr__(self, attr: str) -> Any:
+            return getattr(self.dispatcher, attr)
+
+        def __call__(self, *args: Any) -> Any:
+            dry = args[0][commit.kernels().D_VAL] == 0
+            try:
+                result = self.dispatcher(*args)
+            except TypeError:
+                _taken[(self.name, False)] += 1
+                raise
+            if not dry:
+                ok = args[1][0, 0] >= 0 if self.name == "add_one" else result == 0
+                _taken[(self.name, bool(ok))] += 1
             return result
 
-        return run
+    def counted(one: bool, kinds: tuple[str, ...]) -> Any:
+        return Counted("add_one" if one else "add_rows", saved(one, kinds))
 
-    for name in saved:
-        setattr(writing.LaneWriter, name, counted(name))
+    commit.entry = counted  # type: ignore[assignment]
+    layouts.COMPILE_AFTER = 1
     try:
         yield
     finally:
-        for name, fn in saved.items():
-            setattr(writing.LaneWriter, name, fn)
+        layouts.COMPILE_AFTER = after
+        commit.entry = saved  # type: ignore[assignment]
 
 
-def test_fast_path_matches_the_general_plan() -> None:
+def test_compiled_path_matches_the_planning_path() -> None:
     _taken.clear()
-    with _counting_fast_paths():
+    with _compiled_at_once():
         _compare_paths()
     # The comparison means something only if both paths were really taken.
-    for name in ("_add_one_fast", "_add_rows_fast"):
-        assert _taken[(name, True)] > 20 and _taken[(name, False)] > 20, _taken
+    assert _taken[("add_one", True)] > 20 and _taken[("add_rows", True)] > 20, _taken
+    assert _taken[("add_rows", False)] > 5, _taken
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("act", 300),  # int8 column
+        ("act", -129),
+        ("rew", 1e300),  # float32 column: overflows
+        ("rew", -3.5e38),
+        ("obs_f32", 1e39),
+        ("count", np.uint32(70000)),  # uint16 column (NumPy casts no signed int into it)
+        ("small", 2**31),  # int32 column
+    ],
+)
+def test_the_compiled_commit_refuses_what_the_planning_path_refuses(key: str, value: Any) -> None:
+    """Values of the compiled types that do not fit a narrower column: refused as by the
+    planning path (same error), nothing written; fitting neighbours are compiled adds."""
+    def row(**changes: Any) -> dict[str, Any]:
+        base = {"obs": np.zeros(2, np.float32), "act": np.int8(1), "rew": np.float32(0.5),
+                "terminated": False, "truncated": False,
+                "info": {"obs_f32": np.float32(1), "count": np.uint16(3), "small": np.int32(4)}}
+        data = {**base, **changes}
+        if key in ("obs_f32", "count", "small"):
+            data["info"] = {**base["info"], key: changes.get("value", base["info"][key])}
+        return data  # fmt: skip
+
+    _taken.clear()
+    with _compiled_at_once():
+        fast, general = ReplayBuffer(6), ReplayBuffer(6)
+        general._writer.fast = False
+        usual: dict[str, Any] = (
+            {"act": 2, "rew": 0.25}
+            if key in ("act", "rew")
+            else {"value": {"obs_f32": 7.5, "count": np.uint32(7)}.get(key, 7)}
+        )
+        for buf in (fast, general):
+            buf.add(row())  # the columns' dtypes come from this first add
+            buf.add(row(**usual))  # planned, then compiled for Python scalars
+            buf.add(row(**usual))
+        assert _taken[("add_one", True)] == 1, _taken
+        bad = row(**{**usual, **({key: value} if key in ("act", "rew") else {"value": value})})
+        errors = []
+        for buf in (fast, general):
+            before = buf.state_dict()
+            with pytest.raises((TypeError, ValueError)) as info:
+                buf.add(bad)
+            errors.append((info.type, str(info.value)))
+            assert_states_equal(buf.state_dict(), before)
+        assert errors[0] == errors[1]
+        assert _taken[("add_one", False)] == 1, _taken  # the kernel refused, then the plan
 
 
 @settings(max_examples=150, deadline=None, derandomize=True)
@@ -239,7 +318,8 @@ def _compare_paths(face: str, data: Any) -> None:
     fast, general = FACES[face](), FACES[face]()
     general._writer.fast = False
     vector = "vector" in face
-    for _ in range(data.draw(st.integers(1, 12))):
+    usual = data.draw(st.sampled_from([_USUAL_ONE, _USUAL_NARROW]))
+    for _ in range(data.draw(st.integers(1, 16))):
         if vector:
             ids = data.draw(st.sampled_from([None, [0, 1, 2], [2, 0], [1], [0, 0], [3]]))
             n = 3 if ids is None else len(ids)
@@ -248,7 +328,7 @@ def _compare_paths(face: str, data: Any) -> None:
                 ids = np.array(ids, dtype=np.int64) if data.draw(st.booleans()) else ids
         else:
             ids = data.draw(st.sampled_from([None, None, None, [0]]))
-            payload = _single(data.draw, _USUAL_ONE)
+            payload = _single(data.draw, usual)
             if ids is not None:
                 payload = {
                     k: (Batch.stack([v]) if isinstance(v, dict | Batch) else np.asarray([v]))
@@ -256,20 +336,23 @@ def _compare_paths(face: str, data: Any) -> None:
                 }
         if "no_next" in face and "obs" in payload and data.draw(st.booleans()):
             payload = {**payload, "obs_next": payload["obs"]}  # dropped by both paths
-        try:
-            batch_a, batch_b = Batch(payload), Batch(payload)
-        except (TypeError, ValueError):
-            continue  # not even a Batch
+        if data.draw(st.booleans()):
+            try:
+                batch_a, batch_b = Batch(payload), Batch(payload)
+            except (TypeError, ValueError):
+                continue  # not even a Batch
+        else:
+            batch_a, batch_b = dict(payload), dict(payload)
         a = _outcome(fast, batch_a, ids)
         b = _outcome(general, batch_b, ids)
         assert a == b, (payload, ids)
         assert_states_equal(fast.state_dict(), general.state_dict())
 
 
-def test_numpy_scalar_flags_and_rewards_take_the_fast_path() -> None:
-    """What ``env.step`` gives (np.bool_, np.float64/np.float32) is one-transition fast."""
+def test_numpy_scalar_flags_and_rewards_take_the_compiled_path() -> None:
+    """What ``env.step`` gives (np.bool_, np.float64/np.float32) takes the compiled path."""
     _taken.clear()
-    with _counting_fast_paths():
+    with _compiled_at_once():
         for rew in (np.float64(0.25), np.float32(-2.0), np.float64(1e300)):
             fast, general = ReplayBuffer(4), ReplayBuffer(4)
             general._writer.fast = False
@@ -281,4 +364,27 @@ def test_numpy_scalar_flags_and_rewards_take_the_fast_path() -> None:
                     np.testing.assert_array_equal(a, b)
             for key in ("obs", "rew", "terminated", "done"):
                 np.testing.assert_array_equal(getattr(fast, key), getattr(general, key))
-    assert _taken[("_add_one_fast", True)] == 15  # all but each buffer's first add
+    assert _taken[("add_one", True)] == 15  # all but each buffer's first add
+
+
+def test_spec_style_input_takes_the_compiled_path_as_dict_and_batch() -> None:
+    """``info`` as the spec writes it (``{}``, rows of ``{}``) does not leave the compiled path,
+    and a dict is stored exactly as the Batch made of it."""
+    _taken.clear()
+    with _compiled_at_once():
+        one = [ReplayBuffer(8), ReplayBuffer(8)]
+        rows = [VectorReplayBuffer(12, 3), VectorReplayBuffer(12, 3)]
+        for t in range(5):
+            step = {"obs": np.full(2, t, np.float32), "act": t, "rew": 1.0,
+                    "terminated": t == 3, "truncated": False, "info": {}}  # fmt: skip
+            one[0].add(step)
+            one[1].add(Batch(step))
+            vec = {"obs": np.full((3, 2), t, np.float32), "act": np.arange(3), "rew": np.ones(3),
+                   "terminated": np.array([t == 3] * 3), "truncated": np.zeros(3, bool),
+                   "info": np.array([{}] * 3, dtype=object)}  # fmt: skip
+            rows[0].add(vec, buffer_ids=[0, 1, 2])
+            rows[1].add(Batch(vec), buffer_ids=np.arange(3))
+        for a, b in (one, rows):
+            assert_states_equal(a.state_dict(), b.state_dict())
+            assert isinstance(a.info, Batch) and not a.info.keys()
+    assert _taken[("add_one", True)] == 8 and _taken[("add_rows", True)] == 8, _taken

@@ -223,16 +223,15 @@ class ComposedReplayBuffer:
         checks: list[Callable[[Mapping[str, Any]], None]] = [
             t.check_add for t in transforms if type(t).check_add is not Transform.check_add
         ]
-        # A sampler that keeps no per-slot state need not hear about writes.
-        listens = type(sampler).on_write is not Sampler.on_write
-        notify = sampler.on_write if listens else None
+        # The tree new slots enter in the commit, and whoever else hears about writes.
+        hook = sampler.write_hook()
         reserved = frozenset(sampler.batch_keys)
         writer = (
             EpisodeCacheWriter(
-                config, ctx.storage, ctx.lanes, notify, checks, sampler.on_remove, reserved
+                config, ctx.storage, ctx.lanes, hook, checks, sampler.on_remove, reserved
             )
             if config.cached
-            else LaneWriter(config, ctx.storage, ctx.lanes, notify, checks, reserved)
+            else LaneWriter(config, ctx.storage, ctx.lanes, hook, checks, reserved)
         )
         api: dict[str, Sampler | Transform] = {name: sampler for name in sampler.api}
         for transform in transforms:
@@ -383,8 +382,11 @@ class ComposedReplayBuffer:
             and the return, length and start slot of the episode it ends
             (return and length are 0 while the episode goes on).
         """
-        if type(batch) is Batch:
-            data: Mapping[str, Any] = batch.__dict__
+        kind = type(batch)
+        if kind is dict:
+            data: Mapping[str, Any] = batch  # type: ignore[assignment]
+        elif kind is Batch:
+            data = batch.__dict__
         elif isinstance(batch, Mapping):
             data = batch
         elif isinstance(batch, Batch):

@@ -22,7 +22,7 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from replaybuf.core.filebacking import FileBacking, ProcessLock
-from replaybuf.core.journal import OTHER, OTHER_OPS, RESET, Journal, Recovery
+from replaybuf.core.journal import OTHER, OTHER_OPS, RESET, Journal, Recovery, SlotHooks
 from replaybuf.errors import BufferFileError
 
 if TYPE_CHECKING:
@@ -78,7 +78,9 @@ def finish(buf: ComposedReplayBuffer, backing: FileBacking, face: str) -> None:
     """After the parts are built: the journal, the wrapped writer, the kept configuration."""
     state = buf.__dict__
     ctx = state["_ctx"]
-    journal = Journal(backing, ctx.lanes, ctx.storage, buf.sampler)
+    sampler = buf.sampler
+    hooks = SlotHooks(sampler.slot_array, sampler.restore_slot_state, sampler.rebuild)
+    journal = Journal(backing, ctx.lanes, ctx.storage, hooks)
     ctx.journal = journal
     state["_journal"] = journal
     state["_backing"] = backing

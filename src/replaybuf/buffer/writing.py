@@ -1,18 +1,23 @@
-"""The add path: check the input, plan the column writes, commit, tell the sampler.
+"""The add path: check the input, commit it in one compiled call, tell the sampler.
 
-Every write of a buffer goes through one compiled commit step
-(:func:`replaybuf.core.kernels.commit_rows`, or its one-row entry
-``commit_one``): it claims the slots, books the episode statistics, moves
-the slots' generations on and, on the per-step paths, writes the flag and
-reward columns. Before it, the whole input is checked (``plan``), so a
-refused add changes nothing; after it, the planned column assignments run
-and the sampler hears about the new slots.
+Every write of a buffer goes through the compiled commit
+(:mod:`replaybuf.core.commit_kernels`): it journals what it overwrites
+(file backings), claims the slots, books the episode statistics, stamps the
+slots' generations and enters the new slots into the sampler's tree, in
+one call.
 
-The *fast path* is ``ColumnStorage.row_plan``: for an input layout seen
-before it returns the same assignments as the full plan, or None, never
-accepting what the plan refuses (a property test holds it to that, with
-:attr:`LaneWriter.fast` switched off as the reference). The benchmarks show
-it pays on every environment step.
+An add takes one of two paths:
+
+- the *compiled path*, for an input whose layout (:mod:`replaybuf.buffer.layouts`)
+  was planned before: a generated extractor checks the values' types
+  and hands them to a commit specialised for them, which checks shapes and
+  ranges, writes every column and returns; it never accepts what the
+  planning path refuses (a property test holds it to that, with
+  :attr:`LaneWriter.fast` switched off as the reference);
+- the *planning path*, for everything else (the first adds of a layout, a
+  new key, a dtype to convert, an error to explain): the whole input is
+  checked (``ColumnStorage.plan``), so a refused add changes nothing, then
+  the commit claims the slots and the planned column assignments run.
 
 :class:`EpisodeCacheWriter` adds the cached buffer's rule: rows go to cache
 lanes, and an episode that ends is copied whole into lane 0.
@@ -21,16 +26,19 @@ lanes, and an episode that ends is copied whole into lane 0.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 
 from replaybuf.batch import Batch
 from replaybuf.buffer.config import BufferConfig
+from replaybuf.buffer.layouts import Layout, learn
+from replaybuf.core import commit
+from replaybuf.core.commit import Descriptor, TreeHook, describe
 from replaybuf.core.journal import Journal
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.lazy import kernels
-from replaybuf.core.rowplan import Plan
 from replaybuf.core.storage import ColumnStorage, as_leaf
 
 AddResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -39,26 +47,11 @@ _INT64 = np.dtype(np.int64)
 _F64 = np.dtype(np.float64)
 _BOOL = np.dtype(bool)
 _FLAG_KINDS = frozenset("biu")
-# Dtypes the compiled row scatter takes (numba has no float16, strings or objects).
-_SCATTER_DTYPES = frozenset(
-    np.dtype(t)
-    for t in (
-        *(bool, np.int8, np.int16, np.int32, np.int64),
-        *(np.uint8, np.uint16, np.uint32, np.uint64),
-        *(np.float32, np.float64, np.complex64, np.complex128),
-    )
-)
-_FLOAT_SCALARS = frozenset({np.float64, np.float32})
 _REQUIRED = frozenset({"obs", "act", "rew", "terminated", "truncated"})
-# Reward columns the commit kernels write (numba has no float16 or longdouble arrays).
-_KERNEL_REWARDS = frozenset({np.dtype(np.float32), np.dtype(np.float64)})
-# A float64 below this in magnitude stays finite in float32 (rounded to nearest);
-# from it on it rounds to inf, which the full plan refuses.
-_F32_OVERFLOW = float((2 - 2.0**-24) * 2.0**127)
-# Written by the commit step itself; "done" is derived there.
+# Written by the commit itself; "done" is derived there.
 _STEP_COLUMNS = ("terminated", "truncated", "done", "rew")
-_STEP_SET = frozenset(_STEP_COLUMNS)
-_UNKNOWN: Any = object()  # a layout not compiled yet
+# Statuses of the commit kernels (replaybuf.core.commit_kernels).
+GROW, BAD_LEAF = 2, 3
 _NO_BOOL = np.zeros(0, dtype=bool)
 _NO_FLOAT = np.zeros(0, dtype=np.float64)
 _LANE_0 = np.zeros(1, dtype=np.int64)
@@ -67,6 +60,14 @@ _ZERO_F = np.zeros(1)
 _ZERO_I = np.zeros(1, dtype=np.int64)
 _ZERO_F.flags.writeable = False
 _ZERO_I.flags.writeable = False
+_ONE = (3, 1)
+_empty = np.empty
+
+
+def commit_kernels() -> ModuleType:
+    """:mod:`replaybuf.core.commit_kernels` (imported on first use)."""
+    return commit.kernels()
+
 
 Notify = Callable[[np.ndarray], None]
 
@@ -170,9 +171,10 @@ class LaneWriter:
         The buffer's configuration.
     storage, lanes:
         Its columns and lane state.
-    notify:
-        Called with the slots of every committed write (the sampler's ``on_write``),
-        or None when the sampler does not listen.
+    hook:
+        The sampler's :meth:`~replaybuf.sampling.base.Sampler.write_hook`: the
+        tree new slots enter (in the commit) and what else hears of written
+        slots (called after it), either None.
     checks:
         Called with every add's input before anything else (transforms' ``check_add``).
     reserved:
@@ -184,146 +186,162 @@ class LaneWriter:
         config: BufferConfig,
         storage: ColumnStorage,
         lanes: LaneState,
-        notify: Notify | None,
+        hook: tuple[TreeHook | None, Notify | None],
         checks: list[Callable[[Mapping[str, Any]], None]],
         reserved: frozenset[str] = frozenset(),
     ) -> None:
         self.storage = storage
+        # None for a read-only lane view (which never writes).
+        self.backing: Any = getattr(storage, "backing", None)
         self.reserved = reserved
         self.lanes = lanes
-        self.notify = notify
+        self.tree, self.notify = hook
         self.checks = checks
         self.rows_per_lane = config.rows_per_lane
         self.save_obs_next = not config.ignore_obs_next
         self.save_only_last_obs = config.save_only_last_obs
         self.trims = config.save_only_last_obs or config.ignore_obs_next
+        self._skip = frozenset() if self.save_obs_next else frozenset({"obs_next"})
         self.all_lanes = np.arange(lanes.num, dtype=np.int64)
         self.all_lanes.flags.writeable = False
-        # The fast path (row_plan, step columns written by the commit kernel); the
-        # property tests switch it off to compare against the general plan.
+        # The compiled path; the property tests switch it off to compare against the
+        # planning path.
         self.fast = True
-        # As of the storage version _version: the [terminated, truncated, done, rew]
-        # columns (None: not in the kernel's layout) and the compiled fast checks by
-        # input layout (None: never fast).
+        # Layouts by input keys, one table per lane mode (one transition / rows), as of
+        # the storage version _version.
+        self._one: dict[Any, Any] = {}
+        self._rows: dict[Any, Any] = {}
         self._version = -1
-        self._step_columns: list[np.ndarray] | None = None
-        # |rew| a one-transition fast add may write into a float32 reward column (None: float64).
-        self._rew_limit: float | None = None
-        self._plans: dict[Any, Plan | None] = {}
-        # The kernels, once loaded.
-        self._commit_one: Callable[..., float] | None = None
-        self._scatter: Callable[..., None] | None = None
-        # The undo journal of a buffer whose arrays outlive its process (None in RAM):
-        # told the slots before every write to them.
+        self._base: Descriptor | None = None
+        # The undo journal of a buffer whose arrays outlive its process (None in RAM).
         self.journal: Journal | None = None
 
     # -- entry --------------------------------------------------------------------------------
 
     def add(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult:
         """Add one transition (``buffer_ids`` None, one-transition layout) or one row per lane."""
-        if not self.lanes.total:
-            raise ValueError("this buffer has size 0: it cannot hold a transition")
         if self.checks:
             for check in self.checks:
                 check(data)
+        if self._version != self.storage.version:
+            self._forget_layouts()
         if buffer_ids is None and not self.rows_per_lane:
-            if self.fast:
-                result = self._add_one_fast(data)
-                if result is not None:
-                    return result
+            layout = self._one.get(tuple(data))
+            if layout is not None and layout.ready:
+                # The compiled path, inline: it runs on every environment step.
+                args = layout.extract(data)
+                if args is not None:
+                    desc = layout.desc
+                    if desc is None or desc.epoch != self.backing.array_epoch:
+                        desc = self._describe(layout)
+                    out = _empty(_ONE, _INT64)
+                    try:
+                        ret = layout.entry(desc.array, out, *args)
+                    except (TypeError, OverflowError):  # types not compiled (or a huge int)
+                        ret = None
+                    if ret is not None:
+                        if out.item(0) >= 0:
+                            slots = out[0]
+                            if self.notify is not None:
+                                self.notify(slots)
+                            if ret != 0.0 or out.item(1):
+                                return slots, np.array([ret]), out[1], out[2]
+                            return slots, _ZERO_F, _ZERO_I, out[2]
+                        if out.item(0) == -GROW:
+                            self._grow(1)
+                            return self.add(data, buffer_ids)
+            if not self.lanes.total:
+                raise ValueError("this buffer has size 0: it cannot hold a transition")
             if _one_row(data):
                 # A batch of one stacked row (flags of shape (1,)) without buffer_ids:
                 # the reference stores it, so take it as buffer_ids=[0] does.
                 _require(data)
                 return self._add_rows(data, self.check_ids(_LANE_0, data))
             return self.add_one(data)
-        if self.fast:
-            result = self._add_rows_fast(data, buffer_ids)
+        layout = self._rows.get(tuple(data))
+        if layout is not None and layout.ready:
+            result = self._add_rows_compiled(layout, data, buffer_ids)
             if result is not None:
                 return result
+        if not self.lanes.total:
+            raise ValueError("this buffer has size 0: it cannot hold a transition")
         _require(data)
         return self._add_rows(data, self.check_ids(buffer_ids, data))
 
-    # -- one transition -----------------------------------------------------------------------
+    # -- the compiled path ----------------------------------------------------------------------
 
-    def _add_one_fast(self, data: Mapping[str, Any]) -> AddResult | None:
-        """The per-step path of a one-transition add, or None to take the general one.
-
-        Taken for bool flags and a float reward when every other value fits its
-        column as it is (``row_plan``); the step columns are written by the
-        commit kernel.
-        """
-        term, trunc, rew = data.get("terminated"), data.get("truncated"), data.get("rew")
-        if type(term) is not bool:
-            if type(term) is not np.bool_ and (
-                type(term) is not np.ndarray or term.dtype is not _BOOL or term.shape
-            ):
+    def _add_rows_compiled(
+        self, layout: Layout, data: Mapping[str, Any], buffer_ids: Any
+    ) -> AddResult | None:
+        """One row per lane through the compiled commit, or None for the planning path."""
+        if buffer_ids is None:
+            lanes = self.all_lanes
+        elif type(buffer_ids) is np.ndarray and buffer_ids.dtype is _INT64:
+            lanes = buffer_ids
+        else:
+            lanes = np.asarray(buffer_ids)
+            if lanes.dtype is not _INT64:
                 return None
-            term = bool(term)
-        if type(trunc) is not bool:
-            if type(trunc) is not np.bool_ and (
-                type(trunc) is not np.ndarray or trunc.dtype is not _BOOL or trunc.shape
-            ):
-                return None
-            trunc = bool(trunc)
-        if type(rew) is not float:
-            if isinstance(rew, np.floating) and type(rew) in _FLOAT_SCALARS:
-                rew = float(rew)  # NumPy's float64/float32 scalars (what env.step often gives)
-            elif (
-                type(rew) is not np.ndarray
-                or rew.shape
-                or rew.dtype.kind != "f"
-                or rew.dtype.itemsize > 8
-            ):
-                return None
-            else:
-                rew = float(rew)
-        if self.trims:
-            if self.save_only_last_obs:
-                return None
-            data = _without_obs_next(data)  # ignore_obs_next: all there is to trim
-        if self._version != self.storage.version:
-            self._refresh()
-        step = self._step_columns
-        if step is None:
+        args = layout.extract(data)
+        if args is None:
             return None
-        limit = self._rew_limit
-        if limit is not None and not -limit < rew < limit:
-            return None  # overflows the float32 column (refused), or NaN: the full plan
-        keys = tuple(data)
-        plan = self._plans.get(keys, _UNKNOWN)
-        if plan is _UNKNOWN:
-            plan = self._compile(keys, keys, None)
-        assign = None if plan is None else plan(data)
-        if assign is None:
+        desc = layout.desc
+        if desc is None or desc.epoch != self.backing.array_epoch:
+            desc = self._describe(layout)
+        rows = lanes.shape[0] if lanes.ndim == 1 else 0
+        out = _empty((3, rows), _INT64)
+        ret = _empty(rows, _F64)
+        try:
+            status = layout.entry(desc.array, out, ret, lanes, *args)
+        except (TypeError, OverflowError):
             return None
-        commit = self._commit_one
-        if commit is None:
-            commit = self._commit_one = kernels().commit_one
-        lanes = self.lanes
-        if self.journal is not None:
-            self.journal.touch(self.journal.next_slots(_LANE_0), 1)
-        out = np.empty((3, 1), dtype=np.int64)
-        ret = commit(
-            0, term, trunc, rew, lanes.edges, lanes.table, lanes.returns, lanes.clocked,
-            *step, out,
-        )  # fmt: skip
+        if status != 0:
+            if status != GROW:
+                return None
+            self._grow(rows)
+            return self._add_rows_compiled(layout, data, buffer_ids)
         slots = out[0]
-        slot = out.item(0)
-        for column, value in assign:
-            column[slot] = value
         if self.notify is not None:
             self.notify(slots)
-        if term or trunc:
-            return slots, np.array([ret]), out[1], out[2]
-        return slots, _ZERO_F, _ZERO_I, out[2]
+        return slots, ret, out[1], out[2]
+
+    def _describe(self, layout: Layout) -> Descriptor:
+        step = [self.storage.tree[k] for k in _STEP_COLUMNS]
+        journal = None if self.journal is None else self.journal.arrays()
+        epoch = self.backing.array_epoch  # after the journal made what it needed
+        desc = layout.desc = describe(self.lanes, step, layout.columns, journal, self.tree, epoch)  # type: ignore[arg-type]
+        return desc
+
+    def _forget_layouts(self) -> None:
+        self._one.clear()
+        self._rows.clear()
+        self._version = self.storage.version
+
+    def _learn(self, table: dict[Any, Any], data: Mapping[str, Any], head: tuple[Any, ...]) -> None:
+        """A planning-path add of ``data`` went in: count its layout, compile when due."""
+        if not self.fast or self.save_only_last_obs:
+            return
+        if self._version != self.storage.version:
+            self._forget_layouts()
+        learn(
+            table,
+            tuple(data),
+            data,
+            self.storage.tree,
+            self.storage.leaf_count,
+            table is self._one,
+            self._skip,
+            head,
+        )
+
+    # -- one transition -----------------------------------------------------------------------
 
     def add_one(self, data: Mapping[str, Any]) -> AddResult:
-        """One unstacked transition into lane 0 (the general path)."""
+        """One unstacked transition into lane 0 (the planning path)."""
         _require(data)
         term = flag(data["terminated"], "terminated")
         trunc = flag(data["truncated"], "truncated")
-        prepared = dict(data)
+        prepared = _nested_rows(data)
         prepared["terminated"], prepared["truncated"] = term, trunc
         prepared["done"] = done = term or trunc
         if self.trims:
@@ -339,6 +357,7 @@ class LaneWriter:
         self.storage.write(plan, int(slots[0]))
         if self.notify is not None:
             self.notify(slots)
+        self._learn(self._one, data, ())
         if not done and not self.lanes.rew_shape:
             return slots, _ZERO_F, _ZERO_I, ep_start
         return slots, ret, ep_len, ep_start
@@ -376,7 +395,7 @@ class LaneWriter:
         marked = np.full(lanes.size, -1, dtype=np.int64)
         if self.journal is not None:
             stored = lanes[state.lengths[lanes] > 0]
-            self.journal.touch(state.offset[stored] + state.last[stored], 0)
+            self.keep(state.offset[stored] + state.last[stored], 0)
         for k, j in enumerate(lanes.tolist()):
             if state.lengths[j] and isinstance(done, np.ndarray):
                 slot = int(state.offset[j] + state.last[j])
@@ -420,76 +439,9 @@ class LaneWriter:
             )
         return lanes
 
-    def _add_rows_fast(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult | None:
-        """The per-step path of a many-row add, or None to take the general one.
-
-        Taken when flags and rewards arrive as bool/float arrays of one row per
-        lane in the step columns' dtypes: the id check, the bookkeeping and those
-        columns are then one kernel call.
-        """
-        lanes = self.all_lanes if buffer_ids is None else buffer_ids
-        term, trunc, rew = data.get("terminated"), data.get("truncated"), data.get("rew")
-        if (
-            type(lanes) is not np.ndarray
-            or lanes.dtype is not _INT64
-            or lanes.ndim != 1
-            or self.save_only_last_obs
-            or type(term) is not np.ndarray
-            or type(trunc) is not np.ndarray
-            or type(rew) is not np.ndarray
-            or term.dtype is not _BOOL
-            or trunc.dtype is not _BOOL
-        ):
-            return None
-        rows = lanes.shape[0]
-        if rows == 0 or term.shape != (rows,) or trunc.shape != (rows,) or rew.shape != (rows,):
-            return None
-        if self.trims:
-            data = _without_obs_next(data)  # ignore_obs_next: all there is to trim
-        if self._version != self.storage.version:
-            self._refresh()
-        step = self._step_columns
-        if step is None or step[3].dtype is not rew.dtype:
-            return None
-        layout = (tuple(data), rows)
-        plan = self._plans.get(layout, _UNKNOWN)
-        if plan is _UNKNOWN:
-            plan = self._compile(layout, layout[0], rows)
-        assign = None if plan is None else plan(data)
-        if assign is None:
-            return None
-        state = self.lanes
-        if self.journal is not None:
-            self.journal.touch(self.journal.next_slots(lanes), rows)
-        out = np.empty((3, rows), dtype=np.int64)
-        ret = np.empty(rows, dtype=np.float64)
-        status = kernels().commit_rows(
-            lanes, term, trunc, rew, True, True, state.edges, state.table, state.returns,
-            state.clocked, *step, out, ret,
-        )  # fmt: skip
-        if status != 0:
-            return None  # the general path raises the precise error
-        slots = out[0]
-        scatter = self._scatter
-        if scatter is None:
-            scatter = self._scatter = kernels().scatter_rows
-        for column, value in assign:
-            if (
-                column.ndim > 1
-                and value.dtype is column.dtype
-                and type(value) is np.ndarray
-                and column.dtype in _SCATTER_DTYPES
-            ):
-                scatter(column, slots, value)
-            else:
-                column[slots] = value
-        if self.notify is not None:
-            self.notify(slots)
-        return slots, ret, out[1], out[2]
-
     def _add_rows(self, data: Mapping[str, Any], lanes: np.ndarray) -> AddResult:
         rows = lanes.shape[0]
-        prepared = dict(data)
+        prepared = _nested_rows(data)
         term = flags(prepared["terminated"], "terminated", rows)
         trunc = flags(prepared["truncated"], "truncated", rows)
         prepared["terminated"], prepared["truncated"] = term, trunc
@@ -507,9 +459,29 @@ class LaneWriter:
         self.storage.write(plan, slots)
         if self.notify is not None:
             self.notify(slots)
+        self._learn(self._rows, data, (lanes,))
         return slots, ret, ep_len, ep_start
 
     # -- the commit step ------------------------------------------------------------------------
+
+    def _base_desc(self) -> Descriptor:
+        """The descriptor of the lanes, journal and tree (no step columns, no values)."""
+        desc = self._base
+        if desc is None or desc.epoch != self.backing.array_epoch:
+            journal = None if self.journal is None else self.journal.arrays()
+            epoch = self.backing.array_epoch
+            desc = self._base = describe(self.lanes, None, [], journal, self.tree, epoch)
+        return desc
+
+    def _grow(self, rows: int) -> None:
+        assert self.journal is not None
+        self.journal.grow(self.journal.count + rows)
+
+    def keep(self, slots: np.ndarray, added: int) -> None:
+        """Journal the rows at ``slots`` before they are written (file backings only)."""
+        slots = np.ascontiguousarray(slots, dtype=np.int64)
+        while commit_kernels().journal_keep(self._base_desc().array, slots, added) == GROW:
+            self._grow(slots.shape[0])
 
     def commit(
         self,
@@ -519,18 +491,31 @@ class LaneWriter:
         rew: np.ndarray,
         book: bool,
     ) -> AddResult:
-        """Claim a slot in ``lanes[r]`` for each row (ids already checked); see commit_rows."""
+        """Claim a slot in ``lanes[r]`` for each row (ids already checked); journal first.
+
+        With ``book`` each row is a step of its lane's episode (``rew`` flat,
+        ``k`` components a row); new slots enter the sampler's tree.
+        """
         state = self.lanes
         rows = lanes.shape[0]
-        if self.journal is not None:
-            self.journal.touch(self.journal.next_slots(lanes), rows if book else 0)
         out = np.empty((3, rows), dtype=np.int64)
         k = state.returns.shape[1]
         ret = np.empty(rows * k, dtype=np.float64)
-        kernels().commit_rows(
-            lanes, term, trunc, rew, False, book, state.edges, state.table, state.returns,
-            state.clocked, _NO_BOOL, _NO_BOOL, _NO_BOOL, _NO_FLOAT, out, ret,
-        )  # fmt: skip
+        claim = commit_kernels().claim_rows
+        if not book:
+            term = trunc = _NO_BOOL
+            rew = _NO_FLOAT
+        added = rows if book else 0
+        while True:
+            status = claim(self._base_desc().array, lanes, term, trunc, rew, book, added, out, ret)
+            if status != GROW:
+                break
+            self._grow(rows)
+        if status == BAD_LEAF:
+            raise ValueError(
+                "the priority new transitions get (max_prio ** alpha) is not a positive "
+                "finite number: the sampler's max_prio is damaged"
+            )
         shape = state.rew_shape
         return out[0], ret.reshape((rows, *shape)) if shape else ret, out[1], out[2]
 
@@ -544,28 +529,6 @@ class LaneWriter:
         if self.notify is not None:
             self.notify(slots)
         return slots
-
-    def _compile(self, layout: Any, keys: tuple[str, ...], rows: int | None) -> Plan | None:
-        if len(self._plans) > 64:  # inputs of ever new layouts: keep the cache small
-            self._plans.clear()
-        plan = self._plans[layout] = self.storage.row_plan(keys, rows, _STEP_SET)
-        return plan
-
-    def _refresh(self) -> None:
-        """The columns changed: find the step columns again and forget the compiled checks."""
-        storage = self.storage
-        columns = [storage.tree.get(k) for k in _STEP_COLUMNS]
-        ok = (
-            all(type(c) is np.ndarray and c.ndim == 1 for c in columns)
-            and all(c.dtype is _BOOL for c in columns[:3])  # type: ignore[union-attr]
-            and columns[3].dtype in _KERNEL_REWARDS  # type: ignore[union-attr]
-        )
-        self._step_columns = columns if ok else None  # type: ignore[assignment]
-        rew_column = columns[3]
-        narrow = ok and rew_column.dtype != _F64  # type: ignore[union-attr]
-        self._rew_limit = _F32_OVERFLOW if narrow else None
-        self._plans.clear()
-        self._version = storage.version
 
     def _check_reserved(self, prepared: Mapping[str, Any]) -> None:
         taken = self.reserved.intersection(prepared)
@@ -583,6 +546,30 @@ class LaneWriter:
                     prepared[key] = last_frame(prepared[key], key, stacked)
         if not self.save_obs_next:
             prepared.pop("obs_next", None)
+
+
+def _nested_rows(data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` as a dict in which rows of dicts (``info`` as a list or object array of
+    dicts, as the spec writes it) are nested data, as a Batch made of ``data`` holds them."""
+    out = dict(data)
+    for key, value in out.items():
+        if _dict_rows(value):
+            out[key] = Batch({key: value})[key]
+    return out
+
+
+def _dict_rows(value: Any) -> bool:
+    if type(value) is np.ndarray:
+        if value.dtype.kind != "O" or value.ndim != 1 or not value.size:
+            return False
+        items = value.tolist()
+    elif isinstance(value, list | tuple):
+        items = value
+        if not items:
+            return False
+    else:
+        return False
+    return all(isinstance(item, Mapping | Batch) for item in items)
 
 
 def _without_obs_next(data: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -605,12 +592,12 @@ class EpisodeCacheWriter(LaneWriter):
         config: BufferConfig,
         storage: ColumnStorage,
         lanes: LaneState,
-        notify: Notify | None,
+        hook: tuple[TreeHook | None, Notify | None],
         checks: list[Callable[[Mapping[str, Any]], None]],
         remove: Notify,
         reserved: frozenset[str] = frozenset(),
     ) -> None:
-        super().__init__(config, storage, lanes, notify, checks, reserved)
+        super().__init__(config, storage, lanes, hook, checks, reserved)
         self.remove = remove
         self.caches = self.lanes.num - 1
 
@@ -674,7 +661,7 @@ class EpisodeCacheWriter(LaneWriter):
         dest = self.append(0, rows, order.size)
         cache = lanes.lane_order(lane)
         if self.journal is not None:
-            self.journal.touch(cache, 0)
+            self.keep(cache, 0)
         lanes.table[lane] = 0
         lanes.returns[lane] = 0.0
         lanes.bump(cache)

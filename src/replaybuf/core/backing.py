@@ -16,6 +16,9 @@ Contract:
   replaces the old array (a column re-made by ``set_batch``, say).
 - Arrays are never re-allocated behind a caller's back: clearing a buffer
   writes into them, so views of them stay true.
+- :attr:`Backing.array_epoch` moves on whenever an array is allocated, released or
+  mapped anew (and when the column tree changes): whoever keeps the
+  addresses of arrays (the compiled commit's descriptor) rebuilds them then.
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ class Backing(ABC):
     """Allocates, and keeps track of, the named arrays of one buffer."""
 
     kind: ClassVar[str]
+    # Moves on when an array appears, goes or moves (see the module docstring).
+    array_epoch: int = 0
 
     @abstractmethod
     def allocate(self, name: str, shape: tuple[int, ...], dtype: Any, fill: Any = 0) -> np.ndarray:
@@ -90,6 +95,7 @@ class RamBacking(Backing):
         else:
             arr = np.full(shape, fill, dtype=dtype)
         self._arrays[name] = arr
+        self.array_epoch += 1
         return arr
 
     def names(self) -> list[str]:
@@ -97,6 +103,7 @@ class RamBacking(Backing):
 
     def release(self, name: str) -> None:
         self._arrays.pop(name, None)
+        self.array_epoch += 1
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self._arrays[name]

@@ -301,6 +301,7 @@ class FileBacking(Backing):
     # -- the manifest -------------------------------------------------------------------------
 
     def _changed(self) -> None:
+        self.array_epoch += 1
         self._write_manifest()
         if HEADER in self._arrays:
             self.header[_EPOCH] += 1
@@ -347,6 +348,7 @@ class FileBacking(Backing):
             sync_folder(self.root)
 
     def _load(self, doc: dict[str, Any]) -> None:
+        self.array_epoch += 1
         entries: dict[str, dict[str, Any]] = {}
         for item in doc["arrays"]:
             entries[item["name"]] = {k: item[k] for k in ("file", "dtype", "shape")}

@@ -6,9 +6,10 @@ overwrite, in arrays of the same backing (``journal/...``):
 
 - before the first slot of an operation is touched: the lane table and the
   running returns;
-- before slots are written: their rows of every column and their per-slot
-  sampler state (priorities), then their count; only then is the state set
-  to "add in flight".
+- before slots are written: their rows of every column and of the per-slot
+  arrays registered with it (:class:`SlotHooks`: a sampler's priorities),
+  then their count; only then is the state set to "add in flight". The
+  compiled commit makes these copies in the same call as the write.
 
 When the operation has finished, the state goes back to idle (one store).
 Whoever next takes the buffer's lock (another process of a shared buffer,
@@ -28,21 +29,19 @@ and an interruption of one is reported as a damaged buffer.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from replaybuf.core.backing import Backing
+from replaybuf.core.commit import JournalArrays
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.storage import ColumnStorage
 
-if TYPE_CHECKING:
-    from replaybuf.sampling.base import Sampler
-
-__all__ = ["IDLE", "Journal", "Recovery"]
+__all__ = ["IDLE", "Journal", "Recovery", "SlotHooks"]
 
 IDLE, ADD, TREE, RESET, OTHER = 0, 1, 2, 3, 4
 _STATE, _COUNT, _ADDED, _DETAIL = 0, 1, 2, 3
@@ -70,21 +69,45 @@ class Recovery:
     slots: int
 
 
+@dataclass(frozen=True)
+class SlotHooks:
+    """Per-slot state beyond the columns that the journal keeps (a sampler's priorities).
+
+    ``array()`` gives the per-slot float64 array (a view; None: there is none),
+    which the journal keeps like a column; after writing kept values back,
+    the journal calls ``restore(slots, values)`` so its owner fixes what it
+    derives from them; ``rebuild()`` recomputes all of that after an
+    interrupted update of the array.
+    """
+
+    array: Callable[[], np.ndarray | None]
+    restore: Callable[[np.ndarray, np.ndarray], None]
+    rebuild: Callable[[], None]
+
+
 class Journal:
-    """Keeps what an operation overwrites until it has finished (see the module docstring)."""
+    """Keeps what an operation overwrites until it has finished (see the module docstring).
+
+    The copies themselves are made by the compiled commit
+    (:func:`replaybuf.core.commit_kernels.journal_keep`), from the arrays
+    :meth:`arrays` describes; this class owns those arrays, makes room in
+    them, marks the other operations and rolls back.
+    """
 
     def __init__(
-        self, backing: Backing, lanes: LaneState, storage: ColumnStorage, sampler: Sampler
+        self, backing: Backing, lanes: LaneState, storage: ColumnStorage, hooks: SlotHooks
     ) -> None:
         self.backing = backing
         self.lanes = lanes
         self.storage = storage
-        self.sampler = sampler
+        self.hooks = hooks
+        self._head = backing.allocate("journal/head", (4,), np.int64)
         # Read and written through memoryviews: Python ints, no NumPy scalar per access.
-        self.head = backing.allocate("journal/head", (4,), np.int64).data
+        self.head = self._head.data
         # A snapshot in progress (snapshot.py): [process id or 0, invalidated], and one
         # flag per slot written since it began.
-        self.snap = backing.allocate("snapshot/state", (2,), np.int64).data
+        self._snap = backing.allocate("snapshot/state", (2,), np.int64)
+        self.snap = self._snap.data
         self.dirty: np.ndarray | None = None
         self._columns: list[tuple[str, np.ndarray, np.ndarray]] = []
         self._version = -1
@@ -131,7 +154,23 @@ class Journal:
         self._version = storage.version
         return self._columns
 
-    def _grow(self, need: int) -> None:
+    def arrays(self) -> JournalArrays:
+        """The arrays a commit journals into (made or resized first, as needed)."""
+        if self.returns.shape != self.lanes.returns.shape and self.head[_STATE] == IDLE:
+            self.returns = self.backing.allocate(
+                "journal/returns", self.lanes.returns.shape, np.float64
+            )
+        if self.dirty is None and "snapshot/dirty" in self.backing:
+            self.dirty = self.backing["snapshot/dirty"]
+        kept = [(column, rows) for _, column, rows in self._column_pairs()]
+        state = self.hooks.array()
+        if state is not None:
+            kept.append((state, self.prio))
+        return JournalArrays(
+            self._head, self.slots, self.table, self.returns, kept, self._snap, self.dirty
+        )
+
+    def grow(self, need: int) -> None:
         """Room for ``need`` kept rows (what is kept so far stays)."""
         cap = self.capacity
         if need <= cap:
@@ -152,60 +191,10 @@ class Journal:
             pairs.append((path, column, arr))
         self.slots, self.prio, self._columns = slots, prio, pairs
 
-    # -- writing ------------------------------------------------------------------------------
-
-    def next_slots(self, lanes: np.ndarray) -> np.ndarray:
-        """The slots the commit step will claim for rows going to ``lanes`` (in order)."""
-        state = self.lanes
-        edges, cursor, cap = state.edges, state.cursor, state.capacity
-        if lanes.size == 1:  # the per-step case
-            lane = int(lanes[0])
-            return np.array([edges[lane] + cursor[lane] % max(int(cap[lane]), 1)])
-        if np.unique(lanes).size != lanes.size:  # rows appended to one lane
-            seen: dict[int, int] = {}
-            rank = np.empty(lanes.size, dtype=np.int64)
-            for i, lane in enumerate(lanes.tolist()):
-                rank[i] = seen.get(lane, 0)
-                seen[lane] = rank[i] + 1
-            return edges[lanes] + (cursor[lanes] + rank) % np.maximum(cap[lanes], 1)
-        return edges[lanes] + cursor[lanes] % np.maximum(cap[lanes], 1)
-
-    def touch(self, slots: np.ndarray, added: int) -> None:
-        """Keep the rows at ``slots`` before they are written; ``added`` new transitions."""
-        head = self.head
-        if head[_STATE] == IDLE:
-            lanes = self.lanes
-            if self.returns.shape != lanes.returns.shape:
-                self.returns = self.backing.allocate(
-                    "journal/returns", lanes.returns.shape, np.float64
-                )
-            self.table[...] = lanes.table
-            self.returns[...] = lanes.returns
-            n = 0
-            head[_ADDED] = 0
-        else:
-            n = int(head[_COUNT])
-        k = slots.shape[0]
-        if n + k > self.slots.shape[0]:
-            self._grow(n + k)
-        pairs = self._columns if self._version == self.storage.version else self._column_pairs()
-        if k == 1:  # basic indexing: several times cheaper than fancy indexing for one row
-            slot = int(slots[0])
-            for _, column, rows in pairs:
-                rows[n] = column[slot]
-            self.slots[n] = slot
-        else:
-            for _, column, rows in pairs:
-                rows[n : n + k] = column[slots]
-            self.slots[n : n + k] = slots
-        state = self.sampler.slot_state(slots)
-        if state is not None:
-            self.prio[n : n + k] = state
-        if self.snap[0]:
-            self.mark_dirty(slots)
-        head[_ADDED] += added
-        head[_COUNT] = n + k  # the kept rows are complete before they count
-        head[_STATE] = ADD
+    @property
+    def count(self) -> int:
+        """Rows kept by the operation in flight (0 when idle)."""
+        return int(self.head[_COUNT]) if self.head[_STATE] == ADD else 0
 
     def mark(self, op: int, detail: int = 0) -> None:
         """An operation other than an add begins (``TREE``, ``RESET``, ``OTHER``)."""
@@ -300,7 +289,7 @@ class Journal:
                 "the buffer is damaged"
             )
         if state == TREE:
-            self.sampler.rebuild()
+            self.hooks.rebuild()
             head[_STATE] = IDLE
             return Recovery("update_weight", 0, 0)
         if state == RESET:
@@ -325,7 +314,10 @@ class Journal:
         self.lanes.table[...] = self.table
         if self.returns.shape == self.lanes.returns.shape:
             self.lanes.returns[...] = self.returns
-        self.sampler.restore_slot_state(uniq, self.prio[first])
+        kept_state = self.hooks.array()
+        if kept_state is not None:
+            kept_state[uniq] = self.prio[first]
+        self.hooks.restore(uniq, self.prio[first])
         self.lanes.bump(uniq)
         dropped = int(head[_ADDED])
         head[_STATE] = IDLE

@@ -10,9 +10,9 @@ Writing is two-phase: :meth:`ColumnStorage.plan` checks a whole input
 against the columns and raises before anything changes (a new column is
 only described there); :meth:`ColumnStorage.write` allocates what the plan
 described and assigns, and cannot fail on shapes or dtypes.
-:meth:`ColumnStorage.row_plan` compiles the fast path of ``plan`` for one
-input layout: it returns the same assignments or None, never accepting what
-``plan`` refuses.
+The add path's compiled commit writes the columns of inputs whose layout it
+knows itself (:mod:`replaybuf.buffer.layouts`); this module stays the one
+place that decides what a column accepts.
 
 Numbers going into a column of another dtype (see :func:`_cast_to_column`):
 
@@ -54,7 +54,6 @@ from replaybuf.batch import Batch
 from replaybuf.batch._convert import object_rows, tensor_to_numpy
 from replaybuf.core import outpool as _outpool
 from replaybuf.core.backing import Backing
-from replaybuf.core.rowplan import Plan, compile_plan, schema_of
 
 Node: TypeAlias = "np.ndarray | dict[str, Node]"
 
@@ -224,8 +223,6 @@ class ColumnStorage:
         self._leaf_count = 0
         # Bumped whenever columns appear or are replaced (row views rebuild on it).
         self.version = 0
-        # key -> (column, row shape, dtype, scalar kinds) or nested dict: row_plan's lookup.
-        self._schema: dict[str, Any] = {}
 
     # -- reading ------------------------------------------------------------------------------
 
@@ -264,6 +261,11 @@ class ColumnStorage:
         return RowsView(self, start, stop)
 
     @property
+    def leaf_count(self) -> int:
+        """Number of leaf columns."""
+        return self._leaf_count
+
+    @property
     def nbytes(self) -> int:
         """Bytes held by all columns."""
         return sum(arr.nbytes for _, arr in self.leaves())
@@ -286,21 +288,6 @@ class ColumnStorage:
             if isinstance(node, NewColumn):
                 node.array = self._allocate(node)
         return plan
-
-    def row_plan(
-        self, keys: tuple[str, ...], rows: int | None, skip: frozenset[str] = frozenset()
-    ) -> Plan | None:
-        """The fast check of inputs with exactly ``keys`` against the current columns.
-
-        The returned function takes one transition (or ``rows`` stacked ones)
-        and gives the ``(column, value)`` pairs to assign, or None when the
-        data needs the full :meth:`plan` (a conversion, an error to report);
-        it never accepts what :meth:`plan` would reject. None instead of a
-        function: no input of this layout can take the fast path. ``skip``
-        names top-level leaf columns the caller checks and writes itself. A
-        plan is good until :attr:`version` changes (:mod:`replaybuf.core.rowplan`).
-        """
-        return compile_plan(self._schema, keys, rows, skip, self._leaf_count)
 
     def write(self, plan: WritePlan, slots: Any) -> None:
         """Carry out a plan at ``slots`` (an int, or an index array of ``rows`` slots)."""
@@ -395,8 +382,8 @@ class ColumnStorage:
         return _copy_tree(self.tree) if copy else _nested(self.tree)
 
     def _schema_changed(self) -> None:
-        self._schema = schema_of(self.tree)
         self.version += 1
+        self.backing.array_epoch += 1
         self.backing.set_meta("columns", _skeleton(self.tree))
 
     def attach(self) -> None:
@@ -405,8 +392,8 @@ class ColumnStorage:
         skeleton = self.backing.get_meta("columns") or {}
         self.tree = _from_skeleton(skeleton, self.backing, "")
         self._leaf_count = sum(1 for _ in _walk(self.tree, ""))
-        self._schema = schema_of(self.tree)
         self.version += 1
+        self.backing.array_epoch += 1
 
     def _plan_node(
         self,

@@ -146,9 +146,10 @@ def _redo(buffer: ComposedReplayBuffer, f: h5py.File, written: np.ndarray) -> No
         f["rng"][name][...] = getattr(rng, name)
     sampler = f["sampler"]
     inner = getattr(buffer.sampler, "inner", buffer.sampler)
-    if "priorities" in sampler:
+    priorities = inner.slot_array()
+    if "priorities" in sampler and priorities is not None:
         for lo, hi in runs:
-            sampler["priorities"][lo:hi] = inner.slot_state(np.arange(lo, hi))
+            sampler["priorities"][lo:hi] = priorities[lo:hi]
     for key in list(sampler.attrs):
         value = getattr(inner, key, None)
         if value is not None:

@@ -20,11 +20,12 @@ computed from the lanes on every call, so it is never stale.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 
+from replaybuf.core.commit import TreeHook
 from replaybuf.core.lazy import kernels
 from replaybuf.core.segtree import SegmentTree
 from replaybuf.sampling.base import Sampler, SamplerContext, empty_slots
@@ -215,8 +216,22 @@ class StackAvailable(Sampler):
                 self._mark(stored)
         self.inner.refresh()
 
-    def slot_state(self, slots: np.ndarray) -> np.ndarray | None:
-        return self.inner.slot_state(slots)
+    def write_hook(self) -> tuple[TreeHook | None, Callable[[np.ndarray], None] | None]:
+        tree, rest = self.inner.write_hook()
+        if self.flags is None:
+            return tree, rest
+        mark = self._mark
+        if rest is None:
+            return tree, mark
+
+        def both(slots: np.ndarray) -> None:
+            mark(slots)
+            rest(slots)
+
+        return tree, both
+
+    def slot_array(self) -> np.ndarray | None:
+        return self.inner.slot_array()
 
     def restore_slot_state(self, slots: np.ndarray, values: np.ndarray) -> None:
         self.inner.restore_slot_state(slots, values)

@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import dataclasses
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from replaybuf.core.backing import Backing
+from replaybuf.core.commit import TreeHook
 from replaybuf.core.generators import Streams
 from replaybuf.core.lanes import LaneState
 
@@ -174,6 +175,15 @@ class Sampler(ABC):
         """New transitions were written at ``slots``."""
         return None
 
+    def write_hook(self) -> tuple[TreeHook | None, Callable[[np.ndarray], None] | None]:
+        """What every write does for this sampler: the sum tree new slots enter (done in
+        the compiled commit), and what else hears about the written slots afterwards.
+
+        The default: no tree, and :meth:`on_write` when a sampler overrides it.
+        """
+        listens = type(self).on_write is not Sampler.on_write
+        return None, (self.on_write if listens else None)
+
     def on_remove(self, slots: np.ndarray) -> None:
         """``slots`` hold nothing any more (a cache lane was emptied)."""
         return None
@@ -187,12 +197,13 @@ class Sampler(ABC):
         whatever the sampler derives from it, keeping its own state."""
         return None
 
-    def slot_state(self, slots: np.ndarray) -> np.ndarray | None:
-        """The per-slot state (one float each) a rollback must restore, or None if none."""
+    def slot_array(self) -> np.ndarray | None:
+        """The per-slot state (one float64 per slot, a view) that the undo journal keeps
+        for every written slot and a rollback restores; None if there is none."""
         return None
 
     def restore_slot_state(self, slots: np.ndarray, values: np.ndarray) -> None:
-        """Undo a write: ``slots`` hold what they held when :meth:`slot_state` read ``values``."""
+        """Undo a write: ``slots`` held ``values`` in :meth:`slot_array` before it."""
         self.refresh()
 
     def rebuild(self) -> None:

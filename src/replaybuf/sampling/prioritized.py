@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import numbers
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 
 from replaybuf.batch._convert import tensor_to_numpy
+from replaybuf.core import commit
+from replaybuf.core.commit import TreeHook
 from replaybuf.core.lazy import imported
 from replaybuf.core.segtree import SegmentTree
 from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec, empty_slots
@@ -151,6 +153,8 @@ class PrioritizedSampler(Sampler):
     def __init__(self, spec: Prioritized, ctx: SamplerContext) -> None:
         super().__init__(ctx)
         self.alpha = spec.alpha
+        # What the compiled commit reads (new slots enter at max_prio ** alpha).
+        self._alpha = np.array([spec.alpha], dtype=np.float64)
         self.weight_norm = spec.weight_norm
         # beta, max_prio, min_prio, stale_updates: in the backing, so that every
         # process of a shared buffer sees one value.
@@ -425,7 +429,7 @@ class PrioritizedSampler(Sampler):
                 raise IndexError(f"index {int(slots[np.argmax(empty)])} holds no transition")
             if self.ctx.journal is not None:
                 self.ctx.journal.mark_dirty(slots)
-            self.weight[slots] = self.max_prio**self.alpha
+            self.weight[slots] = self._new_leaf()
 
     def get_weight(self, index: int | np.ndarray) -> Any:
         """Importance-sampling weights ``(p / p_min) ** -beta``, ``p = priority ** alpha``.
@@ -439,16 +443,23 @@ class PrioritizedSampler(Sampler):
     # -- notifications and state ----------------------------------------------------------------
 
     def on_write(self, slots: np.ndarray) -> None:
-        self.weight[slots] = self.max_prio**self.alpha
+        self.weight[slots] = self._new_leaf()
+
+    def _new_leaf(self) -> float:
+        """The priority new transitions get, computed as the compiled commit does."""
+        return float(commit.kernels().new_leaf(self.max_prio, self.alpha))
 
     def on_remove(self, slots: np.ndarray) -> None:
         self.weight[slots] = 0.0
 
-    def slot_state(self, slots: np.ndarray) -> np.ndarray | None:
-        tree = self.weight  # slots come from the commit step: in range
-        if slots.shape[0] == 1:
-            return tree._sum[tree._bound + int(slots[0])]
-        return tree._sum[tree._bound + slots]
+    def write_hook(self) -> tuple[TreeHook | None, Callable[[np.ndarray], None] | None]:
+        tree = self.weight
+        hook = TreeHook(tree._sum, tree._min, tree._bound, self._scalars, self._alpha)
+        return hook, None
+
+    def slot_array(self) -> np.ndarray | None:
+        tree = self.weight
+        return tree._sum[tree._bound : tree._bound + self.ctx.maxsize]
 
     def restore_slot_state(self, slots: np.ndarray, values: np.ndarray) -> None:
         self.weight[slots] = values

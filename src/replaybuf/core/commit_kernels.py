@@ -1,0 +1,590 @@
+"""The compiled commit: one call per add checks, journals, claims, books and writes.
+
+Everything a write changes lives in arrays the writer describes once, in a
+*descriptor*: one int64 array holding the addresses, sizes and dtypes of
+the lane table, edges, returns and generations, the step columns
+(``terminated``, ``truncated``, ``done``, ``rew``), the undo journal's
+arrays (file backings), the sum tree whose leaves new slots enter
+(prioritized samplers) and, per input value, its column. The kernels see
+those arrays through the descriptor (:func:`_ptr`), so a commit passes one
+array for all of them instead of one argument each; the Python side keeps
+every described array alive and rebuilds the descriptor whenever one of
+them moves (:mod:`replaybuf.core.commit`).
+
+A commit runs in this order, so that a refused add changes nothing and a
+process killed at any instruction leaves what the journal can roll back:
+
+1. every value is checked against its column (shape, range): a status
+   other than 0 returns before anything is written;
+2. with a journal: the lane table and returns (first in an operation),
+   then the old rows of every per-slot array at the slots about to be
+   claimed, then the count, then "add in flight" (fenced, so the compiler
+   cannot move the flag before the copies);
+3. the slots are claimed, the episodes booked, generations stamped, the
+   step columns and the values written, new leaves set in the tree.
+
+The per-add entries (:func:`add_one`, :func:`add_rows`) take the input
+values as trailing arguments; numba compiles one specialisation per
+combination of value types (a *layout signature*) and caches it on disk.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numba import carray, literal_unroll, njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic, overload
+
+from replaybuf.core.kernels import CURSOR, EP_LEN, EP_START, LAST, LENGTH
+from replaybuf.core.tree_kernels import climb_both, climb_sum
+
+# -- descriptor layout (shared with replaybuf.core.commit) ---------------------------------------
+D_TABLE, D_LANES, D_EDGES, D_GEN, D_TOTAL, D_RETURNS, D_K = 0, 1, 2, 3, 4, 5, 6
+D_TERM, D_TRUNC, D_DONE, D_REW, D_REW_KIND = 7, 8, 9, 10, 11
+D_JHEAD, D_JSLOTS, D_JCAP, D_JTABLE, D_JRETURNS, D_NKEEP, D_KEEP = 12, 13, 14, 15, 16, 17, 18
+D_TREE_SUM, D_TREE_MIN, D_TREE_BOUND, D_TREE_SCALARS, D_TREE_ALPHA = 19, 20, 21, 22, 23
+D_SNAP, D_DIRTY = 24, 25
+D_NVAL, D_VAL = 26, 27
+HEADER = 28
+# Per kept (journaled) array: address, bytes per slot, address of its journal rows.
+KEEP_WIDTH = 3
+# Per value: column address, bytes per row, dtype code, row ndim, then up to MAX_DIMS dims.
+V_ADDR, V_ROW, V_CODE, V_NDIM, V_DIMS = 0, 1, 2, 3, 4
+MAX_DIMS = 6
+VALUE_WIDTH = V_DIMS + MAX_DIMS
+# Reward column kinds.
+REW_F64, REW_F32 = 0, 1
+# Column dtype codes (values of V_CODE); -1: not written by the kernels.
+DTYPE_CODES = {
+    "bool": 0,
+    "int8": 1,
+    "int16": 2,
+    "int32": 3,
+    "int64": 4,
+    "uint8": 5,
+    "uint16": 6,
+    "uint32": 7,
+    "uint64": 8,
+    "float32": 9,
+    "float64": 10,
+}
+C_BOOL, C_I64, C_U64, C_F32, C_F64 = 0, 4, 8, 9, 10
+# Journal head words and states (replaybuf.core.journal).
+J_STATE, J_COUNT, J_ADDED = 0, 1, 2
+J_IDLE, J_ADD = 0, 1
+# Statuses: 0 done; SLOW: take the planning path (which checks and explains); GROW: the
+# journal needs room first; BAD_LEAF: the new-leaf priority is not finite and positive
+# (nothing was written in any case).
+OK, SLOW, GROW, BAD_LEAF = 0, 1, 2, 3
+# A float64 from this magnitude on rounds to inf in float32 (the planning path refuses it).
+F32_OVERFLOW = float((2 - 2.0**-24) * 2.0**127)
+_INT_BOUNDS = (
+    (0, 1),
+    (-(2**7), 2**7 - 1),
+    (-(2**15), 2**15 - 1),
+    (-(2**31), 2**31 - 1),
+    (-(2**63), 2**63 - 1),
+    (0, 2**8 - 1),
+    (0, 2**16 - 1),
+    (0, 2**32 - 1),
+)
+_LO = np.array([lo for lo, _ in _INT_BOUNDS], dtype=np.int64)
+_HI = np.array([hi for _, hi in _INT_BOUNDS], dtype=np.int64)
+
+
+def _ptr_typing(typingctx, addr):
+    """The address ``addr`` as a pointer (what ``carray`` views)."""
+    sig = types.voidptr(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], cgutils.voidptr_t)
+
+    return sig, codegen
+
+
+def _fence_typing(typingctx):
+    """A compiler and CPU barrier: no store moves across it (journal before flag)."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        builder.fence("seq_cst")
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+_ptr: Any = intrinsic(_ptr_typing)
+_fence: Any = intrinsic(_fence_typing)
+# Options of the overloads' compiled implementations (a plain dict: numba's stubs type
+# jit_options without "cache").
+_JIT: Any = {"cache": True, "nogil": True}
+
+
+@njit(inline="always")
+def _i64(addr, n):
+    return carray(_ptr(addr), (n,), np.int64)
+
+
+@njit(inline="always")
+def _f64(addr, n):
+    return carray(_ptr(addr), (n,), np.float64)
+
+
+@njit(inline="always")
+def _u8(addr, n):
+    return carray(_ptr(addr), (n,), np.uint8)
+
+
+@njit(inline="always")
+def _bytes_copy(dst, src, n):
+    """Copy ``n`` bytes from address ``src`` to address ``dst``."""
+    if n > 0:
+        _u8(dst, n)[:] = _u8(src, n)
+
+
+# -- values ----------------------------------------------------------------------------------
+
+
+def item(x):
+    """The element of a 0-d array (a Batch's scalar), or ``x`` itself."""
+
+
+@overload(item, jit_options=_JIT)
+def _item(x):
+    if isinstance(x, types.Array):
+        return lambda x: x[()]
+    return lambda x: x
+
+
+def check_value(desc, base, v, rows):
+    """0 if value ``v`` fits its column (descriptor at ``desc[base:]``) as it is, else SLOW.
+
+    ``rows`` is -1 for one unstacked transition, else the leading dimension.
+    """
+
+
+def put_value(desc, base, v, slots, rows):
+    """Write ``v`` (checked) at ``slots`` (``rows`` of them; one for ``rows == -1``)."""
+
+
+@overload(check_value, jit_options=_JIT)
+def _check_value(desc, base, v, rows):
+    if isinstance(v, types.Array) and v.ndim == 0:
+
+        def check_0d(desc, base, v, rows):
+            return OK if rows < 0 and desc[base + V_NDIM] == 0 else SLOW
+
+        return check_0d
+    if isinstance(v, types.Array):
+        nd = v.ndim
+
+        def check_array(desc, base, v, rows):
+            lead = 0 if rows < 0 else 1
+            if nd != desc[base + V_NDIM] + lead:
+                return SLOW
+            if lead and v.shape[0] != rows:
+                return SLOW
+            for d in range(lead, nd):
+                if v.shape[d] != desc[base + V_DIMS + d - lead]:
+                    return SLOW
+            return OK
+
+        return check_array
+    if isinstance(v, types.Boolean):
+
+        def check_bool(desc, base, v, rows):
+            if rows >= 0 or desc[base + V_NDIM] != 0:
+                return SLOW
+            return OK if 0 <= desc[base + V_CODE] <= C_F64 else SLOW
+
+        return check_bool
+    if isinstance(v, types.Integer):
+        signed = bool(getattr(v, "signed", True))
+        wide_unsigned = not signed and getattr(v, "bitwidth", 64) == 64
+
+        def check_int(desc, base, v, rows):
+            # NumPy's same-kind casts: signed ints into signed ints and floats, unsigned
+            # ones into any ints and floats; integers must fit a narrower column.
+            code = desc[base + V_CODE]
+            if rows >= 0 or desc[base + V_NDIM] != 0 or code <= C_BOOL or code > C_F64:
+                return SLOW
+            if code == C_F32 or code == C_F64:
+                return OK
+            if signed and code >= 5:  # an unsigned column
+                return SLOW
+            if wide_unsigned:  # uint64 values: only into a uint64 column here
+                return OK if code == C_U64 else SLOW
+            x = np.int64(v)
+            if code == C_U64:
+                return OK
+            return OK if _LO[code] <= x <= _HI[code] else SLOW
+
+        return check_int
+    if isinstance(v, types.Float):
+
+        def check_float(desc, base, v, rows):
+            code = desc[base + V_CODE]
+            if rows >= 0 or desc[base + V_NDIM] != 0:
+                return SLOW
+            if code == C_F64:
+                return OK
+            if code == C_F32:
+                x = np.float64(v)
+                if abs(x) >= F32_OVERFLOW and abs(x) < np.inf:
+                    return SLOW  # a finite value that overflows: refused there
+                return OK
+            return SLOW
+
+        return check_float
+    return None
+
+
+@overload(put_value, jit_options=_JIT)
+def _put_value(desc, base, v, slots, rows):
+    if isinstance(v, types.Array):
+
+        def put_array(desc, base, v, slots, rows):
+            width = desc[base + V_ROW]
+            addr = desc[base + V_ADDR]
+            src = np.ascontiguousarray(v)
+            flat = src.reshape(-1).view(np.uint8)
+            count = 1 if rows < 0 else rows
+            for r in range(count):
+                dst = _u8(addr + slots[r] * width, width)
+                dst[:] = flat[r * width : (r + 1) * width]
+
+        return put_array
+
+    def put_scalar(desc, base, v, slots, rows):
+        code = desc[base + V_CODE]
+        addr = desc[base + V_ADDR]
+        slot = slots[0]
+        if code == C_F64:
+            carray(_ptr(addr + slot * 8), (1,), np.float64)[0] = v
+        elif code == C_F32:
+            carray(_ptr(addr + slot * 4), (1,), np.float32)[0] = v
+        elif code == C_I64:
+            carray(_ptr(addr + slot * 8), (1,), np.int64)[0] = v
+        elif code == C_U64:
+            carray(_ptr(addr + slot * 8), (1,), np.uint64)[0] = v
+        elif code == C_BOOL:
+            carray(_ptr(addr + slot), (1,), np.bool_)[0] = v
+        elif code == 1:
+            carray(_ptr(addr + slot), (1,), np.int8)[0] = v
+        elif code == 2:
+            carray(_ptr(addr + slot * 2), (1,), np.int16)[0] = v
+        elif code == 3:
+            carray(_ptr(addr + slot * 4), (1,), np.int32)[0] = v
+        elif code == 5:
+            carray(_ptr(addr + slot), (1,), np.uint8)[0] = v
+        elif code == 6:
+            carray(_ptr(addr + slot * 2), (1,), np.uint16)[0] = v
+        elif code == 7:
+            carray(_ptr(addr + slot * 4), (1,), np.uint32)[0] = v
+
+    return put_scalar
+
+
+# -- the generic parts --------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def next_slots(desc: np.ndarray, lanes: np.ndarray, out: np.ndarray) -> None:
+    """The slots the claims for rows going to ``lanes`` (in order) will take."""
+    nlanes = desc[D_LANES]
+    table = _i64(desc[D_TABLE], nlanes * 5)
+    edges = _i64(desc[D_EDGES], nlanes + 1)
+    counts = np.zeros(nlanes, dtype=np.int64)
+    for r in range(lanes.shape[0]):
+        j = lanes[r]
+        cap = edges[j + 1] - edges[j]
+        out[r] = edges[j] + (table[j * 5 + CURSOR] + counts[j]) % max(cap, 1)
+        counts[j] += 1
+
+
+@njit(cache=True, nogil=True)
+def journal_keep(desc: np.ndarray, slots: np.ndarray, added: int) -> int:
+    """Step 2 of a commit (file backings): keep what the write of ``slots`` overwrites.
+
+    Returns GROW, having changed nothing, when the journal has no room for them.
+    """
+    head = _i64(desc[D_JHEAD], 4)
+    k = slots.shape[0]
+    if head[J_STATE] == J_IDLE:
+        n = 0
+    else:
+        n = head[J_COUNT]
+    if n + k > desc[D_JCAP]:
+        return GROW
+    if head[J_STATE] == J_IDLE:
+        nlanes = desc[D_LANES]
+        _bytes_copy(desc[D_JTABLE], desc[D_TABLE], nlanes * 5 * 8)
+        _bytes_copy(desc[D_JRETURNS], desc[D_RETURNS], nlanes * desc[D_K] * 8)
+        head[J_ADDED] = 0
+    kept = _i64(desc[D_JSLOTS], desc[D_JCAP])
+    base = desc[D_KEEP]
+    for a in range(desc[D_NKEEP]):
+        src = desc[base + a * KEEP_WIDTH]
+        width = desc[base + a * KEEP_WIDTH + 1]
+        dst = desc[base + a * KEEP_WIDTH + 2]
+        for r in range(k):
+            _bytes_copy(dst + (n + r) * width, src + slots[r] * width, width)
+    for r in range(k):
+        kept[n + r] = slots[r]
+    snap = _i64(desc[D_SNAP], 2)
+    if snap[0] != 0:
+        dirty = _u8(desc[D_DIRTY], desc[D_TOTAL])
+        for r in range(k):
+            dirty[slots[r]] = 1
+    head[J_ADDED] += added
+    _fence()
+    head[J_COUNT] = n + k  # the kept rows are complete before they count
+    _fence()
+    head[J_STATE] = J_ADD
+    _fence()
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def commit_steps(
+    desc: np.ndarray,
+    lanes: np.ndarray,
+    term: np.ndarray,
+    trunc: np.ndarray,
+    rew: np.ndarray,
+    book: bool,
+    write_steps: bool,
+    out: np.ndarray,
+    out_ret: np.ndarray,
+) -> None:
+    """Step 3 of a commit, but for the values: claim a slot per row, book, stamp, write steps.
+
+    Row ``r`` goes to lane ``lanes[r]`` (checked by the caller). With ``book``
+    each row is a step of its lane's running episode (``rew`` holds ``k``
+    components a row); without, the slots are only claimed (copies between
+    lanes). ``write_steps`` (scalar rewards) writes the step columns too. ``out[0]``
+    receives the slots, ``out[1:3]`` and ``out_ret`` the episode lengths,
+    starts and returns as ``add`` reports them. New slots enter the tree.
+    """
+    nlanes = desc[D_LANES]
+    total = desc[D_TOTAL]
+    table = _i64(desc[D_TABLE], nlanes * 5)
+    edges = _i64(desc[D_EDGES], nlanes + 1)
+    gen = _i64(desc[D_GEN], total + 1)
+    k = desc[D_K]
+    returns = _f64(desc[D_RETURNS], nlanes * k)
+    steps = book and write_steps
+    rew_f32 = desc[D_REW_KIND] == REW_F32
+    for r in range(lanes.shape[0]):
+        j = lanes[r]
+        t = j * 5
+        offset = edges[j]
+        cap = edges[j + 1] - offset
+        cur = table[t + CURSOR]
+        slot = offset + cur
+        table[t + LAST] = cur
+        cur += 1
+        if cur == cap:
+            cur = 0
+        table[t + CURSOR] = cur
+        if table[t + LENGTH] < cap:
+            table[t + LENGTH] += 1
+        gen[slot] += 1
+        gen[total] += 1
+        out[0, r] = slot
+        if not book:
+            continue
+        done = term[r] or trunc[r]
+        out[2, r] = offset + table[t + EP_START]
+        if done:
+            for c in range(k):
+                out_ret[r * k + c] = returns[j * k + c] + rew[r * k + c]
+                returns[j * k + c] = 0.0
+            out[1, r] = table[t + EP_LEN] + 1
+            table[t + EP_LEN] = 0
+            table[t + EP_START] = table[t + CURSOR]
+        else:
+            for c in range(k):
+                returns[j * k + c] += rew[r * k + c]
+                out_ret[r * k + c] = 0.0
+            out[1, r] = 0
+            table[t + EP_LEN] += 1
+        if steps:
+            carray(_ptr(desc[D_TERM] + slot), (1,), np.bool_)[0] = term[r]
+            carray(_ptr(desc[D_TRUNC] + slot), (1,), np.bool_)[0] = trunc[r]
+            carray(_ptr(desc[D_DONE] + slot), (1,), np.bool_)[0] = done
+            if rew_f32:
+                carray(_ptr(desc[D_REW] + slot * 4), (1,), np.float32)[0] = rew[r]
+            else:
+                carray(_ptr(desc[D_REW] + slot * 8), (1,), np.float64)[0] = rew[r]
+    enter_tree(desc, out[0])
+
+
+@njit(cache=True, nogil=True)
+def new_leaf(max_prio: float, alpha: float) -> float:
+    """The priority a new transition enters the tree with: ``max_prio ** alpha``."""
+    return max_prio**alpha
+
+
+@njit(cache=True, nogil=True)
+def leaf_ok(desc: np.ndarray) -> bool:
+    """Whether new slots may enter the tree (its new-leaf priority finite and positive)."""
+    if desc[D_TREE_SUM] == 0:
+        return True
+    value = new_leaf(_f64(desc[D_TREE_SCALARS], 4)[1], _f64(desc[D_TREE_ALPHA], 1)[0])
+    return value > 0.0 and value < np.inf
+
+
+@njit(cache=True, nogil=True)
+def enter_tree(desc: np.ndarray, slots: np.ndarray) -> None:
+    """New transitions at ``slots`` get the tree's new-leaf priority (prioritized samplers)."""
+    if desc[D_TREE_SUM] == 0:
+        return
+    bound = desc[D_TREE_BOUND]
+    value = new_leaf(_f64(desc[D_TREE_SCALARS], 4)[1], _f64(desc[D_TREE_ALPHA], 1)[0])
+    sums = _f64(desc[D_TREE_SUM], 2 * bound)
+    if desc[D_TREE_MIN] != 0:
+        mins = _f64(desc[D_TREE_MIN], 2 * bound)
+        for r in range(slots.shape[0]):
+            climb_both(sums, mins, bound, slots[r], value)
+    else:
+        for r in range(slots.shape[0]):
+            climb_sum(sums, bound, slots[r], value)
+
+
+@njit(cache=True, nogil=True)
+def check_lanes(desc: np.ndarray, lanes: np.ndarray) -> int:
+    """0 if ``lanes`` are distinct lane ids in range, else SLOW."""
+    nlanes = desc[D_LANES]
+    seen = np.zeros(nlanes, dtype=np.bool_)
+    for r in range(lanes.shape[0]):
+        j = lanes[r]
+        if j < 0 or j >= nlanes or seen[j]:
+            return SLOW
+        seen[j] = True
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def check_values(desc, rows, *values):
+    """OK if every value fits its column as it is (``rows`` -1: one transition)."""
+    base = desc[D_VAL]
+    status = OK
+    for v in literal_unroll(values):
+        if status == OK:
+            status = check_value(desc, base, v, rows)
+        base += VALUE_WIDTH
+    return status
+
+
+@njit(cache=True, nogil=True)
+def put_values(desc, slots, rows, *values):
+    """Write every value (checked) at ``slots``."""
+    base = desc[D_VAL]
+    for v in literal_unroll(values):
+        put_value(desc, base, v, slots, rows)
+        base += VALUE_WIDTH
+
+
+# -- the per-add entries ---------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def add_one(desc, out, term, trunc, rew, *values):
+    """One transition into lane 0: ``term``/``trunc`` bools, ``rew`` a float (scalar reward).
+
+    ``out`` (int64, ``(3, 1)``) receives the slot, episode length and start;
+    the return is the episode return (0 while it goes on). A status other
+    than OK is returned as ``out[0, 0] = -status`` with nothing changed.
+    """
+    if desc[D_VAL] == 0:  # the dry run that compiles this specialisation
+        return 0.0
+    if check_values(desc, -1, *values) != OK or not leaf_ok(desc):
+        out[0, 0] = -SLOW
+        return 0.0
+    r = np.float64(item(rew))
+    if desc[D_REW_KIND] == REW_F32 and abs(r) >= F32_OVERFLOW and abs(r) < np.inf:
+        out[0, 0] = -SLOW
+        return 0.0
+    lanes = np.zeros(1, dtype=np.int64)
+    if desc[D_JHEAD] != 0:
+        slots = np.empty(1, dtype=np.int64)
+        next_slots(desc, lanes, slots)
+        if journal_keep(desc, slots, 1) != OK:
+            out[0, 0] = -GROW
+            return 0.0
+    t = np.empty(1, dtype=np.bool_)
+    t[0] = item(term)
+    u = np.empty(1, dtype=np.bool_)
+    u[0] = item(trunc)
+    steps = np.empty(1, dtype=np.float64)
+    steps[0] = r
+    ret = np.empty(1, dtype=np.float64)
+    commit_steps(desc, lanes, t, u, steps, True, True, out, ret)
+    put_values(desc, out[0], -1, *values)
+    return ret[0]
+
+
+@njit(cache=True, nogil=True)
+def add_rows(desc, out, ret, lanes, term, trunc, rew, *values):
+    """One row per lane ``lanes[r]``: flag arrays, a flat reward array, stacked values.
+
+    ``out`` (int64, ``(3, rows)``) and ``ret`` (float64, ``rows``) receive what
+    ``add`` returns. Returns a status; nothing changes unless it is OK.
+    """
+    if desc[D_VAL] == 0:  # the dry run that compiles this specialisation
+        return OK
+    rows = lanes.shape[0]
+    if rows == 0 or term.shape[0] != rows or trunc.shape[0] != rows or rew.shape[0] != rows:
+        return SLOW
+    if check_lanes(desc, lanes) != OK:
+        return SLOW
+    if desc[D_REW_KIND] == REW_F32:
+        for r in range(rows):
+            x = np.float64(rew[r])
+            if abs(x) >= F32_OVERFLOW and abs(x) < np.inf:
+                return SLOW
+    if check_values(desc, rows, *values) != OK or not leaf_ok(desc):
+        return SLOW
+    if desc[D_JHEAD] != 0:
+        slots = np.empty(rows, dtype=np.int64)
+        next_slots(desc, lanes, slots)
+        if journal_keep(desc, slots, rows) != OK:
+            return GROW
+    steps = np.empty(rows, dtype=np.float64)
+    for r in range(rows):
+        steps[r] = rew[r]
+    commit_steps(desc, lanes, term, trunc, steps, True, True, out, ret)
+    put_values(desc, out[0], rows, *values)
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def claim_rows(
+    desc: np.ndarray,
+    lanes: np.ndarray,
+    term: np.ndarray,
+    trunc: np.ndarray,
+    rew: np.ndarray,
+    book: bool,
+    added: int,
+    out: np.ndarray,
+    out_ret: np.ndarray,
+) -> int:
+    """The commit of the planning path and of bulk writes: journal, claim, book (no values).
+
+    The caller has checked everything and writes the columns itself after.
+    ``rew`` holds ``k`` components a row when ``book``. Returns OK, or GROW /
+    BAD_LEAF with nothing changed.
+    """
+    if not leaf_ok(desc):
+        return BAD_LEAF
+    if desc[D_JHEAD] != 0:
+        slots = np.empty(lanes.shape[0], dtype=np.int64)
+        next_slots(desc, lanes, slots)
+        if journal_keep(desc, slots, added) != OK:
+            return GROW
+    commit_steps(desc, lanes, term, trunc, rew, book, False, out, out_ret)
+    return OK
