@@ -108,7 +108,7 @@ def test_nstep_and_sequences_through_the_mix() -> None:
     assert set(batch.returns[batch.source == 1].tolist()) <= {2.0, 4.0, 6.0}
     seq, _ = mix.sample_sequences(8, 4, burn_in=1, pad=False)
     assert seq.obs.shape == (8, 4, 2) and seq.mask.all() and seq.burn_in[:, 0].all()
-    with pytest.raises(ValueError, match="gave 0 rows, not 4"):
+    with pytest.raises(ValueError, match=r"source 'agent': .* no stored episode has 6 steps"):
         mix.sample_sequences(8, 6, pad=False)  # agent episodes are 4 steps long
 
 

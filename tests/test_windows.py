@@ -18,6 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from _model import BufferModel
+from _state import assert_states_equal
 from replaybuf import (
     Batch,
     CachedReplayBuffer,
@@ -41,7 +42,13 @@ def _make(kind: str, capacity: int, lanes: int, **opts: Any) -> Any:
     return PrioritizedVectorReplayBuffer(capacity * lanes, lanes, alpha=0.6, beta=0.4, **opts)
 
 
-def _fill(buf: Any, model: BufferModel, steps: list[tuple[int, float, int]], lanes: int) -> None:
+def _fill(
+    buf: Any,
+    model: BufferModel,
+    steps: list[tuple[int, float, int]],
+    lanes: int,
+    with_next: bool = True,
+) -> None:
     for uid, (lane, rew, end) in enumerate(steps):
         lane %= lanes
         term, trunc = end == 0, end == 1  # about one step in five ends an episode
@@ -54,6 +61,8 @@ def _fill(buf: Any, model: BufferModel, steps: list[tuple[int, float, int]], lan
             "obs_next": np.array([uid + 0.5, lane], dtype=np.float32),
         }
         model.add(lane, tr)
+        if not with_next:
+            del tr["obs_next"]
         if not buf.config.rows_per_lane:
             buf.add(Batch(tr))
         else:
@@ -102,12 +111,20 @@ BUFFERS = dict(
 )
 
 
-def _setup(kind: str, capacity: int, lanes: int, stack: int, ignore: bool, steps: Any) -> Any:
+def _setup(
+    kind: str,
+    capacity: int,
+    lanes: int,
+    stack: int,
+    ignore: bool,
+    steps: Any,
+    with_next: bool = True,
+) -> Any:
     lanes = 1 if kind in ("plain", "prio") else lanes
     stack = min(stack, capacity)
     buf = _make(kind, capacity, lanes, stack_num=stack, ignore_obs_next=ignore)
     model = BufferModel(capacity, lanes)
-    _fill(buf, model, steps, lanes)
+    _fill(buf, model, steps, lanes, with_next)
     return buf, model, stack
 
 
@@ -132,6 +149,67 @@ def test_nstep_matches_model(
         assert batch.weight.shape == idx.shape
     drawn, didx = buf.sample_nstep(16, n, gamma)
     assert drawn.returns.shape == (16,) and set(didx.tolist()) <= set(model.stored())
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(**BUFFERS, n=st.integers(1, 5))
+def test_nstep_without_stored_obs_next_bootstraps_from_the_next_obs(
+    kind: str, capacity: int, lanes: int, stack: int, ignore: bool, steps: Any, n: int
+) -> None:
+    # Transitions added without obs_next (ignore_obs_next or not): the bootstrap
+    # observation is the obs after the window, as ignore_obs_next rebuilds it.
+    buf, model, stack = _setup(kind, capacity, lanes, stack, ignore, steps, with_next=False)
+    batch, idx = buf.sample_nstep(0, n, 0.9)
+    assert idx.tolist() == model.stored()
+    for row, t in enumerate(idx.tolist()):
+        _, last, _ = _model_nstep(model, t, n, 0.9)
+        want = _model_obs_next(model, last, stack, ignore=True)
+        np.testing.assert_array_equal(batch.obs_next[row], want)
+
+
+def test_nstep_bootstrap_obs_is_the_same_stored_or_rebuilt() -> None:
+    def filled(with_next: bool) -> ReplayBuffer:
+        buf = ReplayBuffer(50)
+        for t in range(30):
+            row = {"obs": [t, 0.0], "act": 0, "rew": 1.0, "terminated": t % 10 == 9,
+                   "truncated": False}  # fmt: skip
+            if with_next:
+                row["obs_next"] = [t + 1, 0.0]
+            buf.add(Batch(row))
+        return buf
+
+    stored, _ = filled(True).sample_nstep(0, 3, 0.99)
+    rebuilt, _ = filled(False).sample_nstep(0, 3, 0.99)
+    live = stored.bootstrap_discount > 0  # only terminations end these episodes
+    assert live.sum() == 21  # 7 full windows in each of the 3 episodes
+    np.testing.assert_array_equal(rebuilt.obs_next[live], stored.obs_next[live])
+    np.testing.assert_array_equal(rebuilt.obs_next[live, 0], rebuilt.obs[live, 0] + 3)
+    np.testing.assert_array_equal(rebuilt.bootstrap_discount, stored.bootstrap_discount)
+
+
+def test_own_samplers_refuse_to_answer_with_nothing() -> None:
+    for empty in (ReplayBuffer(8), PrioritizedVectorReplayBuffer(8, 2, alpha=0.6, beta=0.4)):
+        for size in (4, 0, None):
+            with pytest.raises(ValueError, match="holds no transitions to sample from"):
+                empty.sample_nstep(size, 3, 0.9)
+        with pytest.raises(ValueError, match="holds no transitions to sample from"):
+            empty.sample_sequences(4, 3)
+        assert len(empty.sample_sequences(0, 3)[1]) == 0  # no sequence asked for
+        assert len(empty.sample(4)[1]) == 0  # the reference's sample: kept
+    buf = ReplayBuffer(8)
+    for t in range(4):
+        buf.add(Batch(obs=t, act=0, rew=1.0, terminated=t == 1, truncated=False))
+    state = buf.state_dict()
+    with pytest.raises(ValueError, match="batch_size must be None or an int >= 0, got -1"):
+        buf.sample_nstep(-1, 3, 0.9)
+    with pytest.raises(ValueError, match="no stored episode has 3 steps left"):
+        buf.sample_sequences(4, 3, pad=False)  # episodes of 2 steps
+    assert_states_equal(buf.state_dict(), state)  # refused: nothing drawn, nothing changed
+    assert len(buf.sample(-1)[1]) == 0  # the spec: batch_size < 0 gives an empty sample
+    frames = ReplayBuffer(8, stack_num=3, sample_avail=True)
+    frames.add(Batch(obs=0, act=0, rew=1.0, terminated=True, truncated=False))
+    with pytest.raises(ValueError, match="none has a complete frame stack"):
+        frames.sample_nstep(4, 2, 0.9)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -173,12 +251,13 @@ def test_sequences_match_model(
             assert seq.rew[row, s] == model.transition(slot)["rew"]
     # pad=False draws only starts with `length` steps left in their episode.
     full = [t for t in model.stored() if all(_model_sequence(model, t, length)[1])]
-    drawn, dstarts = buf.sample_sequences(32, length, burn_in=burn_in, pad=False)
     if full:
+        drawn, dstarts = buf.sample_sequences(32, length, burn_in=burn_in, pad=False)
         assert dstarts.shape == (32,) and set(dstarts.tolist()) <= set(full)
         assert drawn.mask.all()
     else:
-        assert dstarts.shape == (0,) and drawn.obs.shape[:2] == (0, length)
+        with pytest.raises(ValueError, match=f"no stored episode has {length} steps left"):
+            buf.sample_sequences(32, length, burn_in=burn_in, pad=False)
     # pad=True may start anywhere, padding where the episode ends early.
     _, pstarts = buf.sample_sequences(32, length, burn_in=burn_in)
     assert set(pstarts.tolist()) <= set(model.stored())

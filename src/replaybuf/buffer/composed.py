@@ -665,8 +665,23 @@ class ComposedReplayBuffer:
         each index that stay in its episode) and ``bootstrap_discount``
         (``gamma ** m`` for a window of ``m`` steps, or 0 when it ends in a
         termination). A truncation, or the newest transition of an unfinished
-        episode, ends the window early and bootstraps. ``batch_size`` is as
-        for :meth:`sample`, and so is ``timeout`` (with a rate limiter). See
+        episode, ends the window early and bootstraps.
+
+        ``obs_next`` is the stored ``obs_next`` of the window's last step; a
+        buffer that stores none (``ignore_obs_next``, or transitions added
+        without it) reads the ``obs`` of the step after the window instead,
+        which is the same observation. Where the window ends with its episode
+        nothing comes after it: ``obs_next`` is then the last step's own
+        ``obs`` (the reference's rule for ``ignore_obs_next``), harmless after
+        a termination (``bootstrap_discount`` is 0) but not the true next
+        observation at a truncation or an unfinished episode's newest step:
+        store ``obs_next`` where those matter.
+
+        ``batch_size`` is as for :meth:`sample` (``None``: every transition
+        once, ``0``: all in insertion order), and so is ``timeout`` (with a
+        rate limiter). Unlike :meth:`sample`, an empty buffer (or one with
+        nothing to sample) and a negative ``batch_size`` are a ValueError, as
+        is a buffer that stores neither ``obs_next`` nor ``obs``. See
         :mod:`replaybuf.sampling.nstep`.
 
         Examples
@@ -701,8 +716,9 @@ class ComposedReplayBuffer:
         start one, and the steps past its episode's end (or past the newest
         transition of an unfinished one) are padding, zero in every leaf and
         False in ``seq.mask``; with ``pad=False`` only starts with ``length``
-        steps left in their episode are drawn (none if there is no such
-        start). ``seq.burn_in`` marks the first ``burn_in`` steps, the prefix
+        steps left in their episode are drawn (a ValueError if there is no
+        such start, as on an empty buffer; ``batch_size`` 0 gives no
+        sequences). ``seq.burn_in`` marks the first ``burn_in`` steps, the prefix
         a recurrent model only warms its state on. With priorities, starts are
         drawn by priority, ``seq.weight`` has one weight per sequence, and
         ``update_weight(starts, td)`` takes TD errors of shape

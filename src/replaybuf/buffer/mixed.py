@@ -160,7 +160,10 @@ class MixedReplay:
         for k, (buf, count) in enumerate(zip(self._buffers, counts, strict=True)):
             if not count:
                 continue
-            part, idx = draw(buf, int(count))
+            try:
+                part, idx = draw(buf, int(count))
+            except ValueError as err:  # e.g. no sequence start of that length
+                raise ValueError(f"source '{self._names[k]}': {err}") from err
             if len(idx) != count:  # e.g. no sequence start of that length
                 raise ValueError(
                     f"source '{self._names[k]}' gave {len(idx)} rows, not {count}: it has "

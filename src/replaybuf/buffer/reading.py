@@ -172,15 +172,25 @@ def stacked_frames(
 
 
 def obs_next_at(ctx: SamplerContext, slots: np.ndarray) -> Any:
-    """``obs_next`` of the transitions at ``slots`` (stacked, rebuilt when not stored)."""
+    """``obs_next`` of the transitions at ``slots``: the observation to bootstrap from.
+
+    Stored ``obs_next`` is read (stacked); where none is stored (``ignore_obs_next``,
+    or it was never given) it is rebuilt from the next transition's ``obs``, as
+    :func:`rebuilt_obs_next` does. Check :func:`has_bootstrap_obs` first: without
+    either key there is nothing to read.
+    """
     tree = ctx.storage.tree
-    if not ctx.save_obs_next:
-        return rebuilt_obs_next(ctx, slots) if "obs" in tree else Batch()
-    if "obs_next" not in tree:
-        return Batch()
+    if not (ctx.save_obs_next and "obs_next" in tree):
+        return rebuilt_obs_next(ctx, slots)
     if ctx.stack_num > 1:
         return ctx.storage.gather("obs_next", stack_slots(ctx, slots, ctx.stack_num))
     return ctx.storage.gather("obs_next", slots)
+
+
+def has_bootstrap_obs(ctx: SamplerContext) -> bool:
+    """Whether :func:`obs_next_at` has something to read: ``obs_next`` stored, or ``obs``."""
+    tree = ctx.storage.tree
+    return "obs" in tree or (ctx.save_obs_next and "obs_next" in tree)
 
 
 def stack_slots(ctx: SamplerContext, slots: Any, stack_num: int) -> np.ndarray:

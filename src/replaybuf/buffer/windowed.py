@@ -42,6 +42,24 @@ def _refuse_collisions(buf: ComposedReplayBuffer, keys: tuple[str, ...], what: s
         raise ValueError(f"stored keys {taken} collide with the keys {what} adds to a batch")
 
 
+def _refuse_empty(buf: ComposedReplayBuffer, what: str) -> None:
+    """Our own samplers never answer a request for rows with no rows (the reference's
+    ``sample`` does, and keeps doing so)."""
+    if len(buf._lanes) == 0:
+        raise ValueError(
+            f"{what}: the buffer holds no transitions to sample from (add some first, or "
+            "give the buffer rate_limiter=MinSize(n) to wait for n of them)"
+        )
+
+
+def _refuse_without_obs(buf: ComposedReplayBuffer, what: str) -> None:
+    if not reading.has_bootstrap_obs(buf._ctx):
+        raise ValueError(
+            f"{what} needs the observation to bootstrap from: the buffer stores neither "
+            "obs_next nor obs"
+        )
+
+
 def _refuse_transforms(buf: ComposedReplayBuffer, what: str) -> None:
     if buf._transforms:
         names = [type(t).__name__ for t in buf._transforms]
@@ -71,19 +89,28 @@ def sample_nstep(
     from replaybuf.buffer.composed import _batch_size
 
     size = _batch_size(batch_size)
+    if size is not None and size < 0:
+        raise ValueError(f"sample_nstep: batch_size must be None or an int >= 0, got {size}")
     n_step, gamma = check_nstep(n_step, gamma)
     _refuse_transforms(buf, "sample_nstep")
 
     def draw() -> tuple[Batch, np.ndarray]:
+        # Checked once the limiter lets the call in: adds may arrive while it waits.
         _refuse_collisions(buf, NSTEP_KEYS, "sample_nstep")
+        _refuse_empty(buf, "sample_nstep")
+        _refuse_without_obs(buf, "sample_nstep")
         indices, extras = buf._draw(size)
+        if indices.size == 0:
+            raise ValueError(
+                "sample_nstep: no stored transition can be sampled (with sample_avail, "
+                "none has a complete frame stack yet)"
+            )
         batch = nstep_batch(buf._ctx, indices, n_step, gamma)
         if extras:
             batch.__dict__.update(extras)
         return batch, indices
 
-    limiter = None if size is not None and size < 0 else buf._limiter
-    return buf._limited(limiter, "sample", draw, (), timeout)
+    return buf._limited(buf._limiter, "sample", draw, (), timeout)
 
 
 # -- sequences ---------------------------------------------------------------------------------
@@ -136,11 +163,26 @@ def sample_sequences(
 
     def draw() -> tuple[Batch, np.ndarray]:
         _refuse_collisions(buf, SEQUENCE_KEYS, "sample_sequences")
-        if size == 0:
+        if size == 0:  # no sequence asked for, none given (an empty buffer included)
             starts = np.zeros(0, dtype=np.int64)
             extras = buf.sampler.extras(starts)
         else:
+            _refuse_empty(buf, "sample_sequences")
+            # pad=False draws and rejects before it can know that no start is valid: a
+            # refused call must leave the generators as they were.
+            streams = buf._streams
+            saved = None if pad or length == 1 else streams.state_dict()
             starts, extras = draw_starts(buf.sampler, size, length, pad)
+            if starts.size == 0:
+                if saved is not None:
+                    streams.keys[...], streams.pos[...] = saved["keys"], saved["pos"]
+                    streams.gauss[...] = saved["gauss"]
+                why = (
+                    f"no stored episode has {length} steps left from any start (pad=False)"
+                    if not pad and length > 1
+                    else "with sample_avail, no transition has a complete frame stack yet"
+                )
+                raise ValueError(f"sample_sequences: nothing can be sampled: {why}")
         seq = sequence_batch(buf._ctx, starts, length, burn_in)
         if extras:
             seq.__dict__.update(extras)
@@ -213,6 +255,8 @@ def iter_batches(
     with buf._lock:
         if n_step is not None:
             _refuse_collisions(buf, NSTEP_KEYS, "n-step epochs")
+            if len(buf._lanes):
+                _refuse_without_obs(buf, "an n-step epoch")
         if length is not None:
             _refuse_collisions(buf, SEQUENCE_KEYS, "sequence epochs")
         order = epoch_order(buf, bool(shuffle), length, bool(pad), int(stride or 1))

@@ -6,7 +6,10 @@ termination, a truncation, or the lane's newest transition (an unfinished
 episode has nothing stored after it). Then
 
 - ``returns = sum_{i<m} gamma**i * rew[t+i]``;
-- the bootstrap observation is ``obs_next`` of step ``t+m-1``;
+- the bootstrap observation is ``obs_next`` of step ``t+m-1`` (where no
+  ``obs_next`` is stored, the ``obs`` of step ``t+m``, which is the same
+  observation; at the episode's end, where nothing follows, step ``t+m-1``'s
+  own ``obs``, as the reference's ``ignore_obs_next`` gives);
 - ``bootstrap_discount = gamma**m``, or 0 when step ``t+m-1`` is a
   termination (a truncation bootstraps: the episode did not end, it was cut).
 
