@@ -21,7 +21,9 @@ from replaybuf import (
     Batch,
     BufferConfig,
     ComposedReplayBuffer,
+    MinSize,
     PrioritizedReplayBuffer,
+    PrioritizedVectorReplayBuffer,
     ReplayBuffer,
     VectorReplayBuffer,
 )
@@ -250,3 +252,49 @@ def test_a_spec_subclass_does_not_take_over_its_parents_kind() -> None:
 
     assert type(sampler_spec("uniform", {})) is Uniform
     assert Tweaked().kind == "uniform"
+
+
+def test_repr_summarises_and_never_prints_the_slots(tmp_path: Path) -> None:
+    assert repr(ReplayBuffer(20)) == "ReplayBuffer()"  # nothing stored: as the spec prints it
+    buf = PrioritizedVectorReplayBuffer(
+        1_000_000, 4, alpha=0.6, beta=0.4, stack_num=4, ignore_obs_next=True
+    )
+    buf.add(
+        Batch(obs=np.zeros((4, 84, 84), np.uint8), act=[0, 1, 2, 3], rew=np.ones(4),
+              terminated=np.zeros(4, bool), truncated=np.zeros(4, bool),
+              info={"env_id": np.arange(4), "raw": np.array([None, "a", 1, None], object)})
+    )  # fmt: skip
+    text = repr(buf)
+    assert str(buf) == text
+    lines = text.splitlines()
+    assert lines[0] == (
+        "PrioritizedVectorReplayBuffer(len=4, maxsize=1000000, buffer_num=4, stack_num=4, "
+        "ignore_obs_next=True, alpha=0.6, beta=0.4, weight_norm=True)"
+    )
+    assert lines[1:] == [
+        "    obs: uint8 (84, 84)",
+        "    act: int64",
+        "    rew: float64",
+        "    terminated: bool",
+        "    truncated: bool",
+        "    info.env_id: int64",
+        "    info.raw: object",
+        "    done: bool",
+    ]
+    many = ReplayBuffer(5)
+    many.add(Batch(obs=0, act=0, rew=0.0, terminated=False, truncated=False,
+                   info={f"k{i:02d}": i for i in range(30)}))  # fmt: skip
+    lines = repr(many).splitlines()
+    assert len(lines) == 1 + 16 + 1 and lines[-1] == "    ... (20 more keys)"  # 36 keys
+    disk = ReplayBuffer(8, storage="memmap", path=str(tmp_path / "b"))
+    disk.add(Batch(obs=0, act=0, rew=0.0, terminated=False, truncated=False))
+    assert repr(disk).splitlines()[0] == (
+        f"ReplayBuffer(len=1, maxsize=8, storage='memmap', path={str(tmp_path / 'b')!r})"
+    )
+    disk.close()
+    assert repr(disk) == f"ReplayBuffer(closed, path={str(tmp_path / 'b')!r})"
+    limited = ReplayBuffer(8, rate_limiter=MinSize(3))
+    limited.add(Batch(obs=0, act=0, rew=0.0, terminated=False, truncated=False))
+    assert (
+        repr(limited).splitlines()[0] == "ReplayBuffer(len=1, maxsize=8, rate_limiter=MinSize(n=3))"
+    )

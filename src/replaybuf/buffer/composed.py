@@ -320,12 +320,15 @@ class ComposedReplayBuffer:
         return self._storage.nbytes
 
     def __repr__(self) -> str:
-        with self._lock:
-            storage = self._storage
-            if not storage.tree:
-                return f"{type(self).__name__}()"
-            body = repr(Batch._from_dict({k: storage.column(k) for k in storage.keys()}))
-        return type(self).__name__ + body[len("Batch") :]
+        """A summary: face, length, capacity, lanes, settings, and each stored key's dtype
+        and shape (never the slots: ``print(buf[:])`` shows the data)."""
+        from replaybuf.buffer import summary
+
+        try:
+            with self._lock:
+                return summary.summary(self)
+        except ValueError:  # a closed memory-mapped or shared buffer
+            return f"{type(self).__name__}(closed, path={self.path!r})"
 
     def __getattr__(self, key: str) -> Any:
         # Only reached when normal lookup fails: the sampler's and transforms' API
