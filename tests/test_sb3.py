@@ -365,6 +365,16 @@ def test_dqn_trains_on_cartpole(algo: Any, kwargs: dict[str, Any]) -> None:
         assert sample.discounts is not None and float(sample.discounts.min()) < model.gamma
 
 
+def test_prioritized_dqn_refuses_a_uniform_buffer() -> None:
+    for uniform in (rs.ReplayBuffer, sb3_buffers.ReplayBuffer):
+        with pytest.raises(TypeError, match=f"replay_buffer_class={uniform.__name__} has no "):
+            rs.PrioritizedDQN("MlpPolicy", "CartPole-v1", replay_buffer_class=uniform)
+    model = rs.PrioritizedDQN("MlpPolicy", "CartPole-v1", learning_starts=10, seed=0)
+    model.replay_buffer = rs.ReplayBuffer(100, model.observation_space, model.action_space)
+    with pytest.raises(TypeError, match="its replay_buffer is a ReplayBuffer, which has no"):
+        model.learn(20)
+
+
 @pytest.mark.parametrize("algo", [SAC, TD3])
 def test_continuous_control_trains(algo: Any) -> None:
     model = algo(

@@ -23,8 +23,10 @@ class PrioritizedDQN(DQN):
     to that buffer, which computes the n-step returns. Each gradient step
     weighs the per-sample Huber loss by the batch's importance weights and
     sets the sampled transitions' priorities from their new TD errors; the
-    beta schedule follows training progress. With a buffer that gives no
-    weights (a plain :class:`~replaybuf.sb3.ReplayBuffer`) it trains as DQN.
+    beta schedule follows training progress. A ``replay_buffer_class``
+    without ``update_priorities`` (a plain :class:`~replaybuf.sb3.ReplayBuffer`
+    or SB3's own) is a TypeError at construction: for uniform replay, use
+    SB3's ``DQN``.
 
     Examples
     --------
@@ -37,7 +39,16 @@ class PrioritizedDQN(DQN):
 
     def _setup_model(self) -> None:
         n_steps = self.n_steps
-        if self.replay_buffer_class is None:
+        given = self.replay_buffer_class
+        if given is not None and not callable(getattr(given, "update_priorities", None)):
+            # Checked before SB3 builds anything: training would silently be uniform.
+            raise TypeError(
+                f"PrioritizedDQN needs a prioritized replay buffer: replay_buffer_class="
+                f"{getattr(given, '__name__', given)!s} has no update_priorities (leave it "
+                "out for replaybuf.sb3.PrioritizedReplayBuffer, or use stable_baselines3.DQN "
+                "for uniform replay)"
+            )
+        if given is None:
             self.replay_buffer_class = PrioritizedReplayBuffer
             if n_steps > 1:
                 self.replay_buffer_kwargs = {
@@ -58,6 +69,11 @@ class PrioritizedDQN(DQN):
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         buffer: Any = self.replay_buffer
+        if not callable(getattr(buffer, "update_priorities", None)):  # replaced after setup
+            raise TypeError(
+                f"PrioritizedDQN trains from a prioritized replay buffer; its replay_buffer "
+                f"is a {type(buffer).__name__}, which has no update_priorities"
+            )
         if isinstance(buffer, PrioritizedReplayBuffer):
             buffer.set_progress(self._current_progress_remaining)
         losses, mean_weights = [], []
@@ -71,20 +87,22 @@ class PrioritizedDQN(DQN):
             per_sample = F.smooth_l1_loss(chosen, target, reduction="none")
             weights = getattr(data, "weights", None)
             if weights is None:
-                loss = per_sample.mean()
-            else:
-                loss = (weights * per_sample).mean()
-                mean_weights.append(float(weights.mean()))
+                raise TypeError(
+                    f"{type(buffer).__name__}.sample gave no importance weights (a "
+                    "prioritized buffer's samples have 'weights' and 'indices')"
+                )
+            loss = (weights * per_sample).mean()
+            mean_weights.append(float(weights.mean()))
             losses.append(loss.item())
             self.policy.optimizer.zero_grad()
             loss.backward()
             th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
-            if weights is not None:
-                buffer.update_priorities(data.indices, (chosen - target).detach())
+            buffer.update_priorities(data.indices, (chosen - target).detach())
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", np.mean(losses))
         if mean_weights:
             self.logger.record("train/is_weight_mean", np.mean(mean_weights))
-            self.logger.record("train/per_beta", buffer.beta)
+            if hasattr(buffer, "beta"):
+                self.logger.record("train/per_beta", buffer.beta)
