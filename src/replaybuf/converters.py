@@ -71,23 +71,29 @@ def to_torch(x: Any, dtype: Any = None, device: Any = "cpu") -> Any:
     torch.float64
     """
     torch = import_torch()
-    if isinstance(x, np.ndarray) and issubclass(x.dtype.type, np.bool_ | np.number):
-        t = torch.from_numpy(x)
-        if dtype is not None:
-            t = t.type(dtype)
-        return t.to(device)
-    if isinstance(x, torch.Tensor):
-        if dtype is not None:
-            x = x.type(dtype)
-        return x.to(device)
-    if isinstance(x, np.number | np.bool_ | Number):
-        return to_torch(np.asanyarray(x), dtype, device)
     if isinstance(x, dict | Batch):
-        out = Batch(x, copy=True) if isinstance(x, dict) else copy.deepcopy(x)
-        out.to_torch_(dtype, device)
-        return out
+        # A new Batch, so the caller's dict or Batch keeps its arrays.
+        tree = Batch(x, copy=True) if isinstance(x, dict) else copy.deepcopy(x)
+        tree.to_torch_(dtype, device)
+        return tree
     if isinstance(x, list | tuple):
+        # What NumPy makes of it (a Batch for a list of dicts), then converted as that.
         return to_torch(to_numpy(x), dtype, device)
+    tensor = _leaf_tensor(torch, x)
+    if dtype is not None:
+        tensor = tensor.type(dtype)
+    return tensor.to(device)
+
+
+def _leaf_tensor(torch: Any, x: Any) -> Any:
+    """One value as a tensor, before any cast: tensors as they are, numeric arrays and
+    scalars through ``torch.from_numpy`` (sharing an array's memory)."""
+    if isinstance(x, torch.Tensor):
+        return x
+    if isinstance(x, np.number | np.bool_ | Number):
+        x = np.asanyarray(x)  # a 0-d array of NumPy's dtype for it (float64 for a float)
+    if isinstance(x, np.ndarray) and issubclass(x.dtype.type, np.bool_ | np.number):
+        return torch.from_numpy(x)
     raise TypeError(f"object {x!r} of type {type(x).__name__} cannot be converted to torch")
 
 
