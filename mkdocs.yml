@@ -45,6 +45,9 @@ plugins:
         python:
           paths: [src]
           options:
+            # Sphinx roles in docstrings become links (or code): docs_ext/sphinx_roles.py.
+            extensions:
+              - docs_ext/sphinx_roles.py:SphinxRoles
             docstring_style: numpy
             docstring_options:
               # Parameters are annotated in the signatures; names the signature

@@ -165,3 +165,103 @@ def test_site_builds_without_warnings(tmp_path: Path) -> None:
     assert "--8&lt;--" not in tour and "--8<--" not in tour
     buffers = (site / "api" / "buffers" / "index.html").read_text(encoding="utf-8")
     assert 'id="replaybuf.buffer.presets.ReplayBuffer"' in buffers
+    # The methods a sampler adds to its buffer are documented with the buffers.
+    for method in ("update_weight", "set_beta", "init_weight", "get_weight"):
+        assert f'id="replaybuf.sampling.prioritized.PrioritizedSampler.{method}"' in buffers
+    # Sphinx roles become links, relative ones included (":meth:`get`" in a method of
+    # ComposedReplayBuffer), or code; none is shown raw on any page.
+    assert 'href="#replaybuf.buffer.composed.ComposedReplayBuffer.get"><code>get()</code></a>' in (
+        buffers
+    )
+    raw = []
+    for page in sorted(site.rglob("*.html")):
+        text = page.read_text(encoding="utf-8")
+        raw += [f"{page.relative_to(site)}: ...{text[m.start() : m.end() + 40]}"
+                for m in RAW_ROLE.finditer(text)]  # fmt: skip
+        raw += [f"{page.relative_to(site)}: a reST '::' before a literal block"
+                for _ in re.finditer(r"\S::</p>", text)]  # fmt: skip
+    assert not raw, "Sphinx markup shown raw on the site:\n" + "\n".join(raw)
+
+
+# -- what the API site renders -----------------------------------------------------------------
+
+# A role as Markdown renders it (":class:<code>X</code>") or left untouched.
+RAW_ROLE = re.compile(r":(?:py:)?(?:class|meth|func|mod|attr|data|exc|obj|const):(?:<code>|`)")
+SECTION = re.compile(r"^(?P<indent>[ \t]*)(?P<name>[A-Z][\w ]*)\n(?P=indent)-{3,}\n", re.M)
+GROUPED = ("Parameters", "Other Parameters", "Attributes")
+
+
+def _rendered_objects() -> Iterator[tuple[str, Any]]:
+    """``(path, object)`` of what the API pages show: each ``:::`` target and, for a
+    class, the methods defined in it."""
+    for page in sorted(API_PAGES.glob("*.md")):
+        for path in re.findall(r"^::: ([\w.]+)", page.read_text(encoding="utf-8"), re.M):
+            module_name, _, attr = path.rpartition(".")
+            try:
+                owner: Any = importlib.import_module(path)
+            except ImportError:
+                try:
+                    owner = getattr(importlib.import_module(module_name), attr)
+                except ImportError:
+                    continue  # an optional extra: its page is checked where it is installed
+                except AttributeError:  # a method: Class.method
+                    cls_module, _, cls_name = module_name.rpartition(".")
+                    owner = getattr(getattr(importlib.import_module(cls_module), cls_name), attr)
+            yield path, owner
+            if inspect.isclass(owner):
+                for name, member in vars(owner).items():
+                    if not name.startswith("_") and inspect.isfunction(member):
+                        yield f"{path}.{name}", member
+
+
+def _items(doc: str) -> Iterator[tuple[str, list[str], str | None]]:
+    """``(section, names, type or None)`` of each item header of the numpy sections
+    in ``GROUPED``."""
+    doc = inspect.cleandoc(doc)
+    heads = list(SECTION.finditer(doc))
+    for k, head in enumerate(heads):
+        if head["name"] not in GROUPED:
+            continue
+        body = doc[head.end() : heads[k + 1].start() if k + 1 < len(heads) else len(doc)]
+        for line in body.splitlines():
+            if not line or line[0].isspace():
+                continue  # a description line, or a blank one
+            names, _, kind = line.partition(" : ") if " : " in line else line.partition(":")
+            yield head["name"], [n.strip() for n in names.split(",")], kind.strip() or None
+
+
+def _signature_facts(obj: Any, section: str) -> dict[str, tuple[str, str]]:
+    """``name -> (annotation, default)`` as griffe reads them for ``section`` of ``obj``."""
+    if section == "Attributes":
+        hints = inspect.get_annotations(obj) if inspect.isclass(obj) else {}
+        fields = getattr(obj, "__dataclass_fields__", {})
+        return {
+            n: (str(a), repr(getattr(fields.get(n), "default", None))) for n, a in hints.items()
+        }
+    try:
+        sig = inspect.signature(obj.__init__ if inspect.isclass(obj) else obj)
+    except (TypeError, ValueError):
+        return {}
+    return {n: (str(p.annotation), repr(p.default)) for n, p in sig.parameters.items()}
+
+
+def test_grouped_parameters_are_typed_right_on_the_api_site() -> None:
+    # griffe gives every name of a parameter group such as "a, b:" the annotation and
+    # default of the first one in the signature, so the site shows b's wrongly; an
+    # attribute group it reads as one name, with no type.
+    wrong = []
+    for path, obj in _rendered_objects():
+        doc = inspect.getdoc(obj) if inspect.isclass(obj) else obj.__doc__
+        for section, names, kind in _items(doc or ""):
+            if len(names) < 2:
+                continue
+            facts = _signature_facts(obj, section)
+            known = [facts[n] for n in names if n in facts]
+            annotations = {a for a, _ in known} if kind is None else set()
+            defaults = {d for _, d in known}
+            if section == "Attributes" or len(annotations) > 1 or len(defaults) > 1:
+                wrong.append(f"{path} ({section}): {', '.join(names)}")
+    assert not wrong, (
+        "grouped names the site would show with wrong or no types (give each its own "
+        "entry):\n" + "\n".join(wrong)
+    )

@@ -184,11 +184,19 @@ class CollectStats:
         Transitions stored in the buffer.
     n_collected_episodes:
         Episodes that ended during the call (and were stored).
-    returns, lens:
-        Return and length of each of those episodes, in the order they ended;
-        an episode that began in an earlier call is counted whole.
-    returns_mean, returns_std, lens_mean, lens_std:
-        Their mean and standard deviation (NaN without episodes).
+    returns:
+        Return of each of those episodes, in the order they ended; an episode
+        that began in an earlier call is counted whole.
+    lens:
+        Length of each of those episodes, in the same order.
+    returns_mean:
+        Mean of ``returns`` (NaN without episodes).
+    returns_std:
+        Standard deviation of ``returns`` (NaN without episodes).
+    lens_mean:
+        Mean of ``lens`` (NaN without episodes).
+    lens_std:
+        Standard deviation of ``lens`` (NaN without episodes).
     collect_time:
         Wall-clock seconds the call took.
     steps_per_s:
@@ -362,8 +370,10 @@ class Collector:
         ----------
         reset_buffer:
             Also empty the buffer.
-        seed, options:
+        seed:
             Passed to the environments' ``reset`` (see :meth:`reset_env`).
+        options:
+            Passed to the environments' ``reset`` too.
         """
         if reset_buffer:
             self.buffer.reset()

@@ -82,8 +82,16 @@ class ComposedReplayBuffer:
         :class:`~replaybuf.sampling.Prioritized`.
     transforms:
         Transform specs applied to sampled batches (:class:`~replaybuf.sampling.Hindsight`).
-    stack_num, ignore_obs_next, save_only_last_obs, sample_avail, random_seed:
-        As for :class:`~replaybuf.ReplayBuffer`.
+    stack_num:
+        Frames stacked in sampled ``obs``/``obs_next``, as for :class:`~replaybuf.ReplayBuffer`.
+    ignore_obs_next:
+        Do not store ``obs_next``; rebuild it from the next transition's ``obs``.
+    save_only_last_obs:
+        Observations arrive already stacked; store only their last frame.
+    sample_avail:
+        With ``stack_num > 1``, sample only transitions with a complete stack.
+    random_seed:
+        Seed of the sampling generators.
     rows_per_lane:
         ``add`` takes one row per lane; default: when there are several lanes.
     cached:

@@ -57,8 +57,16 @@ class BufferConfig:
     ----------
     capacities:
         Capacity of each lane (one lane for a plain buffer).
-    stack_num, ignore_obs_next, save_only_last_obs, sample_avail, random_seed:
-        As for :class:`~replaybuf.ReplayBuffer`.
+    stack_num:
+        Frames stacked in sampled ``obs``/``obs_next`` (1: no stacking).
+    ignore_obs_next:
+        ``obs_next`` is not stored; it is rebuilt from the next transition's ``obs``.
+    save_only_last_obs:
+        Observations arrive stacked; only their last frame is stored.
+    sample_avail:
+        With ``stack_num > 1``, only transitions with a complete stack are sampled.
+    random_seed:
+        Seed of the sampling generators.
     sampler:
         The sampling strategy (:class:`~replaybuf.sampling.Uniform` by default).
     transforms:

@@ -333,7 +333,9 @@ class SegmentTree:
 
         Parameters
         ----------
-        start, end
+        start
+            As in :meth:`reduce`.
+        end
             As in :meth:`reduce`.
 
         Returns

@@ -114,17 +114,27 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
 
     Parameters
     ----------
-    buffer_size, observation_space, action_space, device, n_envs:
+    buffer_size:
         As for SB3's ``ReplayBuffer``: ``buffer_size // n_envs`` rows per
         environment.
+    observation_space:
+        The observations' space, as for SB3's ``ReplayBuffer``.
+    action_space:
+        The actions' space, as for SB3's ``ReplayBuffer``.
+    device:
+        Where sampled tensors go, as for SB3's ``ReplayBuffer``.
+    n_envs:
+        Number of environments (one lane each).
     optimize_memory_usage:
         Store each observation once (replaybuf's ``ignore_obs_next``), the
         true next observation of episode ends aside. Unlike SB3's, this works
         together with ``handle_timeout_termination`` and with ``n_steps``.
     handle_timeout_termination:
         Treat time-limit truncations as non-terminal (``dones`` 0 there).
-    n_steps, gamma:
+    n_steps:
         n-step returns at sample time (``n_steps=1``: plain transitions).
+    gamma:
+        Discount of the n-step returns.
     seed:
         Seed of the buffer's sampling generator (default: drawn from NumPy's
         global generator, which SB3's ``set_random_seed`` seeds).
@@ -474,8 +484,12 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         ``None``: ``beta`` throughout; ``"linear"``: from ``beta`` to 1 over
         training; or a callable of SB3's ``progress_remaining`` (1 -> 0)
         returning beta. :meth:`set_progress` applies it (PrioritizedDQN calls it).
-    n_steps, gamma, seed:
+    n_steps:
         As for :class:`ReplayBuffer` (as are the other arguments).
+    gamma:
+        As for :class:`ReplayBuffer`.
+    seed:
+        As for :class:`ReplayBuffer`.
 
     Examples
     --------

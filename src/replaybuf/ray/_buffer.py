@@ -263,9 +263,13 @@ class DistributedReplayBuffer:
         As for :class:`~replaybuf.VectorReplayBuffer`: the lanes and their size.
     num_shards:
         Number of shard actors (at most ``buffer_num``).
-    prioritized, alpha, beta:
-        Prioritized replay with these exponents (``weight_norm=`` may be
-        given with them, as for :class:`~replaybuf.PrioritizedVectorReplayBuffer`).
+    prioritized:
+        Prioritized replay (``weight_norm=`` may be given too, as for
+        :class:`~replaybuf.PrioritizedVectorReplayBuffer`).
+    alpha:
+        With ``prioritized``: how much priorities count.
+    beta:
+        With ``prioritized``: the importance-sampling exponent.
     checkpoint_dir:
         Folder of :meth:`save` when called without one; a shard that Ray
         restarts loads its file of the checkpoint there.

@@ -61,8 +61,12 @@ class SamplerContext:
     ----------
     backing:
         Where the sampler allocates its state (names under ``sampler/``).
-    lanes, storage, streams:
-        The buffer's lanes, columns and generators (generator 0 is the buffer's own).
+    lanes:
+        The buffer's lanes (episode bookkeeping and pointers).
+    storage:
+        The buffer's columns.
+    streams:
+        The buffer's generators (generator 0 is the buffer's own).
     stack_num:
         Frames per stack.
     save_obs_next:
