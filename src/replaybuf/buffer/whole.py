@@ -16,6 +16,8 @@ from replaybuf.core.lanes import LaneState
 from replaybuf.core.storage import as_leaf
 
 _COLUMNS_OF_A_TRANSITION = ("obs", "act", "rew", "terminated", "truncated", "done")
+# The episode bookkeeping reads these as one array each; obs and act may be nested trees.
+_FLAT_COLUMNS = ("rew", "terminated", "truncated", "done")
 
 
 def batch_columns(batch: Any, rows: int, reserved: Iterable[str]) -> dict[str, Any]:
@@ -67,13 +69,14 @@ def check_batch_columns(tree: Mapping[str, Any], lanes: LaneState) -> None:
 
     Whatever passes, saved and loaded again (file or state dict), gives the
     same state. The flags must be bools of one per slot, ``rew`` floats
-    (shaped like the stored rewards when transitions are stored), ``act`` and
-    ``rew`` plain arrays; when the buffer stores transitions, every column a
-    transition needs must be there. ``done`` is recomputed by
-    :func:`batch_columns`; leaves were checked there (:func:`_tree_of`).
+    (shaped like the stored rewards when transitions are stored), both plain
+    arrays (``obs`` and ``act`` may be nested, as ``add`` stores dict actions);
+    when the buffer stores transitions, every column a transition needs must be
+    there. ``done`` is recomputed by :func:`batch_columns`; leaves were checked
+    there (:func:`_tree_of`).
     """
     rows = lanes.total
-    for key in ("terminated", "truncated", "done", "act", "rew"):
+    for key in _FLAT_COLUMNS:
         if key in tree and not isinstance(tree[key], np.ndarray):
             raise TypeError(f"set_batch(): '{key}' must be an array, got nested data")
     for key in ("terminated", "truncated", "done"):
@@ -98,7 +101,7 @@ def check_batch_columns(tree: Mapping[str, Any], lanes: LaneState) -> None:
                 f"rewards, got {rew.shape}"
             )
     if stored:
-        missing = [k for k in _COLUMNS_OF_A_TRANSITION if k not in tree]
+        missing = [k for k in _COLUMNS_OF_A_TRANSITION if not _has_leaf(tree.get(k))]
         if missing:
             raise ValueError(
                 f"set_batch(): the buffer stores transitions, so the batch needs {missing} "
@@ -170,8 +173,10 @@ def check_columns(tree: Mapping[str, Any], lanes: LaneState) -> None:
     for key in _COLUMNS_OF_A_TRANSITION:
         if key not in tree:
             raise KeyError(f"column '{key}' is missing")
-        if key != "obs" and not isinstance(tree[key], np.ndarray):
-            raise TypeError(f"column '{key}' must be an array")
+        if key in _FLAT_COLUMNS and not isinstance(tree[key], np.ndarray):
+            raise TypeError(f"column '{key}' must be an array, got nested data")
+        if not _has_leaf(tree[key]):
+            raise ValueError(f"column '{key}' is an empty group: the transitions' {key} is missing")
     flags = {k: tree[k] for k in ("terminated", "truncated", "done")}
     for key, column in flags.items():
         if column.dtype != np.bool_:
@@ -186,6 +191,13 @@ def check_columns(tree: Mapping[str, Any], lanes: LaneState) -> None:
     for lo, hi in stored:
         if not np.array_equal(done[lo:hi], term[lo:hi] | trunc[lo:hi]):
             raise ValueError("column 'done' contradicts terminated | truncated")
+
+
+def _has_leaf(node: Any) -> bool:
+    """Whether ``node`` is a column, or a tree holding at least one."""
+    if isinstance(node, Mapping):
+        return any(_has_leaf(v) for v in node.values())
+    return node is not None
 
 
 def check_tree_rows(tree: Mapping[str, Any], rows: int, prefix: str = "") -> None:
