@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import shutil
 import threading
+import weakref
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
@@ -41,7 +42,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from replaybuf.batch import Batch
-from replaybuf.buffer import columnops, filebacked, indexing, reading, whole
+from replaybuf.buffer import columnops, filebacked, indexing, reading, restack, whole
 from replaybuf.buffer.config import BufferConfig, capacity, positive_int
 from replaybuf.buffer.writing import AddResult, EpisodeCacheWriter, LaneWriter
 from replaybuf.core.backing import Backing, make_backing
@@ -119,7 +120,6 @@ class ComposedReplayBuffer:
     config: BufferConfig
     sampler: Sampler
     maxsize: int
-    stack_num: int
 
     def __init__(
         self,
@@ -220,39 +220,23 @@ class ComposedReplayBuffer:
         if config.sample_avail and config.stack_num > 1:
             sampler = StackAvailable(sampler, ctx)
         transforms = [spec.build(ctx) for spec in config.transforms]
-        checks: list[Callable[[Mapping[str, Any]], None]] = [
-            t.check_add for t in transforms if type(t).check_add is not Transform.check_add
-        ]
-        # A sampler that keeps no per-slot state need not hear about writes.
-        listens = type(sampler).on_write is not Sampler.on_write
-        notify = sampler.on_write if listens else None
-        reserved = frozenset(sampler.batch_keys)
-        writer = (
-            EpisodeCacheWriter(
-                config, ctx.storage, ctx.lanes, notify, checks, sampler.on_remove, reserved
-            )
-            if config.cached
-            else LaneWriter(config, ctx.storage, ctx.lanes, notify, checks, reserved)
-        )
-        api: dict[str, Sampler | Transform] = {name: sampler for name in sampler.api}
-        for transform in transforms:
-            api.update((name, transform) for name in transform.api)
         state = self.__dict__
         state.update(
             config=config,
             sampler=sampler,
             maxsize=ctx.lanes.total,
-            stack_num=config.stack_num,
             _ctx=ctx,
             _lanes=ctx.lanes,
             _storage=ctx.storage,
             _streams=ctx.streams,
             _lock=ctx.lock,
             _transforms=transforms,
-            _writer=writer,
-            _api=api,
+            _writer=make_writer(config, ctx, sampler, transforms),
+            _api=api_of(sampler, transforms),
             _settable={n: t for t in transforms for n in t.settable},
             _limiter=RateLimiter.reopened(ctx),
+            # Lane views made from this buffer, kept in step when stack_num changes.
+            _views=weakref.WeakSet(),
         )
 
     def _bind_limiter(self, limiter: RateLimiter | None) -> None:
@@ -271,6 +255,33 @@ class ComposedReplayBuffer:
             )
         limiter._bind(self._ctx)
         self.__dict__["_limiter"] = limiter
+
+    @property
+    def stack_num(self) -> int:
+        """Frames per stack of the ``obs``/``obs_next`` that reads and samples give.
+
+        Settable on a buffer in RAM, as in the reference: ``buf.stack_num = 4``
+        makes every later read stack 4 frames (``sample_avail`` then draws only
+        complete 4-frame stacks), lane views included. The value is checked as
+        the constructor checks it (at most the smallest lane capacity; a HER
+        buffer keeps 1) and a refused one changes nothing. A memory-mapped or
+        shared buffer refuses a change: other handles of its directory read with
+        the value it was made with.
+
+        Examples
+        --------
+        >>> buf = ReplayBuffer(8)
+        >>> for i in range(3):
+        ...     _ = buf.add(Batch(obs=i, act=0, rew=0.0, terminated=False, truncated=False))
+        >>> buf.stack_num = 2
+        >>> buf[2].obs.tolist(), buf.options["stack_num"]
+        ([1, 2], 2)
+        """
+        return self.config.stack_num
+
+    @stack_num.setter
+    def stack_num(self, value: int) -> None:
+        restack.set_stack_num(self, value)
 
     @property
     def rate_limiter(self) -> RateLimiter | None:
@@ -1101,6 +1112,32 @@ class ComposedReplayBuffer:
         return self._lanes.num - 1
 
 
+def make_writer(
+    config: BufferConfig, ctx: SamplerContext, sampler: Sampler, transforms: Sequence[Transform]
+) -> LaneWriter:
+    """The add path of a buffer of ``config`` whose sampler is ``sampler``."""
+    checks: list[Callable[[Mapping[str, Any]], None]] = [
+        t.check_add for t in transforms if type(t).check_add is not Transform.check_add
+    ]
+    # A sampler that keeps no per-slot state need not hear about writes.
+    listens = type(sampler).on_write is not Sampler.on_write
+    notify = sampler.on_write if listens else None
+    reserved = frozenset(sampler.batch_keys)
+    if config.cached:
+        return EpisodeCacheWriter(
+            config, ctx.storage, ctx.lanes, notify, checks, sampler.on_remove, reserved
+        )
+    return LaneWriter(config, ctx.storage, ctx.lanes, notify, checks, reserved)
+
+
+def api_of(sampler: Sampler, transforms: Sequence[Transform]) -> dict[str, Sampler | Transform]:
+    """Who serves each name of the buffer API that samplers and transforms add."""
+    api: dict[str, Sampler | Transform] = {name: sampler for name in sampler.api}
+    for transform in transforms:
+        api.update((name, transform) for name in transform.api)
+    return api
+
+
 def _batch_size(batch_size: Any) -> int | None:
     if type(batch_size) is int:
         return batch_size
@@ -1141,6 +1178,21 @@ class LaneView(ComposedReplayBuffer):
             cached=False,
         )
         self._assemble(config, ctx)
+        owner._views.add(self)
+
+    @property
+    def stack_num(self) -> int:
+        """The owner's ``stack_num`` (set it there: a view follows)."""
+        return self.config.stack_num
+
+    @stack_num.setter
+    def stack_num(self, value: int) -> None:
+        n = positive_int(value, "stack_num")
+        if n != self.config.stack_num:
+            raise ValueError(
+                f"a lane view reads with the stack_num of the buffer that owns its lane "
+                f"({self.config.stack_num}); set stack_num on that buffer instead"
+            )
 
     def _refuse(self, *args: Any, **kwargs: Any) -> Any:
         raise TypeError("a lane view is read-only: add through the buffer that owns the lane")

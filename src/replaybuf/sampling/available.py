@@ -208,12 +208,17 @@ class StackAvailable(Sampler):
         self.inner.on_reset()
 
     def refresh(self) -> None:
+        self.restack()
+        self.inner.refresh()
+
+    def restack(self) -> None:
+        """Mark every stored slot again (after ``set_batch``, loading, or a new
+        ``ctx.stack_num``); the inner sampler's state is left as it is."""
         if self.flags is not None:
             self.flags.clear()
             stored = self.ctx.lanes.stored_in_order()
             if stored.size:
                 self._mark(stored)
-        self.inner.refresh()
 
     def slot_state(self, slots: np.ndarray) -> np.ndarray | None:
         return self.inner.slot_state(slots)
