@@ -232,8 +232,6 @@ def test_copy_flag() -> None:
         (1.5, np.dtype(float)),
         (True, np.dtype(bool)),
         (1 + 2j, np.dtype(complex)),
-        ("ab", np.dtype("<U2")),
-        (b"ab", np.dtype("S2")),
         (np.float32(1.0), np.dtype(np.float32)),
         (np.int8(3), np.dtype(np.int8)),
     ],
@@ -244,6 +242,33 @@ def test_scalars_become_0d_arrays(value: object, dtype: np.dtype) -> None:
         assert b.a.shape == ()
         assert b.a.dtype == dtype
         assert b.a.item() == value
+
+
+@pytest.mark.parametrize("value", ["ab", b"ab", np.str_("ab"), np.bytes_(b"ab")])
+def test_text_scalars_stay_python_strings(value: object) -> None:
+    for b in (Batch(a=value), Batch({"a": value}), Batch(n={"a": value}).n):
+        assert type(b.a) is (str if isinstance(value, str) else bytes)
+        assert b.a == value
+    b = Batch(a=1, s=value)
+    assert b.to_dict(recursive=True)["s"] == value
+    b.s = value
+    assert type(b.s) in (str, bytes)
+
+
+def test_text_arrays_become_object_arrays() -> None:
+    for value in (np.array(["a", "bcd"]), ["a", "bcd"], np.array([b"a", b"bcd"])):
+        b = Batch(a=value)
+        assert b.a.dtype == object and b.a.shape == (2,)
+        assert [type(x) for x in b.a] in ([str, str], [bytes, bytes])
+    assert Batch(a=np.array("xyz")).a == "xyz"  # 0-d: the string itself
+    b = Batch(a=np.array(["a", "b"]))
+    b[0] = Batch(a="a longer string")  # a fixed-width array would have cut it to "a"
+    assert b.a.tolist() == ["a longer string", "b"]
+    b.update(a=np.array(["c", "d"]))
+    assert b.a.dtype == object
+    assert Batch.stack([Batch(t="x"), Batch(t="yyyy")]).t.tolist() == ["x", "yyyy"]
+    assert Batch.stack([Batch(t="x"), Batch(t="yyyy")]).t.dtype == object
+    assert Batch.cat([Batch(t=["x"]), Batch(t=np.array(["yyyy"]))]).t.tolist() == ["x", "yyyy"]
 
 
 def test_value_conversions() -> None:
@@ -414,10 +439,15 @@ def test_len_of_0d_value_names_the_key() -> None:
 def test_shape() -> None:
     assert Batch().shape == []
     assert Batch(a=np.zeros((3, 4)), b=np.zeros((3, 4, 5))).shape == [3, 4]
-    assert Batch(a=np.zeros((3, 4)), b=np.zeros((3, 5))).shape == [3]
+    # the smallest size of every dimension all leaves have: shape[0] == len(batch)
+    assert Batch(a=np.zeros((3, 4)), b=np.zeros((3, 5))).shape == [3, 4]
     assert Batch(a=np.zeros((3, 4)), info=Batch()).shape == [3, 4]
-    assert Batch(a=np.zeros((3, 4)), n=Batch(c=np.zeros((3, 2)))).shape == [3]
-    assert Batch(a=np.zeros(3), b=np.zeros(4)).shape == []
+    assert Batch(a=np.zeros((3, 4)), n=Batch(c=np.zeros((3, 2)))).shape == [3, 2]
+    assert Batch(a=np.zeros(3), b=np.zeros(4)).shape == [3]
+    assert Batch(a=np.zeros((5, 1)), b=np.zeros((2, 7, 3))).shape == [2, 1]
+    b = Batch(a=[[1, 2]], n={"c": np.zeros([3, 2, 1])})
+    assert b.shape == [1, 2] and b.shape[0] == len(b)
+    assert Batch(a=np.zeros((3, 4)), s=np.zeros(())).shape == []
     assert Batch(a=1).shape == []
     assert Batch(a=None).shape == []
     assert isinstance(Batch(a=np.zeros((2, 2))).shape[0], int)
@@ -953,8 +983,20 @@ def test_equality() -> None:
 
 def test_equality_with_torch() -> None:
     torch = pytest.importorskip("torch")
-    assert Batch(a=torch.tensor([1.0, float("nan")])) == Batch(a=np.array([1.0, np.nan]))
+    nan = float("nan")
+    assert Batch(a=torch.tensor([1.0, nan], dtype=torch.float64)) == Batch(a=np.array([1.0, nan]))
     assert Batch(a=torch.tensor([1, 2])) != Batch(a=torch.tensor([1, 3]))
+    # a different dtype is a different leaf, tensor or not
+    assert Batch(b=np.array([4, 5])) != Batch(b=torch.tensor([4.0, 5.0]))
+    assert Batch(b=torch.tensor([4.0, 5.0])) == Batch(b=np.array([4.0, 5.0], dtype=np.float32))
+
+
+def test_equality_needs_equal_dtypes() -> None:
+    assert Batch(a=1) != Batch(a=1.0)
+    assert Batch(a=np.array([1, 2], dtype=np.int32)) != Batch(a=np.array([1, 2]))
+    assert Batch(a=np.zeros(2, dtype=np.float32)) != Batch(a=np.zeros(2))
+    assert Batch(n={"x": [1, 2]}) == Batch(n=Batch(x=np.array([1, 2])))
+    assert Batch(s="ab") == Batch(s="ab") and Batch(s="ab") != Batch(s="abc")
 
 
 # --------------------------------------------------------------------------- nulls

@@ -22,6 +22,7 @@ from replaybuf import (
     PrioritizedReplayBuffer,
     ReplayBuffer,
     VectorReplayBuffer,
+    to_numpy,
 )
 
 
@@ -181,3 +182,74 @@ def _pad(value: Any, rows: int) -> Any:
     out = np.zeros((rows, *value.shape[1:]), dtype=value.dtype)
     out[: len(value)] = value
     return out
+
+
+# -- Batch -----------------------------------------------------------------------------------------
+
+
+def _torch() -> Any:
+    return pytest.importorskip("torch")
+
+
+def test_a_list_of_tensors_becomes_one_tensor() -> None:
+    torch = _torch()
+    b = Batch(a=[torch.ones(3), torch.zeros(3)], n={"t": (torch.ones(2, dtype=torch.int64),)})
+    assert isinstance(b.a, torch.Tensor) and b.a.shape == (2, 3) and b.a.dtype == torch.float32
+    assert isinstance(b.n.t, torch.Tensor) and b.n.t.shape == (1, 2)
+    b.c = [torch.ones(2), torch.ones(2)]
+    assert isinstance(b.c, torch.Tensor)
+    # tensors mixed with numbers NumPy can convert are one array, as in the reference
+    assert Batch(a=[torch.tensor(1.0), 2.0]).a.tolist() == [1.0, 2.0]
+
+
+def test_tensors_that_cannot_become_one_are_refused() -> None:
+    torch = _torch()
+    with pytest.raises(TypeError, match=r"'a'.*different shapes"):
+        Batch(a=[torch.zeros((2, 3)), torch.zeros((3, 3))])
+    with pytest.raises(TypeError, match="'b'"):
+        Batch(b=[1, np.zeros((3, 3)), torch.zeros((3, 3))])
+    with pytest.raises(TypeError):
+        to_numpy([torch.zeros((3, 2)), torch.zeros((3, 3))])
+    assert to_numpy([torch.zeros(2), torch.ones(2)]).tolist() == [[0.0, 0.0], [1.0, 1.0]]
+    # ragged NumPy arrays are kept, one object per item
+    assert Batch(a=[np.zeros((3, 2)), np.zeros((3, 3))]).a.dtype == object
+
+
+def test_assigning_none_clears_rows() -> None:
+    b = Batch(
+        o=np.array([2.0, "st", None], dtype=object),
+        f=np.array([1.0, 2.0, 3.0]),
+        i=np.array([1, 2, 3]),
+        p=Batch(),
+    )
+    b[1] = Batch(o=None, f=None, p=None, missing=None)
+    assert b.o.tolist() == [2.0, None, None]
+    assert np.isnan(b.f[1]) and b.f[[0, 2]].tolist() == [1.0, 3.0]
+    assert "missing" not in b and b.p.is_empty()
+    before = b.copy()
+    with pytest.raises(ValueError, match="'i'"):
+        b[0] = Batch(o=None, i=None)  # an int array cannot hold None: nothing is written
+    assert b == before
+    # emptying a row through assignment reaches object rows too
+    d = Batch(a=[False, True], s=np.array([2.0, "st"], dtype=object), c=np.array([1, 3]))
+    d[-1] = Batch.empty(d[1])
+    assert d.a.tolist() == [False, False] and d.s.tolist() == [2.0, None] and d.c.tolist() == [1, 0]
+
+
+def test_row_assignment_checks_python_objects_before_writing() -> None:
+    b = Batch(a=np.zeros(2), f=np.zeros(2))
+    with pytest.raises(ValueError, match="'f'"):
+        b[0] = Batch(a=1.0, f="not a number")
+    assert b.a.tolist() == [0.0, 0.0]
+
+
+def test_text_leaves_read_back_as_strings() -> None:
+    b = Batch(a=1, b="two", c=np.array([3, 4]))
+    d = b.to_dict(recursive=True)
+    assert d["b"] == "two" and type(d["b"]) is str
+    assert Batch(n=Batch(s="x")).to_dict(recursive=True) == {"n": {"s": "x"}}
+    buf = ReplayBuffer(4)
+    buf.add(_step(0, obs_next="str", info={"s": "abc"}))
+    buf.add(_step(1, obs_next="a longer one", info={"s": "de"}))
+    assert buf.obs_next[:2].tolist() == ["str", "a longer one"]
+    assert buf[:].info.s.tolist() == ["abc", "de"]

@@ -25,7 +25,7 @@ from replaybuf.batch import _convert as _conv
 from replaybuf.batch import _core, _ops, _tree
 from replaybuf.batch._core import (
     _FAST_SCALARS,
-    _OBJ,
+    _LAST_NUMBER_DTYPE,
     BatchBase,
     IndexType,
     _array,
@@ -99,7 +99,7 @@ class Batch(BatchBase):
             for k, v in kwargs.items():
                 t = type(v)
                 if t is _ndarray:
-                    if v.dtype is _OBJ:
+                    if v.dtype.num > _LAST_NUMBER_DTYPE:
                         kwargs[k] = _conv.convert(Batch, k, v, False)
                 elif t in _FAST_SCALARS:
                     kwargs[k] = _array(v)
@@ -154,7 +154,7 @@ class Batch(BatchBase):
         if type(self) is not Batch or key not in _VALID_KEYS:
             _conv.check_keys(type(self), (key,), type(self) is Batch)
         t = type(value)
-        if (t is _ndarray and value.dtype is not _OBJ) or t is Batch:
+        if (t is _ndarray and value.dtype.num <= _LAST_NUMBER_DTYPE) or t is Batch:
             self.__dict__[key] = value
         else:
             self.__dict__[key] = _conv.convert(Batch, key, value, False)
@@ -180,23 +180,25 @@ class Batch(BatchBase):
 
     @property
     def shape(self) -> list[int]:
-        """Leading dimensions common to every leaf (``[]`` for an empty Batch).
+        """The smallest size of each dimension over all leaves, for the dimensions every
+        leaf has (``[]`` for an empty Batch); None and empty Batches are ignored.
+
+        So ``shape[0] == len(self)`` and an index within ``shape`` is valid for every
+        leaf, as in the reference.
 
         Examples
         --------
         >>> Batch(a=np.zeros((3, 4)), b=np.zeros((3, 4, 5))).shape
         [3, 4]
+        >>> Batch(a=np.zeros((3, 4)), b=np.zeros((5, 2))).shape
+        [3, 2]
         """
         shapes: list[tuple[int, ...]] = []
         _conv.leaf_shapes(self.__dict__, shapes)
         if not shapes:
             return []
-        common: list[int] = []
-        for dims in zip(*shapes, strict=False):
-            if any(x != dims[0] for x in dims):
-                break
-            common.append(int(dims[0]))
-        return common
+        # zip stops at the leaf with the fewest dimensions
+        return [int(min(dims)) for dims in zip(*shapes, strict=False)]
 
     def update(self, other: Mapping[str, Any] | Batch | None = None, **kwargs: Any) -> None:
         """Set the keys of ``other`` and ``kwargs`` (values converted, whole keys replaced).
@@ -221,7 +223,17 @@ class Batch(BatchBase):
     __str__ = __repr__
 
     def __eq__(self, other: object) -> bool:
-        """Exact structural equality: same keys everywhere and equal leaves (NaN == NaN)."""
+        """Exact structural equality: same keys everywhere and equal leaves.
+
+        Leaves are equal when they have the same shape, the same dtype and equal
+        values, NaN equal to NaN; a tensor compares as the NumPy array it converts
+        to, so it equals an array of the same dtype and values.
+
+        Examples
+        --------
+        >>> Batch(a=[1, 2]) == Batch(a=(1, 2)), Batch(a=1) == Batch(a=1.0)
+        (True, False)
+        """
         if not isinstance(other, Batch):
             return NotImplemented
         return _tree.tree_equal(self.__dict__, other.__dict__)

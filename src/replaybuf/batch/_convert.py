@@ -20,7 +20,7 @@ import numpy as np
 from replaybuf.batch import _core
 from replaybuf.batch._core import (
     _FAST_SCALARS,
-    _OBJ,
+    _LAST_NUMBER_DTYPE,
     _VALID_KEYS_MAX,
     BatchBase,
     _ndarray,
@@ -33,7 +33,8 @@ if TYPE_CHECKING:
 
 # Assigned, not imported by name, for the faster method calls on it (see ._batch).
 _VALID_KEYS = _core._VALID_KEYS
-_SCALARS = (bool, int, float, complex, str, bytes, np.generic)
+# Numbers become 0-d arrays; text (str, bytes) stays a Python object, as the reference keeps it.
+_SCALARS = (bool, int, float, complex, np.generic)
 
 
 def is_blank(v: Any) -> bool:
@@ -124,6 +125,8 @@ def convert(batch_cls: type[Batch], key: str, value: Any, copy: bool) -> Any:
             if value.ndim >= 1 and len(value) > 0 and all_mappings(value):
                 return batch_cls.stack(list(value))
             return _copy.deepcopy(value) if copy else value
+        if value.dtype.kind in "US":
+            return text_objects(value)
         return value.copy() if copy else value
     if isinstance(value, BatchBase):
         return value.copy(deep=True) if copy else value
@@ -133,12 +136,22 @@ def convert(batch_cls: type[Batch], key: str, value: Any, copy: bool) -> Any:
         return batch_cls._from_dict(convert_mapping(batch_cls, batch_cls, value, copy))
     if value is None:
         return None
+    if isinstance(value, str | bytes):
+        # Immutable: nothing to copy. A NumPy str_/bytes_ becomes the Python value.
+        if isinstance(value, np.generic):
+            return value.item()
+        return value
     if isinstance(value, _SCALARS):
         return np.array(value)
     if isinstance(value, list | tuple):
         if value and all_mappings(value):
             return batch_cls.stack(value)
-        arr = object_rows(value)
+        stacked = stacked_tensors(value, key)
+        if stacked is not None:
+            return stacked
+        arr = object_rows(value, key)
+        if arr.dtype.kind in "US":
+            return text_objects(arr)
         return _copy.deepcopy(arr) if copy and arr.dtype.kind == "O" else arr
     if is_tensor(value):
         return value.clone() if copy else value
@@ -147,11 +160,41 @@ def convert(batch_cls: type[Batch], key: str, value: Any, copy: bool) -> Any:
     return _copy.deepcopy(value) if copy else value
 
 
-def object_rows(value: list[Any] | tuple[Any, ...]) -> np.ndarray:
+def text_objects(arr: np.ndarray) -> Any:
+    """A str/bytes array as an object array of Python strings (a 0-d one as the string).
+
+    Fixed-width text arrays cut longer strings written into them later (row
+    assignment, ``stack``/``cat`` with them): object arrays never do.
+    """
+    out = arr.astype(object)
+    return out.item() if out.ndim == 0 else out
+
+
+def stacked_tensors(value: list[Any] | tuple[Any, ...], key: str) -> Any:
+    """A list of torch tensors as one tensor stacked along a new first axis, as the
+    reference stores it (None when ``value`` is not a non-empty list of tensors only).
+
+    Raises TypeError naming ``key`` when the tensors' shapes differ.
+    """
+    tensor = _torch_tensor_type()
+    if tensor is None or not value or not all(isinstance(v, tensor) for v in value):
+        return None
+    shapes = {tuple(v.shape) for v in value}
+    if len(shapes) > 1:
+        raise TypeError(
+            f"key '{key}': a list of tensors of different shapes {sorted(shapes)} cannot be "
+            "stacked into one tensor; pad them to one shape or store them as separate keys"
+        )
+    return sys.modules["torch"].stack(list(value))
+
+
+def object_rows(value: list[Any] | tuple[Any, ...], key: str | None = None) -> np.ndarray:
     """A list as an array: numeric when NumPy can, else a 1-d object array of its items.
 
     Ragged nested lists and lists of mixed objects become one object entry per
-    item, as the reference stores them.
+    item, as the reference stores them. Torch tensors are never kept inside an
+    object array (nothing could convert or save it): such a list is a TypeError
+    (naming ``key`` when given).
     """
     try:
         arr = np.array(value)
@@ -159,6 +202,13 @@ def object_rows(value: list[Any] | tuple[Any, ...]) -> np.ndarray:
         arr = None
     if arr is not None and arr.dtype.kind != "O":
         return arr
+    tensor = _torch_tensor_type()
+    if tensor is not None and any(isinstance(v, tensor) for v in value):
+        where = "" if key is None else f"key '{key}': "
+        raise TypeError(
+            f"{where}a list that holds torch tensors must become one array or tensor: "
+            "its items have different shapes or mix tensors with other values"
+        )
     rows = np.empty(len(value), dtype=object)
     for i, item in enumerate(value):
         rows[i] = item
@@ -197,7 +247,7 @@ def convert_mapping(
     for k, v in src.items():
         t = type(v)
         if t is _ndarray:
-            out[k] = v if v.dtype is not _OBJ else convert(batch_cls, k, v, False)
+            out[k] = v if v.dtype.num <= _LAST_NUMBER_DTYPE else convert(batch_cls, k, v, False)
         elif t in _FAST_SCALARS:
             out[k] = np.array(v)
         elif t is batch_cls:

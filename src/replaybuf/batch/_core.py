@@ -26,7 +26,10 @@ IndexType = int | slice | EllipsisType | np.ndarray | Sequence[Any] | tuple[Any,
 _B = TypeVar("_B", bound="BatchBase")
 
 _ndarray = np.ndarray
-_OBJ = np.dtype(object)
+# Arrays whose dtype number is above this one (object, bytes, str, and the rare void,
+# datetime and float16 dtypes) take the general conversion path: object arrays of
+# mappings become Batches, text arrays object arrays. One int compare on the hot path.
+_LAST_NUMBER_DTYPE = np.dtype(np.clongdouble).num
 _FAST_SCALARS = frozenset((bool, int, float))
 _array = np.array
 _new = object.__new__

@@ -147,7 +147,7 @@ def _stack_values(batch_cls: type[Batch], path: str, vals: list[Any], axis: int)
     if tensor is not None and all(isinstance(v, tensor) for v in vals):
         return _conv.import_torch().stack(vals, axis)
     try:
-        return np.stack(vals, axis)
+        stacked = np.stack(vals, axis)
     except ValueError as exc:
         shapes = sorted({_conv.shape_of(v) for v in vals})
         if len(shapes) > 1:
@@ -155,6 +155,8 @@ def _stack_values(batch_cls: type[Batch], path: str, vals: list[Any], axis: int)
                 f"Batch.stack: the values of key {path!r} have different shapes {shapes}"
             ) from exc
         raise ValueError(f"Batch.stack failed for key {path!r}: {exc}") from exc
+    # Python strings stack into a fixed-width text array: keep them objects, as on entry.
+    return stacked.astype(object) if stacked.dtype.kind in "US" else stacked
 
 
 def _signature(d: dict[str, Any]) -> dict[str, Any]:
@@ -344,9 +346,10 @@ def _plan(
     tensor = _torch_tensor_type()
     for k, v in vd.items():
         p = path + k
-        if v is None:
-            continue
         tv = td.get(k, _MISSING)
+        if v is None:
+            _plan_none(tv, idx, p, writes)
+            continue
         if isinstance(v, BatchBase):
             if isinstance(tv, BatchBase):
                 _plan(batch_cls, _Level(tv.__dict__, level), v.__dict__, idx, p + ".", writes, sets)
@@ -419,6 +422,38 @@ def _plan(
             )
 
 
+def _plan_none(tv: Any, idx: _RowIndex, path: str, writes: list[tuple[Any, Any]]) -> None:
+    """``None`` assigned to the rows of ``tv``: None in an object array, NaN in a float one.
+
+    So ``b[i] = Batch.empty(b[i])`` clears object rows too. A key the target does
+    not hold (or holds as a placeholder) is left alone: there is nothing to clear.
+    """
+    if tv is _MISSING or _conv.is_blank(tv):
+        return
+    tensor = _torch_tensor_type()
+    fill: Any
+    if isinstance(tv, np.ndarray) and tv.dtype.kind == "O":
+        fill = None
+    elif isinstance(tv, np.ndarray) and tv.dtype.kind in "fc":
+        fill = np.nan
+    elif (
+        tensor is not None
+        and isinstance(tv, tensor)
+        and (tv.is_floating_point() or tv.is_complex())
+    ):
+        fill = float("nan")
+    else:
+        kind = getattr(tv, "dtype", type(tv).__name__)
+        raise ValueError(
+            f"Batch row assignment: the value of key {path!r} is None, which only an object "
+            f"or floating-point array can hold; the key holds {kind} here"
+        )
+    if not tv.shape:
+        raise ValueError(f"Batch row assignment: key {path!r} holds a 0-d value here")
+    idx.slot(tuple(tv.shape), path)  # the index must fit before anything is written
+    writes.append((tv, fill))
+
+
 def _index_repr(idx: _RowIndex) -> str:
     text = repr(idx.index)
     return text if len(text) <= 60 else text[:57] + "..."
@@ -437,8 +472,12 @@ def _alloc_rows(v: Any, shape: tuple[int, ...]) -> Any:
 
 def _cast_for(path: str, v: Any, dtype: np.dtype[Any]) -> Any:
     """Convert ``v`` to ``dtype`` now, so a bad value fails before anything is written."""
-    if getattr(v, "dtype", dtype) == dtype:
-        return v
+    if isinstance(v, np.ndarray | np.generic):
+        if v.dtype == dtype:
+            return v
+    elif dtype.kind == "O":
+        return v  # an object slot takes any Python value (a str) as it is
+    # (not ``getattr(v, "dtype", None) == dtype``: NumPy finds float64 equal to None)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)

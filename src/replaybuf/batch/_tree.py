@@ -53,12 +53,13 @@ def _to_numpy_leaf(v: Any, path: str = "?") -> Any:
 
 
 def leaf_equal(x: Any, y: Any) -> bool:
-    """Equal shapes and values; NaN equals NaN; tensors compare through NumPy."""
+    """Equal shapes, dtypes and values; NaN equals NaN; tensors compare through NumPy."""
     if x is None or y is None:
         return x is None and y is None
     a = np.asarray(_to_numpy_leaf(x))
     b = np.asarray(_to_numpy_leaf(y))
-    if a.shape != b.shape:
+    # A different dtype is a different leaf (1 != 1.0), as in the reference.
+    if a.shape != b.shape or a.dtype != b.dtype:
         return False
     if a.dtype.kind == "O" or b.dtype.kind == "O":
         return all(_object_equal(p, q) for p, q in zip(a.flat, b.flat, strict=True))
