@@ -184,6 +184,35 @@ def _pad(value: Any, rows: int) -> Any:
     return out
 
 
+# -- add path (buffer/writing.py) ---------------------------------------------------------------
+
+
+@pytest.mark.xfail(strict=True, reason="add path: lead")
+def test_one_stacked_row_with_flags_of_shape_1_1() -> None:
+    # Batch.stack([row]) of a row whose flags are (1,) gives flags of shape (1, 1)
+    row = Batch(obs=2, act=2, rew=2.0, terminated=[0], truncated=[1], info={"e": np.zeros([1, 4])})
+    stacked = Batch.stack([row])
+    assert stacked.terminated.shape == (1, 1)
+    buf = ReplayBuffer(10)
+    buf.add(_step(0))
+    ptr, ep_rew, ep_len, ep_start = buf.add(stacked, buffer_ids=[0])
+    assert ptr.tolist() == [1] and ep_len.tolist() == [2] and ep_start.tolist() == [0]
+    assert ep_rew.tolist() == [3.0]
+    assert buf.truncated.shape == (10,) and bool(buf.done[1]) and not buf.terminated[1]
+    assert buf.info.e.shape == (10, 1, 4)
+
+
+@pytest.mark.xfail(strict=True, reason="add path: lead")
+def test_cache_lane_keeps_its_rows_after_the_episode_moves() -> None:
+    buf = CachedReplayBuffer(ReplayBuffer(10), 4, 5)
+    buf.add(Batch(obs=[1], act=[1], rew=[1.0], terminated=[False], truncated=[False]), [1])
+    buf.add(Batch(obs=[2], act=[2], rew=[2.0], terminated=[True], truncated=[False]), [3])
+    # the one-step episode of cache 3 (slot 25) is now in the main lane (slot 0)
+    assert buf.obs[0] == 2
+    assert buf.obs[25] == 2  # the reference's cache lane keeps the row it copied
+    assert sorted(buf.sample_indices(0).tolist()) == [0, 15]  # slot 25 holds nothing
+
+
 # -- Batch -----------------------------------------------------------------------------------------
 
 
