@@ -292,7 +292,12 @@ class BufferMachine(RuleBasedStateMachine):
         np.testing.assert_array_equal(batch.obs_next, np.array(nxt))
         for key in ("act", "rew", "terminated", "truncated", "done"):
             assert batch[key].tolist() == m.column(key, slots), key
-        assert batch.info.u.tolist() == [m.transition(i)["info"]["u"] for i in slots]
+        # info is stacked with obs, frame by frame (as the reference stacks it)
+        info = [
+            [f["u"] for f in m.stacked("info", i, s)] if s > 1 else m.transition(i)["info"]["u"]
+            for i in slots
+        ]
+        assert batch.info.u.tolist() == info
         if self.prioritized:
             p = np.array([m.priority[i] for i in slots])
             if self.weight_norm:

@@ -837,7 +837,8 @@ def test_reset_then_add(kind: str) -> None:
     expect = [0] if not is_vector(kind) else [6, 0]
     assert idx.tolist() == expect and ep_start.tolist() == expect
     assert len(buf) == len(expect)
-    assert buf[:].info.t.tolist() == ([1] if not is_vector(kind) else [101, 1])
+    # info is stacked with obs (stack_num=2); a transition's own value is the last frame
+    assert buf[:].info.t[:, -1].tolist() == ([1] if not is_vector(kind) else [101, 1])
     # Stale rows are not visible through navigation or stacks.
     assert buf.prev(idx).tolist() == expect and buf.next(idx).tolist() == expect
     stack = buf.get(idx, "obs")

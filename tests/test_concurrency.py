@@ -287,7 +287,8 @@ def test_lane_views_taken_before_reset_and_new_keys_stay_true() -> None:
     rows.info.extra = np.array([70, 80])  # a key that appears after the views were taken
     buf.add(rows, buffer_ids=[1, 2])
     buf.add(rows, buffer_ids=[1, 2])
-    assert views[1][:].act.tolist() == [7, 7] and views[2][:].info.extra.tolist() == [80, 80]
+    assert views[1][:].act.tolist() == [7, 7]
+    assert views[2][:].info.extra.tolist() == [[80, 80], [80, 80]]  # stacked with obs
     # Availability follows the owner: stacks of two are complete from the second step on.
     assert views[1].sample_indices(0).tolist() == [1]
     with pytest.raises(TypeError, match="read-only"):

@@ -33,7 +33,10 @@ NESTED_DEFAULTS = ("info", "policy")
 
 
 # What batch_at does for each key of the read plan.
-_TAKE, _GATHER, _DONE, _EMPTY, _OBS, _OBS_NEXT = range(6)
+_TAKE, _GATHER, _DONE, _EMPTY, _OBS, _OBS_NEXT, _PER_FRAME = range(7)
+# Stacked with obs when stack_num > 1, as the reference's reads stack them (its get());
+# the other keys are the sampled transition's own.
+_STACKED_WITH_OBS = ("info", "policy")
 
 
 def read_plan(ctx: SamplerContext) -> list[tuple[str, int, int]]:
@@ -55,6 +58,8 @@ def read_plan(ctx: SamplerContext) -> list[tuple[str, int, int]]:
         elif node is None:
             if key in NESTED_DEFAULTS:
                 plan.append((key, _EMPTY, 0))
+        elif key in _STACKED_WITH_OBS:
+            plan.append((key, _PER_FRAME, 0))
         elif key == "done" and "terminated" in tree and "truncated" in tree:
             # done == terminated | truncated for every stored slot: one random gather
             # fewer (the add path and file loading keep this invariant).
@@ -109,6 +114,10 @@ def batch_at(ctx: SamplerContext, slots: Any, next_slots: np.ndarray | None = No
                 out[key] = gather_rows(tree[key], slots if matrix is None else matrix)
         elif action == _OBS_NEXT:
             out[key] = _obs_next(ctx, slots, next_slots, fused, matrix, out)
+        elif action == _PER_FRAME:
+            if stacked and matrix is None:
+                matrix = stack_slots(ctx, slots, ctx.stack_num)
+            out[key] = gather_rows(tree[key], slots if matrix is None else matrix)
         else:
             out[key] = gather_rows(tree[key], slots)
     return Batch._from_dict(out)
