@@ -127,6 +127,23 @@ def test_memory_mapped_buffer_refuses_a_new_stack_num(tmp_path: Path) -> None:
         buf.close()
 
 
+def test_stacked_reads_stack_info_and_policy_with_obs() -> None:
+    buf = ReplayBuffer(10, stack_num=3)
+    for i in range(5):
+        buf.add(_step(i, done=i == 1, info={"t": i, "n": {"x": 10 * i}}, policy={"p": -i}))
+    got = buf[np.arange(5)]
+    # as the reference's reads do: every key of info and policy, frame by frame
+    assert got.info.t.tolist() == [[0, 0, 0], [0, 0, 1], [2, 2, 2], [2, 2, 3], [2, 3, 4]]
+    assert got.info.n.x[:, -1].tolist() == [0, 10, 20, 30, 40]
+    assert got.policy.p.tolist()[4] == [-2, -3, -4]
+    assert got.act.shape == (5,) and got.rew.shape == (5,)  # the transition's own
+    assert buf[4].info.t.tolist() == [2, 3, 4]
+    assert buf.get(4, "info").t.tolist() == [2, 3, 4]
+    batch, idx = buf.sample(6)
+    assert batch.info.t.shape == (6, 3)
+    np.testing.assert_array_equal(batch.info.t[:, -1], idx)
+
+
 # -- nested columns ----------------------------------------------------------------------------
 
 
@@ -169,10 +186,15 @@ def test_nested_action_survives_pickling_files_and_set_batch(tmp_path: Path) -> 
     full = Batch({k: _pad(v, buf.maxsize) for k, v in rows.items()})
     buf.set_batch(full)
     assert buf[:].act.act_id.tolist() == [7, 7, 7, 7]
-    # the bookkeeping columns stay plain arrays
-    full.rew = {"a": np.zeros(buf.maxsize)}
+    # the bookkeeping columns stay plain arrays, and a nested column holds something
+    bad = full.copy()
+    bad.rew = {"a": np.zeros(buf.maxsize)}
     with pytest.raises(TypeError, match="'rew'"):
-        buf.set_batch(full)
+        buf.set_batch(bad)
+    bad = full.copy()
+    bad.act = {}
+    with pytest.raises(ValueError, match="'act'"):
+        buf.set_batch(bad)
     assert buf[:].act.act_id.tolist() == [7, 7, 7, 7]
 
 
