@@ -209,12 +209,17 @@ class StackAvailable(Sampler):
         self.inner.on_reset()
 
     def refresh(self) -> None:
+        self.restack()
+        self.inner.refresh()
+
+    def restack(self) -> None:
+        """Mark every stored slot again (after ``set_batch``, loading, or a new
+        ``ctx.stack_num``); the inner sampler's state is left as it is."""
         if self.flags is not None:
             self.flags.clear()
             stored = self.ctx.lanes.stored_in_order()
             if stored.size:
                 self._mark(stored)
-        self.inner.refresh()
 
     def write_hook(self) -> tuple[TreeHook | None, Callable[[np.ndarray], None] | None]:
         tree, rest = self.inner.write_hook()
