@@ -2,8 +2,7 @@
 
 Each test states what replaybuf does where Tianshou 2.0.1's test suite found it
 differing: either it now does what the reference does, or it does what the
-README's "Where replaybuf differs" section says. The two ``xfail`` tests are
-add-path behaviour that ``buffer/writing.py`` does not have yet.
+README's "Where replaybuf differs" section says.
 """
 
 from __future__ import annotations
@@ -209,7 +208,6 @@ def _pad(value: Any, rows: int) -> Any:
 # -- add path (buffer/writing.py) ---------------------------------------------------------------
 
 
-@pytest.mark.xfail(strict=True, reason="add path: lead")
 def test_one_stacked_row_with_flags_of_shape_1_1() -> None:
     # Batch.stack([row]) of a row whose flags are (1,) gives flags of shape (1, 1)
     row = Batch(obs=2, act=2, rew=2.0, terminated=[0], truncated=[1], info={"e": np.zeros([1, 4])})
@@ -224,7 +222,6 @@ def test_one_stacked_row_with_flags_of_shape_1_1() -> None:
     assert buf.info.e.shape == (10, 1, 4)
 
 
-@pytest.mark.xfail(strict=True, reason="add path: lead")
 def test_cache_lane_keeps_its_rows_after_the_episode_moves() -> None:
     buf = CachedReplayBuffer(ReplayBuffer(10), 4, 5)
     buf.add(Batch(obs=[1], act=[1], rew=[1.0], terminated=[False], truncated=[False]), [1])

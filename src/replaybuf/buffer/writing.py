@@ -88,10 +88,16 @@ def flag(value: Any, key: str) -> bool:
 
 
 def flags(value: Any, key: str, rows: int) -> np.ndarray:
-    """``rows`` flags as a bool array, or a TypeError/ValueError naming ``key``."""
+    """``rows`` flags as a bool array, or a TypeError/ValueError naming ``key``.
+
+    Flags of shape ``(rows, 1, ..., 1)`` (a stacked row whose flags were
+    ``(1,)``) are one flag per row, as the reference stores them.
+    """
     if type(value) is np.ndarray and value.dtype is _BOOL and value.shape == (rows,):
         return value
     arr = as_leaf(value, key)
+    if arr.ndim > 1 and arr.shape[:1] == (rows,) and all(n == 1 for n in arr.shape[1:]):
+        arr = arr.reshape(rows)
     if arr.shape != (rows,):
         raise ValueError(f"key '{key}' must have shape ({rows},), got {arr.shape}")
     if arr.dtype.kind not in _FLAG_KINDS:
@@ -665,6 +671,7 @@ class EpisodeCacheWriter(LaneWriter):
         lanes.table[lane] = 0
         lanes.returns[lane] = 0.0
         lanes.bump(cache)
-        self.storage.clear_rows(int(lanes.edges[lane]), int(lanes.edges[lane + 1]))
+        # The emptied cache keeps its rows, as the reference's does (they hold nothing
+        # now; the next write of a slot writes or zeroes every column).
         self.remove(cache)
         return dest
