@@ -240,16 +240,16 @@ def test_bad_add_changes_nothing(kind: str, case: str) -> None:
 
 
 BAD_IDS_PLAIN: list[tuple[Any, Any]] = [
-    ([1], ValueError),
+    ([1], IndexError),  # out of range
     ([0, 0], ValueError),
-    ([-1], ValueError),
+    ([-1], IndexError),
     ([0.0], (ValueError, TypeError)),
     ([], ValueError),
     ([[0]], ValueError),
 ]
 BAD_IDS_VECTOR: list[tuple[Any, Any]] = [
-    ([3, 0], ValueError),  # out of range
-    ([-1, 0], ValueError),  # negative
+    ([3, 0], IndexError),  # out of range
+    ([-1, 0], IndexError),  # negative
     ([1, 1], ValueError),  # duplicate
     ([0, 1, 2], IndexError),  # length mismatch with the batch (the spec: IndexError)
     ([0], IndexError),

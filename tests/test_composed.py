@@ -211,7 +211,7 @@ def test_end_episodes_truncates_the_newest_transitions_and_starts_afresh() -> No
     buf.add(_step(0, 3))
     buf.add(_step(1, 3))  # lanes: t = 0, 1 (no episode has ended: ts % 5 == 4 only later)
     before = buf.state_dict()
-    with pytest.raises(ValueError, match="out of range"):
+    with pytest.raises(IndexError, match="out of range"):
         buf.end_episodes([3])
     with pytest.raises(ValueError, match="more than once"):
         buf.end_episodes([1, 1])

@@ -161,7 +161,7 @@ def test_cached_commits_whole_episodes() -> None:
     assert buf.obs[2:5, 0].tolist() == [100, 101, 102]
     assert buf.prev(np.array([2, 3, 4])).tolist() == [2, 2, 3]
     assert buf.next(np.array([0, 1, 2])).tolist() == [1, 1, 3]
-    with pytest.raises(ValueError, match="out of range"):
+    with pytest.raises(IndexError, match="out of range"):
         buf.add(step(0, False), buffer_ids=[2])
     with pytest.raises(TypeError):
         CachedReplayBuffer(buf, 1, 3)  # type: ignore[arg-type]

@@ -335,7 +335,7 @@ def test_add_checks_ids_now_and_a_shard_refusal_names_the_shard() -> None:
     try:
         with pytest.raises(IndexError, match="buffer id 4"):
             buf.add(steps(np.array([0, 4]), 0), buffer_ids=[0, 4])
-        with pytest.raises(ValueError, match="2 rows for 3 buffer ids"):
+        with pytest.raises(IndexError, match="2 rows for 3 buffer ids"):
             buf.add(steps(np.array([0, 1]), 0), buffer_ids=[0, 1, 2])
         with pytest.raises(ValueError, match="repeat"):
             buf.add(steps(np.array([1, 1]), 0), buffer_ids=[1, 1])

@@ -422,6 +422,63 @@ class ComposedReplayBuffer:
                 return self._writer.add(data, buffer_ids)
         return self._limited(limiter, "insert", self._writer.add, (data, buffer_ids), timeout)
 
+    def extend(
+        self,
+        batch: Batch | Mapping[str, Any],
+        buffer_id: int = 0,
+        *,
+        timeout: float | None = None,
+    ) -> AddResult:
+        """Add many consecutive transitions of one lane in one call.
+
+        Row ``r`` of every value is the lane's ``r``-th next step, so the
+        values have a leading dimension of the number of steps (``obs`` of
+        shape ``(n, *obs_shape)``, flags and rewards of shape ``(n,)``).
+        Episode ends inside are honoured exactly as ``n`` calls of ``add``
+        would honour them, and the result is what those calls return, one
+        entry per row. The whole batch is checked first (a refused call
+        changes nothing); each column is then copied once. More rows than
+        the lane holds keep only the newest, as adding them one by one would.
+
+        Parameters
+        ----------
+        batch:
+            A Batch or dict of stacked steps, with the keys ``add`` takes.
+        buffer_id:
+            The lane the steps belong to (0 for a one-lane buffer; a cache
+            id for a cached buffer).
+        timeout:
+            With a rate limiter: seconds to wait for it at most (None: as long
+            as it takes), then TimeoutError, with nothing added.
+
+        Returns
+        -------
+        (index, ep_rew, ep_len, ep_start):
+            Per row, as ``add`` returns them.
+
+        Examples
+        --------
+        >>> buf = ReplayBuffer(8)
+        >>> steps = Batch(obs=np.arange(5), act=np.zeros(5, int), rew=np.ones(5),
+        ...               terminated=[False, False, True, False, False],
+        ...               truncated=np.zeros(5, bool))
+        >>> idx, ep_rew, ep_len, _ = buf.extend(steps)
+        >>> idx.tolist(), ep_rew.tolist(), ep_len.tolist()
+        ([0, 1, 2, 3, 4], [0.0, 0.0, 3.0, 0.0, 0.0], [0, 0, 3, 0, 0])
+        """
+        kind = type(batch)
+        if kind is dict or isinstance(batch, Mapping):
+            data: Mapping[str, Any] = batch  # type: ignore[assignment]
+        elif isinstance(batch, Batch):
+            data = batch.__dict__
+        else:
+            raise TypeError(f"extend() takes a Batch or a dict, got {type(batch).__name__}")
+        limiter = self._limiter
+        if limiter is None and timeout is None:
+            with self._lock:
+                return self._writer.extend(data, buffer_id)
+        return self._limited(limiter, "insert", self._writer.extend, (data, buffer_id), timeout)
+
     def _limited(
         self,
         limiter: RateLimiter | None,

@@ -57,6 +57,10 @@ class JournaledWriter:
         journal.done()  # the add is whole
         return result
 
+    def extend(self, data: Mapping[str, Any], lane: Any) -> AddResult:
+        with self.journal.operation():
+            return self.inner.extend(data, lane)
+
     def end_episodes(self, buffer_ids: Any) -> Any:
         with self.journal.operation():
             return self.inner.end_episodes(buffer_ids)

@@ -39,7 +39,7 @@ from replaybuf.core.commit import Descriptor, TreeHook, describe
 from replaybuf.core.journal import Journal
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.lazy import kernels
-from replaybuf.core.storage import ColumnStorage, as_leaf
+from replaybuf.core.storage import ColumnStorage, WritePlan, as_leaf
 
 AddResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -122,7 +122,11 @@ def last_frame(value: Any, key: str, stacked: bool) -> Any:
 def _leading_dim(value: Any, key: str) -> int:
     shape = np.shape(value) if not isinstance(value, Batch) else (len(value),)
     if len(shape) == 0:
-        raise ValueError(f"key '{key}' needs a leading batch dimension when buffer_ids is given")
+        raise ValueError(
+            f"key '{key}' holds one value, but this call takes rows (one per lane named by "
+            "buffer_ids, every lane when there are none, or one per step for extend): give "
+            f"'{key}' and every other key a leading dimension"
+        )
     return int(shape[0])
 
 
@@ -389,7 +393,7 @@ class LaneWriter:
         ids = given.astype(np.int64)
         status = kernels().check_lane_ids(ids, num) if ids.size else 0
         if status == 1:
-            raise ValueError(f"buffer_ids {given.tolist()} out of range [0, {num})")
+            raise IndexError(f"buffer_ids {given.tolist()} out of range [0, {num})")
         if status == 2:
             raise ValueError(f"buffer_ids {given.tolist()} name {what} more than once")
         return ids
@@ -427,13 +431,17 @@ class LaneWriter:
                 lanes = lanes.astype(np.int64)
             if lanes.size == 0:
                 raise ValueError("buffer_ids is empty: nothing to add")
-            if num == 1 and not (lanes.size == 1 and lanes[0] == 0):
+            if num == 1 and lanes.size == 1 and lanes[0] != 0:
+                raise IndexError(
+                    f"a buffer with one lane takes buffer_ids None or [0], got {buffer_ids!r}"
+                )
+            if num == 1 and lanes.size != 1:
                 raise ValueError(
                     f"a buffer with one lane takes buffer_ids None or [0], got {buffer_ids!r}"
                 )
             status = kernels().check_lane_ids(lanes, num)
             if status == 1:
-                raise ValueError(f"buffer_ids {lanes.tolist()} out of range [0, {num})")
+                raise IndexError(f"buffer_ids {lanes.tolist()} out of range [0, {num})")
             if status == 2:
                 raise ValueError(f"buffer_ids {lanes.tolist()} name a lane more than once")
         rew = data["rew"]
@@ -445,8 +453,8 @@ class LaneWriter:
             )
         return lanes
 
-    def _add_rows(self, data: Mapping[str, Any], lanes: np.ndarray) -> AddResult:
-        rows = lanes.shape[0]
+    def _prepare_rows(self, data: Mapping[str, Any], rows: int) -> _Rows:
+        """Check ``rows`` stacked steps whole (the planning path): nothing changes here."""
         prepared = _nested_rows(data)
         term = flags(prepared["terminated"], "terminated", rows)
         trunc = flags(prepared["truncated"], "truncated", rows)
@@ -460,13 +468,66 @@ class LaneWriter:
         steps = _reward_steps(rew)
         self._check_reserved(prepared)
         plan = self.storage.plan(prepared, rows)
-        self.lanes.set_reward_shape(rew.shape[1:])
+        return _Rows(prepared, term, trunc, rew.shape[1:], steps, plan)
+
+    def _add_rows(self, data: Mapping[str, Any], lanes: np.ndarray) -> AddResult:
+        p = self._prepare_rows(data, lanes.shape[0])
+        term, trunc, steps, plan = p.term, p.trunc, p.steps, p.plan
+        self.lanes.set_reward_shape(p.rew_shape)
         slots, ret, ep_len, ep_start = self.commit(lanes, term, trunc, steps, True)
         self.storage.write(plan, slots)
         if self.notify is not None:
             self.notify(slots)
         self._learn(self._rows, data, (lanes,))
         return slots, ret, ep_len, ep_start
+
+    # -- many steps of one lane -----------------------------------------------------------------
+
+    def extend(self, data: Mapping[str, Any], lane: Any) -> AddResult:
+        """Consecutive steps of lane ``lane``: row ``r`` of every value is step ``r``.
+
+        Episode ends inside are honoured (each row is booked as ``add`` books
+        it) and the results are ``add``'s, one entry per row. The rows are
+        checked whole first; then each column is written in one copy per
+        contiguous run of slots (one run, or two when the lane wraps round).
+        """
+        if not self.lanes.total:
+            raise ValueError("this buffer has size 0: it cannot hold a transition")
+        if self.checks:
+            for check in self.checks:
+                check(data)
+        j = self._lane(lane, self.lanes.num)
+        rows = _step_count(data)
+        if rows == 0:
+            return _nothing()
+        p = self._prepare_rows(data, rows)
+        return self._extend(p, j, rows)
+
+    def _extend(self, p: _Rows, j: int, rows: int) -> AddResult:
+        """Write checked rows ``p`` to the end of lane ``j`` (see :meth:`extend`)."""
+        plan = p.plan
+        self.lanes.set_reward_shape(p.rew_shape)
+        cap = int(self.lanes.capacity[j])
+        slots, ret, ep_len, ep_start = self.commit(
+            np.full(rows, j, dtype=np.int64), p.term, p.trunc, p.steps, True
+        )
+        # Rows beyond the lane's capacity are overwritten by later ones: write the last cap.
+        first = max(rows - cap, 0)
+        runs = [(a, b, row + first) for a, b, row in _runs(slots[first:])]
+        self.storage.write_runs(plan, runs)
+        if self.notify is not None:
+            self.notify(slots[first:])
+        return slots, ret, ep_len, ep_start
+
+    @staticmethod
+    def _lane(lane: Any, num: int) -> int:
+        """``lane`` as an id in ``[0, num)``, or a TypeError/ValueError saying what it was."""
+        if isinstance(lane, bool) or not isinstance(lane, int | np.integer):
+            raise TypeError(f"buffer_id must be an int, got {type(lane).__name__}")
+        j = int(lane)
+        if not 0 <= j < num:
+            raise IndexError(f"buffer_id {j} out of range [0, {num})")
+        return j
 
     # -- the commit step ------------------------------------------------------------------------
 
@@ -554,6 +615,64 @@ class LaneWriter:
             prepared.pop("obs_next", None)
 
 
+class _Rows:
+    """Stacked steps checked by the planning path, ready to commit and write."""
+
+    __slots__ = ("plan", "prepared", "rew_shape", "steps", "term", "trunc")
+
+    def __init__(
+        self,
+        prepared: dict[str, Any],
+        term: np.ndarray,
+        trunc: np.ndarray,
+        rew_shape: tuple[int, ...],
+        steps: np.ndarray,
+        plan: WritePlan,
+    ) -> None:
+        self.prepared, self.term, self.trunc = prepared, term, trunc
+        self.rew_shape, self.steps, self.plan = rew_shape, steps, plan
+
+
+def _step_count(data: Mapping[str, Any]) -> int:
+    """The number of stacked steps in ``data`` (its rewards' leading dimension)."""
+    _require(data)
+    rew = data["rew"]
+    return rew.shape[0] if type(rew) is np.ndarray and rew.ndim else _leading_dim(rew, "rew")
+
+
+def _rows_of(data: Mapping[str, Any], start: int, stop: int) -> dict[str, Any]:
+    """Rows ``start:stop`` of every value of ``data`` (stacked steps; nested data too)."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, Batch):
+            out[key] = value[start:stop]
+        elif isinstance(value, Mapping):
+            out[key] = _rows_of(value, start, stop)
+        elif _dict_rows(value):
+            out[key] = list(value)[start:stop]
+        else:
+            out[key] = np.asarray(value)[start:stop] if not isinstance(value, np.ndarray) else (
+                value[start:stop]
+            )
+    return out
+
+
+def _nothing() -> AddResult:
+    empty = np.zeros(0, dtype=np.int64)
+    return empty, np.zeros(0), empty.copy(), empty.copy()
+
+
+def _runs(slots: np.ndarray) -> list[tuple[int, int, int]]:
+    """``slots`` (consecutive in one lane, maybe wrapping round) as ``(start, stop, row)``
+    runs: slots ``start:stop`` take the rows from ``row`` on."""
+    if slots.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(slots) != 1) + 1
+    starts = [0, *breaks.tolist()]
+    stops = [*breaks.tolist(), int(slots.size)]
+    return [(int(slots[a]), int(slots[b - 1]) + 1, a) for a, b in zip(starts, stops, strict=True)]
+
+
 def _nested_rows(data: Mapping[str, Any]) -> dict[str, Any]:
     """``data`` as a dict in which rows of dicts (``info`` as a list or object array of
     dicts, as the spec writes it) are nested data, as a Batch made of ``data`` holds them."""
@@ -620,7 +739,7 @@ class EpisodeCacheWriter(LaneWriter):
                     f"buffer_ids must be a non-empty 1-d sequence of ints: {buffer_ids!r}"
                 )
             if given.min() < 0 or given.max() >= num:
-                raise ValueError(f"buffer_ids {given.tolist()} out of range [0, {num})")
+                raise IndexError(f"buffer_ids {given.tolist()} out of range [0, {num})")
             caches = given.astype(np.int64)
             if kernels().check_lane_ids(caches, num) != 0:
                 raise ValueError(f"buffer_ids {given.tolist()} name a cache more than once")
@@ -642,6 +761,32 @@ class EpisodeCacheWriter(LaneWriter):
             idx[row] = moved[-1] if moved.size else -1
             ep_start[row] = moved[0] if moved.size else -1
         return idx, ep_rew, ep_len, ep_start
+
+    def extend(self, data: Mapping[str, Any], lane: Any) -> AddResult:
+        """Steps of cache ``lane``: each episode that ends inside is committed to lane 0,
+        and its rows report the committed slots, as ``add`` reports them."""
+        cache = self._lane(lane, self.caches)
+        rows = _step_count(data)
+        if rows == 0:
+            return _nothing()
+        p = self._prepare_rows(data, rows)  # the whole batch, checked before any write
+        done = p.prepared["done"]
+        ends = [int(i) + 1 for i in np.flatnonzero(done)]
+        if not ends or ends[-1] != rows:
+            ends.append(rows)
+        parts: list[AddResult] = []
+        start = 0
+        for stop in ends:
+            piece = self._prepare_rows(_rows_of(data, start, stop), stop - start)
+            idx, ep_rew, ep_len, ep_start = self._extend(piece, cache + 1, stop - start)
+            if done[stop - 1]:
+                moved = self._commit_episode(cache + 1)
+                idx[-1] = moved[-1] if moved.size else -1
+                ep_start[-1] = moved[0] if moved.size else -1
+            parts.append((idx, ep_rew, ep_len, ep_start))
+            start = stop
+        joined = [np.concatenate([part[k] for part in parts]) for k in range(4)]
+        return joined[0], joined[1], joined[2], joined[3]
 
     def end_episodes(self, buffer_ids: Any) -> np.ndarray:
         """As for any lanes, on cache ids; an ended cache episode is committed to lane 0.

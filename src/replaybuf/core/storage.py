@@ -291,6 +291,16 @@ class ColumnStorage:
 
     def write(self, plan: WritePlan, slots: Any) -> None:
         """Carry out a plan at ``slots`` (an int, or an index array of ``rows`` slots)."""
+        self._attach_new(plan)
+        for target, value in plan.assign:
+            column = target.array if type(target) is NewColumn else target
+            column[slots] = value  # type: ignore[index]
+        if plan.untouched:
+            for column in plan.untouched:
+                column[slots] = None if column.dtype.kind == "O" else 0
+
+    def _attach_new(self, plan: WritePlan) -> None:
+        """Put the columns a plan described (allocated by then) into the tree."""
         if plan.new_columns:
             for parent, key, node in plan.new_columns:
                 if isinstance(node, NewColumn):
@@ -301,12 +311,21 @@ class ColumnStorage:
                 else:
                     parent[key] = node
             self._schema_changed()
+
+    def write_runs(self, plan: WritePlan, runs: list[tuple[int, int, int]]) -> None:
+        """Carry out a plan of stacked rows over contiguous runs of slots: slots
+        ``start:stop`` take the rows from ``row`` on, for each ``(start, stop, row)``
+        (rows in no run are not written). One copy per column and run."""
+        self._attach_new(plan)
         for target, value in plan.assign:
             column = target.array if type(target) is NewColumn else target
-            column[slots] = value  # type: ignore[index]
+            for start, stop, row in runs:
+                column[start:stop] = value[row : row + stop - start]  # type: ignore[index]
         if plan.untouched:
             for column in plan.untouched:
-                column[slots] = None if column.dtype.kind == "O" else 0
+                fill = None if column.dtype.kind == "O" else 0
+                for start, stop, _ in runs:
+                    column[start:stop] = fill
 
     def add_column(self, key: str, row_shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
         """Allocate a new top-level column of zeros (strings go to an object column)."""

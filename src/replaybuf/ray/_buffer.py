@@ -712,7 +712,7 @@ class DistributedReplayBuffer:
             if np.unique(ids).size != ids.size:
                 raise ValueError(f"buffer_ids must not repeat a lane, got {ids.tolist()}")
         if rows is not None and rows != ids.size:
-            raise ValueError(f"the batch has {rows} rows for {ids.size} buffer ids")
+            raise IndexError(f"the batch has {rows} rows for {ids.size} buffer ids")
         return ids
 
     def add(
