@@ -422,6 +422,21 @@ class ComposedReplayBuffer:
                 return self._writer.add(data, buffer_ids)
         return self._limited(limiter, "insert", self._writer.add, (data, buffer_ids), timeout)
 
+    def _add_arranged(
+        self, keys: tuple[str, ...], lanes: np.ndarray, args: tuple[Any, ...]
+    ) -> np.ndarray:
+        """``add`` of the dict ``keys`` and ``args`` stand for, giving the slots written (see
+        :meth:`~replaybuf.buffer.writing.LaneWriter.add_arranged`): for adapters that hand
+        the same arrays over every step (``replaybuf.sb3``); read the slots before the next
+        call, which may reuse their array."""
+        if self._limiter is not None or self.config.cached:
+            values = iter(args[3:])
+            steps = {"terminated": args[0], "truncated": args[1], "rew": args[2]}
+            data = {k: steps[k] if k in steps else next(values) for k in keys}
+            return self.add(data, lanes)[0]
+        with self._lock:
+            return self._writer.add_arranged(keys, lanes, args)
+
     def extend(
         self,
         batch: Batch | Mapping[str, Any],

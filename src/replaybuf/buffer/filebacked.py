@@ -57,6 +57,16 @@ class JournaledWriter:
         journal.done()  # the add is whole
         return result
 
+    def add_arranged(self, keys: tuple[str, ...], lanes: Any, args: tuple[Any, ...]) -> Any:
+        journal = self.journal
+        try:
+            result = self.inner.add_arranged(keys, lanes, args)
+        except BaseException:
+            journal.abort()
+            raise
+        journal.done()
+        return result
+
     def extend(self, data: Mapping[str, Any], lane: Any) -> AddResult:
         with self.journal.operation():
             return self.inner.extend(data, lane)

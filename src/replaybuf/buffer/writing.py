@@ -223,6 +223,8 @@ class LaneWriter:
         self._rows: dict[Any, Any] = {}
         self._version = -1
         self._base: Descriptor | None = None
+        # Output arrays add_arranged reuses, by row count.
+        self._scratch: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # The undo journal of a buffer whose arrays outlive its process (None in RAM).
         self.journal: Journal | None = None
 
@@ -314,6 +316,46 @@ class LaneWriter:
         if self.notify is not None:
             self.notify(slots)
         return slots, ret, out[1], out[2]
+
+    def add_arranged(
+        self, keys: tuple[str, ...], lanes: np.ndarray, args: tuple[Any, ...]
+    ) -> np.ndarray:
+        """One row per lane ``lanes[r]``, its values already in the compiled commit's order;
+        the slots written (an array this writer reuses: read it before the next call).
+
+        For callers that build the same arrays every step (the SB3 adapter):
+        ``args`` is ``(terminated, truncated, rew, *values)``, the values being
+        those of ``keys`` (the input's keys, in order) but the step keys. The
+        compiled commit takes them as they are once the layout of ``keys`` is
+        compiled; until then, and whenever it refuses them, they go to
+        :meth:`add` as the dict they stand for, which checks and explains.
+        """
+        layout = self._rows.get(keys) if self._version == self.storage.version else None
+        if layout is not None and layout.ready and not self.checks:
+            desc = layout.desc
+            if desc is None or desc.epoch != self.backing.array_epoch:
+                desc = self._describe(layout)
+            rows = lanes.shape[0]
+            scratch = self._scratch.get(rows)
+            if scratch is None:
+                scratch = self._scratch[rows] = (_empty((3, rows), _INT64), _empty(rows, _F64))
+            out, ret = scratch
+            try:
+                status = layout.entry(desc.array, out, ret, lanes, *args)
+            except (TypeError, OverflowError):
+                status = -1
+            if status == 0:
+                slots = out[0]
+                if self.notify is not None:
+                    self.notify(slots.copy())
+                return slots
+            if status == GROW:
+                self._grow(rows)
+                return self.add_arranged(keys, lanes, args)
+        values = iter(args[3:])
+        steps = {"terminated": args[0], "truncated": args[1], "rew": args[2]}
+        data = {k: steps[k] if k in steps else next(values) for k in keys}
+        return self.add(data, lanes)[0]
 
     def _describe(self, layout: Layout) -> Descriptor:
         step = [self.storage.tree[k] for k in _STEP_COLUMNS]

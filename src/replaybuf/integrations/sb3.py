@@ -188,9 +188,25 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
         if seed is None:
             seed = int(np.random.randint(2**31 - 1))
         self._buffer = self._make_buffer(self.buffer_size * n_envs, n_envs, seed)
-        self._pending: Obs | None = None  # each lane's newest next_obs
+        # The bytes of each lane's newest next_obs (see _obs_key; None before the first add).
+        self._pending_key: Any = None
         self._final_obs: dict[int, Obs] = {}  # slot -> true next obs of an episode end
-        self._lanes = np.arange(n_envs)
+        self._lanes = np.arange(n_envs, dtype=np.int64)
+        # The shapes add() takes as they are; flags of a step without time-limit ends.
+        self._act_shape = (n_envs, self.action_dim)
+        self._act_size = n_envs * self.action_dim
+        self._lanes_1d = (n_envs,)
+        self._no_trunc = np.zeros(n_envs, dtype=bool)
+        # Array observations that go to the buffer as they are (None: Dict observations).
+        self._obs_dtype = (
+            None
+            if isinstance(observation_space, spaces.Dict)
+            else (np.dtype(observation_space.dtype))
+        )
+        self._obs_rows_shape = None if self._obs_dtype is None else (n_envs, *self.obs_shape)
+        self._keys: tuple[str, ...] = ("obs", "act", "rew", "terminated", "truncated")
+        if not self.optimize_memory_usage:
+            self._keys += ("obs_next",)
 
     # -- construction -----------------------------------------------------------------------
 
@@ -222,7 +238,7 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
     def reset(self) -> None:
         """Forget every transition."""
         self._buffer.reset()
-        self._pending = None
+        self._pending_key = None
         self._final_obs.clear()
         self.pos = 0
         self.full = False
@@ -230,10 +246,14 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
     # -- adding -------------------------------------------------------------------------------
 
     def _obs_rows(self, obs: Any, name: str) -> Obs:
-        """``obs`` as ``(n_envs, *obs_shape)`` rows of the space's dtype (a copy)."""
+        """``obs`` as ``(n_envs, *obs_shape)`` rows of the space's dtype (``obs`` itself when
+        it is that already: the buffer copies what it stores)."""
         shape = (self.n_envs, *self.obs_shape)
+        dtype = self.observation_space.dtype
+        if type(obs) is np.ndarray and obs.dtype == dtype and obs.shape == shape:
+            return obs
         try:
-            return np.array(obs, dtype=self.observation_space.dtype).reshape(shape)
+            return np.asarray(obs, dtype=dtype).reshape(shape)
         except ValueError:
             raise ValueError(
                 f"{name} must hold {self.n_envs} observation(s) of shape {self.obs_shape}, "
@@ -254,57 +274,104 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
         ``next_obs[i]`` is the true next observation (SB3 puts
         ``infos[i]["terminal_observation"]`` there at an episode end), and
         ``infos[i]["TimeLimit.truncated"]`` marks a time-limit truncation.
+        Arrays of the spaces' dtypes and shapes go to the buffer's compiled
+        commit as SB3 hands them over (others are converted first).
         """
         n = self.n_envs
-        rows = self._obs_rows(obs, "obs")
-        nxt = self._obs_rows(next_obs, "next_obs")
-        try:
-            act = np.array(action, dtype=self._act_dtype).reshape(n, self.action_dim)
-        except ValueError:
-            raise ValueError(
-                f"action must hold {n} action(s) of {self.action_dim} value(s), "
-                f"got shape {np.shape(action)}"
-            ) from None
-        rew = np.asarray(reward, dtype=np.float32).reshape(-1)
-        ended = np.asarray(done).reshape(-1).astype(bool)
-        if rew.shape != (n,) or ended.shape != (n,) or len(infos) != n:
+        rows, nxt = obs, next_obs
+        if not (
+            type(obs) is np.ndarray
+            and obs.dtype is self._obs_dtype
+            and obs.shape == self._obs_rows_shape
+        ):
+            rows = self._obs_rows(obs, "obs")
+        if not (
+            type(nxt) is np.ndarray
+            and nxt.dtype is self._obs_dtype
+            and nxt.shape == self._obs_rows_shape
+        ):
+            nxt = self._obs_rows(next_obs, "next_obs")
+        act = self._actions(action)
+        if type(reward) is np.ndarray and reward.dtype is _F32 and reward.shape == self._lanes_1d:
+            rew = reward
+        else:
+            rew = np.asarray(reward, dtype=np.float32).reshape(-1)
+        if type(done) is np.ndarray and done.dtype is _BOOL and done.shape == self._lanes_1d:
+            ended = done
+        else:
+            ended = np.asarray(done).reshape(-1).astype(bool)
+        if rew.shape != self._lanes_1d or ended.shape != self._lanes_1d or len(infos) != n:
             raise ValueError(
                 f"reward, done and infos must have one entry per environment ({n}), got "
                 f"{rew.size}, {ended.size} and {len(infos)}"
             )
+        term, trunc = ended, self._no_trunc
         if self.handle_timeout_termination:
-            timeout = np.array([bool(info.get("TimeLimit.truncated", False)) for info in infos])
+            timeouts = [i for i, info in enumerate(infos) if info.get("TimeLimit.truncated")]
+            if timeouts:
+                term, trunc = ended.copy(), np.zeros(n, dtype=bool)
+                term[timeouts] = False
+                trunc[timeouts] = True
+        if self._obs_dtype is None:  # Dict observations: a key is a tuple of bytes
+            key, start = self._obs_key(nxt), self._obs_key(rows)
         else:
-            timeout = np.zeros(n, dtype=bool)
-        self._cut_reset_lanes(rows)
-        ptr = self._buffer.add(
-            {
-                "obs": rows,
-                "act": act,
-                "rew": rew,
-                "terminated": ended & ~timeout,
-                "truncated": timeout,
-                **({} if self.optimize_memory_usage else {"obs_next": nxt}),
-            },
-            buffer_ids=self._lanes,
-        )[0]
+            key, start = nxt.tobytes(), rows.tobytes()
+        if start != self._pending_key and self._pending_key is not None:
+            self._cut_reset_lanes(rows)
+        if self.optimize_memory_usage:
+            args: tuple[Any, ...] = (term, trunc, rew, rows, act)
+        else:
+            args = (term, trunc, rew, rows, act, nxt)
+        ptr = self._buffer._add_arranged(self._keys, self._lanes, args)
         if self.optimize_memory_usage:
             final = self._final_obs
             if final:
                 for slot in ptr.tolist():
                     final.pop(slot, None)
-            for i in np.flatnonzero(ended | timeout).tolist():
+            for i in np.flatnonzero(term | trunc).tolist():
                 final[int(ptr[i])] = _row(nxt, i)
-        self._pending = nxt
+        self._pending_key = key  # bytes: our own copy, whatever the caller does with nxt
         self.pos += 1
         if self.pos == self.buffer_size:
             self.full = True
             self.pos = 0
 
+    def _actions(self, action: Any) -> np.ndarray:
+        """``action`` as ``(n_envs, action_dim)`` of the action dtype (a view when it is)."""
+        if type(action) is np.ndarray and action.dtype == self._act_dtype:
+            if action.shape == self._act_shape:
+                return action
+            if action.size == self._act_size:
+                return action.reshape(self._act_shape)
+        try:
+            return np.asarray(action, dtype=self._act_dtype).reshape(self._act_shape)
+        except ValueError:
+            raise ValueError(
+                f"action must hold {self.n_envs} action(s) of {self.action_dim} value(s), "
+                f"got shape {np.shape(action)}"
+            ) from None
+
+    def _obs_key(self, obs: Obs) -> bytes:
+        """The bytes of ``obs``: what tells whether a row starts where its lane stopped."""
+        assert isinstance(obs, np.ndarray)
+        return obs.tobytes()
+
+    @property
+    def _pending(self) -> Obs | None:
+        """Each lane's newest ``next_obs`` (None before the first add)."""
+        key = self._pending_key
+        if key is None:
+            return None
+        return self._obs_of(key)
+
+    def _obs_of(self, key: bytes) -> Obs:
+        shape = (self.n_envs, *self.obs_shape)
+        return np.frombuffer(key, dtype=self.observation_space.dtype).reshape(shape)
+
     def _cut_reset_lanes(self, rows: Obs) -> None:
         """End the episodes of lanes whose new row does not start from their last next_obs."""
         pending = self._pending
-        if pending is None or _same_bytes(pending, rows):  # the usual step: nothing to check
+        if pending is None:
             return
         moved = ~_same_rows(pending, rows)
         if not moved.any():
@@ -445,6 +512,21 @@ class DictReplayBuffer(ReplayBuffer):
                 "use replaybuf.sb3.ReplayBuffer"
             )
 
+    def _obs_key(self, obs: Obs) -> Any:
+        assert isinstance(obs, dict)
+        return tuple(obs[k].tobytes() for k in self.observation_space.spaces)
+
+    def _shapes(self) -> dict[str, tuple[int, ...]]:
+        return self.obs_shape  # type: ignore[return-value]  # SB3 keeps a dict for Dict spaces
+
+    def _obs_of(self, key: Any) -> Obs:
+        return {
+            k: np.frombuffer(part, dtype=self.observation_space.spaces[k].dtype).reshape(
+                (self.n_envs, *shape)
+            )
+            for part, (k, shape) in zip(key, self._shapes().items(), strict=True)
+        }
+
     def _obs_rows(self, obs: Any, name: str) -> Obs:
         if not isinstance(obs, Mapping):
             raise TypeError(f"{name} must be a dict of arrays, got {type(obs).__name__}")
@@ -455,14 +537,13 @@ class DictReplayBuffer(ReplayBuffer):
         for key, shape in self.obs_shape.items():  # type: ignore[attr-defined]
             space = self.observation_space.spaces[key]
             try:
-                out[key] = np.array(obs[key], dtype=space.dtype).reshape((self.n_envs, *shape))
+                out[key] = np.asarray(obs[key], dtype=space.dtype).reshape((self.n_envs, *shape))
             except ValueError:
                 raise ValueError(
                     f"{name}[{key!r}] must hold {self.n_envs} value(s) of shape {shape}, "
                     f"got shape {np.shape(obs[key])}"
                 ) from None
         return out
-
 
 
 class PrioritizedReplayBuffer(ReplayBuffer):
@@ -614,6 +695,10 @@ class _EndMarker:
         owner._end_lanes(np.arange(owner.n_envs))
 
 
+_F32 = np.dtype(np.float32)
+_BOOL = np.dtype(bool)
+
+
 def _row(obs: Obs, i: int) -> Obs:
     if isinstance(obs, dict):
         return {k: v[i].copy() for k, v in obs.items()}
@@ -627,14 +712,6 @@ def _set_row(obs: Obs, i: int, value: Obs) -> None:
             v[i] = value[k]
     else:
         obs[i] = value
-
-
-def _same_bytes(a: Obs, b: Obs) -> bool:
-    if isinstance(a, dict):
-        assert isinstance(b, dict)
-        return all(a[k].tobytes() == b[k].tobytes() for k in a)
-    assert isinstance(b, np.ndarray)
-    return a.tobytes() == b.tobytes()
 
 
 def _same_rows(a: Obs, b: Obs) -> np.ndarray:
