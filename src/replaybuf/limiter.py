@@ -373,8 +373,16 @@ class RateLimiter:
         """Whether the limiter serves a buffer."""
         return self._ctx is not None
 
-    def _bind(self, ctx: SamplerContext) -> None:
-        """Become the limiter of the buffer of ``ctx``: the state moves to its backing."""
+    def bind(self, ctx: Any) -> None:
+        """Become the limiter of what ``ctx`` describes: its state moves to ``ctx.backing``.
+
+        The binding hook of whoever counts with a limiter: a buffer binds its
+        :class:`~replaybuf.sampling.base.SamplerContext`; the Ray coordinator
+        binds a ledger of every shard's lanes. ``ctx`` needs ``backing``
+        (where the state array is allocated), ``lock`` (held around every
+        admission) and ``lanes`` (``len()`` the rows held, ``total`` the
+        capacity). A limiter binds once.
+        """
         if self._ctx is not None:
             raise ValueError(
                 f"this {type(self).__name__} already limits another buffer: make one "
@@ -449,19 +457,28 @@ class RateLimiter:
         state[OFFSET] = state[SPI] * state[MIN_SIZE]
         self._place_band()
 
-    def _on_reset(self) -> None:
-        """The buffer forgot every transition (called under its lock)."""
+    def on_reset(self) -> None:
+        """What it counts forgot every transition (called under its lock): count afresh."""
         self._start_counting()
         self._wake()
 
     # -- the gate -----------------------------------------------------------------------------
 
-    def _insert(self, add: Callable[..., _T], args: tuple[Any, ...], timeout: Any) -> _T:
-        """``add(*args)`` (under the buffer's lock) once an add is allowed; counts its rows."""
+    def admit_insert(self, add: Callable[..., _T], args: tuple[Any, ...], timeout: Any) -> _T:
+        """``add(*args)`` (under the bound lock) once an add is allowed; counts its rows.
+
+        ``add`` returns ``(index, ...)`` (the rows added first); ``timeout``
+        seconds at most (None: as long as it takes), then TimeoutError with
+        ``add`` not called.
+        """
         return self._admit("insert", self._may_insert, add, args, timeout_seconds(timeout))
 
-    def _sample(self, draw: Callable[..., _T], args: tuple[Any, ...], timeout: Any) -> _T:
-        """``draw(*args)`` (under the buffer's lock) once a sample is allowed; counts its rows."""
+    def admit_sample(self, draw: Callable[..., _T], args: tuple[Any, ...], timeout: Any) -> _T:
+        """``draw(*args)`` (under the bound lock) once a sample is allowed; counts its rows.
+
+        ``draw`` returns the sampled indices, or ``(batch, indices)``;
+        ``timeout`` as for :meth:`admit_insert`.
+        """
         return self._admit("sample", self._may_sample, draw, args, timeout_seconds(timeout))
 
     def _count(self, side: str, out: Any) -> None:

@@ -261,7 +261,7 @@ class ComposedReplayBuffer:
                 f"this buffer already has a rate limiter ({self._limiter!r}): change its "
                 "settings instead"
             )
-        limiter._bind(self._ctx)
+        limiter.bind(self._ctx)
         self.__dict__["_limiter"] = limiter
 
     @property
@@ -512,8 +512,8 @@ class ComposedReplayBuffer:
             with self._lock:
                 return run(*args)
         if side == "insert":
-            return limiter._insert(run, args, timeout)
-        return limiter._sample(run, args, timeout)
+            return limiter.admit_insert(run, args, timeout)
+        return limiter.admit_sample(run, args, timeout)
 
     def end_episodes(self, buffer_ids: Any = None) -> np.ndarray:
         """End the episodes under way in the lanes ``buffer_ids`` (default: all) as truncated.
@@ -895,7 +895,7 @@ class ComposedReplayBuffer:
             self._storage.clear_rows()
             self.sampler.on_reset()
             if self._limiter is not None:
-                self._limiter._on_reset()
+                self._limiter.on_reset()
 
     def update(self, buffer: ComposedReplayBuffer) -> np.ndarray:
         """Append every transition of ``buffer`` (in insertion order); return their slots.

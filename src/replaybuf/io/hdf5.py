@@ -109,10 +109,11 @@ def _save_live(buffer: ComposedReplayBuffer, target: str, compression: str | Non
         _write(f, name, buffer.config, state, _columns_to_save(state["data"]), ranges, compression)
 
     def locked(tmp: str) -> None:
-        state = buffer._state(copy=False)
-        ranges = [(lo, hi) for lo, hi in _stored_ranges(state["lanes"]) if hi > lo]
-        with h5py.File(tmp, "w", userblock_size=SEAL_BYTES) as f:
-            from_state(f, state, ranges)
+        # Called holding the buffer's lock: locked_state() takes it again (re-entrant).
+        with buffer.locked_state() as state:
+            ranges = [(lo, hi) for lo, hi in _stored_ranges(state["lanes"]) if hi > lo]
+            with h5py.File(tmp, "w", userblock_size=SEAL_BYTES) as f:
+                from_state(f, state, ranges)
 
     def write(tmp: str) -> None:
         snapshot.write_live(buffer, tmp, from_state, locked)

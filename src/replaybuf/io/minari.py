@@ -329,13 +329,8 @@ class _LaneFeed:
             self._write(piece, hi - lo)
 
     def _write(self, rows: dict[str, Any], n: int) -> None:
-        buf = self.buf
         data = {k: Batch(v) if isinstance(v, dict) else v for k, v in rows.items()}
-        writer = buf._writer
-        with buf._lock:
-            for check in writer.checks:
-                check(data)
-            writer._add_rows(data, np.full(n, self.lane, dtype=np.int64))
+        self.buf.extend(data, self.lane)
 
 
 def _layout(tree: Any) -> Any:

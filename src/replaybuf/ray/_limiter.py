@@ -85,7 +85,7 @@ class LimiterServer:
     def __init__(self, limiter: RateLimiter, lane_size: int, lengths: np.ndarray) -> None:
         self.ledger = _Ledger(lane_size, lengths)
         self.limiter = limiter
-        limiter._bind(self.ledger)  # type: ignore[arg-type]  # the limiter's binding hook
+        limiter.bind(self.ledger)
 
     def insert(self, lane_rows: np.ndarray, timeout: float | None) -> None:
         """Admit rows (``lane_rows[j]`` for lane ``j``) once an add may go on; count them."""
@@ -96,11 +96,11 @@ class LimiterServer:
             self.ledger.lanes.added += rows
             return (np.empty(n),)
 
-        self.limiter._insert(add, (), timeout)
+        self.limiter.admit_insert(add, (), timeout)
 
     def sample(self, batch_size: int, timeout: float | None) -> None:
         """Admit a sample of ``batch_size`` rows once one may go on; count it."""
-        self.limiter._sample(lambda: np.empty(batch_size), (), timeout)
+        self.limiter.admit_sample(lambda: np.empty(batch_size), (), timeout)
 
     def can_sample(self) -> bool:
         """Whether a sample would go ahead now."""
