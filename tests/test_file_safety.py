@@ -33,7 +33,7 @@ from replaybuf import (
     ReplayBuffer,
     VectorReplayBuffer,
 )
-from replaybuf.io import atomic
+from replaybuf.core import atomic
 
 
 def _filled(kind: str = "vector", steps: int = 5) -> Any:

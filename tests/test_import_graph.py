@@ -18,6 +18,7 @@ import os
 import subprocess
 import sys
 from collections.abc import Iterator
+from typing import Any
 from pathlib import Path
 
 import pytest
@@ -242,3 +243,81 @@ def test_import_does_not_import_heavy_dependencies() -> None:
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
     )
     assert proc.returncode == 0, proc.stderr
+
+
+# The layers, lowest first: a module may import only its own layer and those below it.
+# ``buffer`` is the one exception the faces need: the spec's save and load methods
+# reach ``io`` inside functions (called later, never while importing).
+LAYERS = ("batch", "core", "sampling", "buffer", "io")
+# Top-level modules that belong to a layer.
+_LAYER_OF_MODULE = {"replaybuf.errors": "batch", "replaybuf.limiter": "sampling"}
+
+
+def _layer(module: str) -> int | None:
+    if module in _LAYER_OF_MODULE:
+        return LAYERS.index(_LAYER_OF_MODULE[module])
+    parts = module.split(".")
+    return LAYERS.index(parts[1]) if len(parts) > 1 and parts[1] in LAYERS else None
+
+
+def _all_imports(tree: ast.Module) -> Iterator[tuple[ast.Import | ast.ImportFrom, bool]]:
+    """Every import statement but those under ``if TYPE_CHECKING:``, with whether it runs
+    on import (False: inside a function)."""
+
+    def walk(nodes: list[ast.stmt], in_function: bool) -> Iterator[Any]:
+        for node in nodes:
+            if isinstance(node, ast.Import | ast.ImportFrom):
+                yield node, not in_function
+            elif isinstance(node, ast.If) and _is_type_checking(node.test):
+                yield from walk(node.orelse, in_function)
+            else:
+                inner = in_function or isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)
+                for child in ast.iter_child_nodes(node):
+                    if isinstance(child, ast.stmt):
+                        yield from walk([child], inner)
+                    elif isinstance(child, ast.ExceptHandler | ast.match_case):
+                        yield from walk(child.body, inner)
+
+    yield from walk(tree.body, False)
+
+
+def layer_violations(pkg_dir: Path = PACKAGE_DIR, root: str = ROOT) -> list[str]:
+    """``module -> target (line)`` for every import of a higher layer."""
+    modules = _module_names(pkg_dir, root)
+    bad = []
+    for name, path in modules.items():
+        own = _layer(name)
+        if own is None:
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node, at_import in _all_imports(tree):
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            else:
+                targets = [_resolve(name, path.name == "__init__.py", node)]
+            for target in targets:
+                level = _layer(target) if target.startswith(root + ".") else None
+                if level is None or level <= own:
+                    continue
+                if LAYERS[own] == "buffer" and LAYERS[level] == "io" and not at_import:
+                    continue  # the faces' save/load methods
+                bad.append(f"{name} -> {target} (line {node.lineno})")
+    return bad
+
+
+def test_each_layer_imports_only_the_layers_below() -> None:
+    """core never reaches sampling, buffer or io; sampling never buffer or io; ..."""
+    assert layer_violations() == []
+
+
+def test_layer_check_finds_an_upward_import(tmp_path: Path) -> None:
+    pkg = tmp_path / "replaybuf"
+    for sub in ("core", "io"):
+        (pkg / sub).mkdir(parents=True)
+        (pkg / sub / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "io" / "files.py").write_text("X = 1\n")
+    (pkg / "core" / "low.py").write_text("def f():\n    from replaybuf.io.files import X\n")
+    assert layer_violations(pkg, "replaybuf") == [
+        "replaybuf.core.low -> replaybuf.io.files (line 2)"
+    ]

@@ -51,7 +51,7 @@ import numpy as np
 
 from replaybuf.core.backing import Backing
 from replaybuf.errors import BufferFileError
-from replaybuf.io.atomic import sync_folder
+from replaybuf.core.atomic import sync_folder
 
 __all__ = ["FORMAT", "FileBacking", "ProcessLock", "shared_root"]
 

@@ -57,7 +57,7 @@ import numpy as np
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError
 from replaybuf.io import plain, tianshou_files
-from replaybuf.io.atomic import replace_atomically
+from replaybuf.core.atomic import replace_atomically
 from replaybuf.io.registry import buffer_class
 from replaybuf.io.safety import SEAL_BYTES, Entry, check_seal, inventory, plain_attr, seal
 
@@ -80,7 +80,7 @@ _TOP_V1 = frozenset({"config", "lanes", "data", "rng", "extra"})
 def save(
     buffer: ComposedReplayBuffer, path: str | os.PathLike[str], compression: str | None
 ) -> None:
-    """Write ``buffer`` to ``path`` atomically (see :mod:`replaybuf.io.atomic`)."""
+    """Write ``buffer`` to ``path`` atomically (see :mod:`replaybuf.core.atomic`)."""
     if compression not in _COMPRESSIONS:
         raise ValueError(f"compression must be one of {_COMPRESSIONS}, got {compression!r}")
     target = os.fspath(path)

@@ -3,7 +3,7 @@
 A checkpoint is made whole or not at all:
 
 1. every shard writes ``shard-<k>.<checkpoint>.h5`` (each atomically, through
-   :mod:`replaybuf.io.atomic`), under a checkpoint id no earlier save used;
+   :mod:`replaybuf.core.atomic`), under a checkpoint id no earlier save used;
 2. the manifest ``manifest.json`` is replaced atomically, naming those files,
    their sizes and the learner's state;
 3. only then are shard files that the manifest does not name removed.
@@ -26,7 +26,7 @@ import secrets
 from typing import Any
 
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError
-from replaybuf.io.atomic import replace_atomically
+from replaybuf.core.atomic import replace_atomically
 
 __all__ = [
     "FORMAT",
