@@ -49,9 +49,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from replaybuf.core.atomic import sync_folder
 from replaybuf.core.backing import Backing
 from replaybuf.errors import BufferFileError
-from replaybuf.core.atomic import sync_folder
 
 __all__ = ["FORMAT", "FileBacking", "ProcessLock", "shared_root"]
 

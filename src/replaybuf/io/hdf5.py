@@ -55,9 +55,9 @@ import h5py
 import numpy as np
 
 from replaybuf.buffer.config import BufferConfig
+from replaybuf.core.atomic import replace_atomically
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError
 from replaybuf.io import plain, tianshou_files
-from replaybuf.core.atomic import replace_atomically
 from replaybuf.io.registry import buffer_class
 from replaybuf.io.safety import SEAL_BYTES, Entry, check_seal, inventory, plain_attr, seal
 

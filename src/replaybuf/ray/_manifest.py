@@ -25,8 +25,8 @@ import re
 import secrets
 from typing import Any
 
-from replaybuf.errors import BufferFileError, BufferFileNotFoundError
 from replaybuf.core.atomic import replace_atomically
+from replaybuf.errors import BufferFileError, BufferFileNotFoundError
 
 __all__ = [
     "FORMAT",
