@@ -57,11 +57,13 @@ def test_writer_processes_and_a_learner_share_one_prioritized_buffer(method: str
         # New transitions entered at the maximum priority of the learner's updates.
         if updates:
             assert buf.sampler.max_prio >= 2.0
-        # One global sum tree: the learner's draws cover every lane.
-        _, idx = buf.sample(2000)
+        # One global sum tree: the learner's draws cover every lane. With equal priorities
+        # lane 0 (1 of 401 transitions) is missed by 10000 draws with probability < 1e-10.
+        stored = buf._lanes.stored_in_order()
+        buf.update_weight(stored, np.ones(stored.size))
+        _, idx = buf.sample(10_000)
         assert set(np.unique(buf._lanes.lane_of(idx))) == {0, 1, 2}
         total = buf.weight.reduce()
-        stored = buf._lanes.stored_in_order()
         assert total == pytest.approx(buf.weight[stored].sum())
     finally:
         for w in writers:
