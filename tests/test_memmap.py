@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from _file_workers import check_whole, row
+from _reseal import write_manifest
 from replaybuf import (
     Batch,
     BufferFileError,
@@ -166,10 +167,13 @@ def test_a_directory_that_is_not_a_buffer_is_refused(tmp_path: object) -> None:
     ]:
         bad = json.loads(json.dumps(doc))
         change(bad)
-        json.dump(bad, open(manifest, "w"))
+        json.dump(bad, open(manifest, "w"))  # an edit: the checksum no longer matches
+        with pytest.raises(BufferFileError, match=f"checksum|{match}"):
+            ReplayBuffer.open(folder)
+        write_manifest(folder, bad)  # resealed, as a forger would: the check under test
         with pytest.raises(BufferFileError, match=match):
             ReplayBuffer.open(folder)
-    json.dump(doc, open(manifest, "w"))
+    write_manifest(folder, doc)
     entry = next(e for e in doc["arrays"] if e["name"] == "columns/obs")
     with open(os.path.join(folder, entry["file"]), "r+b") as fh:
         fh.truncate(0)
@@ -177,7 +181,9 @@ def test_a_directory_that_is_not_a_buffer_is_refused(tmp_path: object) -> None:
     table = next(e for e in doc["arrays"] if e["name"] == "lanes/table")
     with open(os.path.join(folder, table["file"]), "r+b") as fh:
         fh.write(np.array([99], dtype=np.int64).tobytes())  # a cursor outside its lane
-    with pytest.raises(BufferFileError, match="inconsistent buffer: lane cursors out of range"):
+    with pytest.raises(
+        BufferFileError, match=r"lanes/table.*\(a\d+\.bin\): lane cursors out of range"
+    ):
         ReplayBuffer.open(folder)
     open(manifest, "w").write("{not json")
     with pytest.raises(BufferFileError, match="not valid JSON"):

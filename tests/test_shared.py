@@ -223,3 +223,73 @@ def test_buffers_left_by_processes_that_all_died_are_swept() -> None:
         live.add(Batch(**row(0, 0)))
     finally:
         live.close()
+
+
+def _fds_into(folder: str) -> list[str]:
+    out = []
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue  # the descriptor listdir itself used
+        if target.startswith(folder):
+            out.append(target)
+    return out
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc")
+def test_a_buffer_dropped_without_close_frees_its_memory_and_descriptors() -> None:
+    import gc
+
+    buf = PrioritizedVectorReplayBuffer(2 * 16, 2, alpha=0.6, beta=0.4, storage="shared")
+    folder = buf.path
+    assert folder is not None
+    for k in range(5):
+        buf.add(Batch(**row(k, 1, 1)), buffer_ids=[1])
+    _, idx = buf.sample(4)
+    buf.update_weight(idx, np.ones(4))
+    assert _fds_into(folder)
+    del buf, idx
+    gc.collect()
+    assert not os.path.exists(folder)
+    assert _fds_into(folder) == []  # the lock files and every mapping's descriptor
+    with open("/proc/self/maps") as fh:
+        assert folder not in fh.read()  # unmapped: the memory is the kernel's again
+
+
+def test_a_closed_handle_keeps_its_views_readable_and_the_last_view_frees_the_memory() -> None:
+    import gc
+
+    buf = ReplayBuffer(8, storage="shared")
+    folder = buf.path
+    assert folder is not None
+    for k in range(3):
+        buf.add(Batch(**row(k, 0)))
+    view = buf.act
+    buf.close()
+    assert not os.path.exists(folder)  # the files are gone ...
+    assert view[:3].tolist() == [0, 1, 2]  # ... their pages stay mapped while a view lives
+    view[3] = 9  # and writable: the memory is this process's until the view goes
+    assert int(view[3]) == 9
+    del view, buf
+    gc.collect()
+    if os.path.exists("/proc/self/maps"):
+        with open("/proc/self/maps") as fh:
+            assert folder not in fh.read()
+
+
+def test_a_process_that_drops_a_buffer_in_a_reference_cycle_leaves_nothing() -> None:
+    code = (
+        "import gc\n"
+        "from replaybuf import ReplayBuffer, Batch\n"
+        "gc.disable()  # collected only by the finalizer at exit\n"
+        "buf = ReplayBuffer(100, storage='shared')\n"
+        "buf.add(Batch(obs=1.0, act=0, rew=0.0, terminated=False, truncated=False))\n"
+        "print(buf.path)\n"
+        "cycle = [buf]\n"
+        "cycle.append(cycle)\n"
+        "del buf, cycle\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    folder = out.stdout.strip()
+    assert "replaybuf-" in folder and not os.path.exists(folder)

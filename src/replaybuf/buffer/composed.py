@@ -32,10 +32,9 @@ thread writes is not synchronised. Lane views share their owner's lock.
 
 from __future__ import annotations
 
-import shutil
 import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -45,6 +44,7 @@ from replaybuf.buffer import columnops, filebacked, indexing, reading, whole
 from replaybuf.buffer.config import BufferConfig, capacity, positive_int
 from replaybuf.buffer.writing import AddResult, EpisodeCacheWriter, LaneWriter
 from replaybuf.core.backing import Backing, make_backing
+from replaybuf.core.dirfiles import remove_own_files
 from replaybuf.core.filebacking import FileBacking
 from replaybuf.core.generators import Streams
 from replaybuf.core.lanes import LaneState
@@ -179,18 +179,21 @@ class ComposedReplayBuffer:
         an existing one to build on (a buffer reopened). Raises MemoryError
         naming the size asked for when the arrays do not fit.
         """
+        made = backing is None
         if backing is None:
             try:
                 backing = make_backing(config.storage, path)
             except MemoryError as exc:
                 raise MemoryError(f"cannot make the buffer's storage: {exc}") from None
         try:
-            self._make_parts(config, backing)
+            # A new directory gets its arrays in one manifest change (one fsync, not one
+            # per array); a process killed on the way leaves a directory holding no buffer.
+            with backing.changes() if made else nullcontext():
+                self._make_parts(config, backing)
         except BaseException:
             if isinstance(backing, FileBacking) and backing.get_meta("class") is None:
-                backing.close()  # a new directory that never held a buffer: not left behind
-                if backing.kind == "shared":
-                    shutil.rmtree(backing.root, ignore_errors=True)
+                backing.abandon()  # a new directory that never held a buffer: not left behind
+                remove_own_files(backing.root, folder=backing.kind == "shared")
             raise
 
     def _make_parts(self, config: BufferConfig, backing: Backing) -> None:

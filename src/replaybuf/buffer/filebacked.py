@@ -15,14 +15,19 @@ Such a buffer differs from a RAM one in four ways, all set up here:
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, TypeVar
 
+import numpy as np
+
+from replaybuf.core.dirfiles import pid_alive
 from replaybuf.core.filebacking import FileBacking, ProcessLock
 from replaybuf.core.journal import OTHER, OTHER_OPS, RESET, Journal, Recovery
+from replaybuf.core.segtree import tree_problem
 from replaybuf.errors import BufferFileError
 
 if TYPE_CHECKING:
@@ -85,9 +90,10 @@ def finish(buf: ComposedReplayBuffer, backing: FileBacking, face: str) -> None:
     state["_writer"] = JournaledWriter(state["_writer"], journal)
     state.setdefault("_recoveries", [])
     config = buf.config
-    backing.set_meta("class", face)
-    backing.set_meta("capacities", list(config.capacities))
-    backing.set_meta("config", config.to_attrs())
+    with backing.changes():  # a directory holds a buffer once all three are there
+        backing.set_meta("capacities", list(config.capacities))
+        backing.set_meta("config", config.to_attrs())
+        backing.set_meta("class", face)
 
 
 def sync(buf: ComposedReplayBuffer) -> None:
@@ -112,7 +118,10 @@ def _recover(buf: ComposedReplayBuffer, journal: Journal) -> None:
     try:
         found = journal.recover()
     except ValueError as exc:
-        raise BufferFileError(f"{buf.__dict__['_backing'].root}: {exc}") from None
+        backing = buf.__dict__["_backing"]
+        raise BufferFileError(
+            f"{backing.root}: {backing.describe('journal/head')}: {exc}"
+        ) from None
     if found is None:
         return
     if found.operation == "reset":
@@ -176,6 +185,7 @@ def open_buffer(cls: type[_B], path: str, compute_reward_fn: Any = None) -> _B:
         attrs, caps = backing.get_meta("config"), backing.get_meta("capacities")
         if not isinstance(attrs, dict) or not isinstance(caps, list):
             raise BufferFileError(f"{target}: the manifest lacks the buffer's configuration")
+        check_meta(backing)
         code = {"hindsight": {"compute_reward_fn": compute_reward_fn}}
         try:
             config: BufferConfig = BufferConfig.from_attrs(caps, attrs, code)
@@ -186,37 +196,165 @@ def open_buffer(cls: type[_B], path: str, compute_reward_fn: Any = None) -> _B:
             # Built holding the lock (taken by _build): other processes may be writing.
             buf._build(config, backing=backing)
             backing.finish_attach()
+            check_arrays(buf, backing)
             buf._storage.attach()
             sync(buf)  # rolls back what a dead process left half-way (and says so)
-            _check_small_state(buf)
-            buf.sampler.check_loaded()
-        except (KeyError, TypeError, ValueError) as exc:
+            check_state(buf, backing)
+            _drop_leftovers(buf, backing)
+        except BufferFileError:
+            raise
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise BufferFileError(f"{target} holds an inconsistent buffer: {exc}") from None
     except BaseException:
         lock = buf.__dict__.get("_lock") if "buf" in locals() else None
         if lock is not None:
             lock.close()  # closing its file lets go of the lock
-        backing.close()
+        backing.abandon()  # a refused directory is left as it was
         raise
     buf._lock.release()
     return buf
 
 
-def _check_small_state(buf: ComposedReplayBuffer) -> None:
-    """ValueError (naming the field) unless the lane and generator states make sense;
-    reads only the small arrays (no slot is scanned)."""
+def _drop_leftovers(buf: ComposedReplayBuffer, backing: FileBacking) -> None:
+    """Holding the lock, after recovery: forget what dead or refused writers left.
+
+    A column an add allocated before it was refused or killed (its array named
+    by the manifest, not yet in the column tree) never held a row; files the
+    manifest does not name and dead processes' manifest temporaries are removed.
+    """
+    leaves = {"columns/" + p for p, _ in buf._storage.leaves()}
+    for name in backing.names():
+        if name.startswith("columns/") and name not in leaves:
+            backing.release(name)
+    backing.sweep_leftovers()
+
+
+def check_meta(backing: FileBacking) -> None:
+    """BufferFileError unless the manifest's meta has the types a buffer reads from it."""
+    root = backing.root
+    rew_shape = backing.get_meta("rew_shape")
+    if rew_shape is not None and not (
+        isinstance(rew_shape, list)
+        and len(rew_shape) <= 8
+        and all(type(n) is int and 0 <= n < 1 << 20 for n in rew_shape)
+    ):
+        raise BufferFileError(f"{root}: the manifest's reward shape {rew_shape!r} is not a shape")
+    _check_skeleton(root, backing.get_meta("columns") or {}, "")
+
+
+def _check_skeleton(root: str, node: Any, prefix: str) -> None:
+    if not isinstance(node, dict):
+        raise BufferFileError(f"{root}: the manifest's column tree at '{prefix}' is not a tree")
+    for key, sub in node.items():
+        if not key or "/" in key:
+            raise BufferFileError(f"{root}: the manifest's column tree names the key {key!r}")
+        if sub is not None:
+            _check_skeleton(root, sub, f"{prefix}{key}/")
+
+
+def check_arrays(buf: ComposedReplayBuffer, backing: FileBacking) -> None:
+    """BufferFileError (naming the array and its file) unless the columns, the lanes'
+    returns and the snapshot arrays have the shapes this buffer needs."""
+    root = backing.root
+    rows = buf._lanes.total
+    for name in backing.names():
+        shape = backing.shape_of(name) or ()
+        if name.startswith("columns/") and (not shape or shape[0] != rows):
+            raise BufferFileError(
+                f"{root}: column {backing.describe(name)} has the shape {list(shape)}, but "
+                f"the buffer holds {rows} transitions (its first dimension)"
+            )
+    returns = backing.shape_of("lanes/returns") or ()
+    rew_shape = backing.get_meta("rew_shape") or []
+    width = math.prod(rew_shape) if rew_shape else 1
+    if len(returns) != 2 or returns[1] != width:
+        raise BufferFileError(
+            f"{root}: {backing.describe('lanes/returns')} has the shape {list(returns)}, "
+            f"but the reward shape {rew_shape} needs {width} column(s)"
+        )
+    dirty = backing.shape_of("snapshot/dirty")
+    if dirty is not None and (len(dirty) != 1 or backing["snapshot/dirty"].dtype != np.uint8):
+        raise BufferFileError(
+            f"{root}: {backing.describe('snapshot/dirty')} is not one flag per slot"
+        )
+
+
+def check_state(buf: ComposedReplayBuffer, backing: FileBacking) -> None:
+    """BufferFileError (naming the array and its file) unless the lane, generator,
+    sampler, journal and snapshot states make sense. Reads the small arrays and the
+    trees (no column is scanned)."""
+    root = backing.root
+
+    def refuse(name: str, why: str) -> BufferFileError:
+        return BufferFileError(f"{root}: {backing.describe(name)}: {why}")
+
     lanes = buf._lanes
+    edges = np.concatenate([[0], np.cumsum(lanes.capacity)])
+    if not np.array_equal(lanes.edges, edges):
+        raise refuse(
+            "lanes/edges", f"lane edges {lanes.edges.tolist()} differ from {edges.tolist()}"
+        )
+    if (lanes.clocked < 0).any():
+        raise refuse("lanes/generation", "a slot generation or the write count is negative")
     state = {name: getattr(lanes, name) for name in ("cursor", "lengths", "last", "ep_len")}
     state.update(
         ep_start=lanes.ep_start,
-        ep_return=lanes.ep_return,
+        ep_return=lanes.ep_return,  # its shape was checked with the arrays
         capacity=lanes.capacity,
         writes=int(lanes.clock[0]),
     )
-    lanes.check_state(state)
-    buf._streams.check_state(
-        {"keys": buf._streams.keys, "pos": buf._streams.pos, "gauss": buf._streams.gauss}
-    )
+    try:
+        lanes.check_state(state)
+    except ValueError as exc:
+        raise refuse("lanes/table", str(exc)) from None
+    streams = buf._streams
+    try:
+        streams.check_state({"keys": streams.keys, "pos": streams.pos, "gauss": streams.gauss})
+    except ValueError as exc:
+        field = next((f for f in ("pos", "gauss") if f"'{f}'" in str(exc)), "keys")
+        raise refuse(f"rng/{field}", str(exc)) from None
+    _check_snapshot(buf._journal, refuse)
+    _check_sampler(buf, backing, refuse)
+
+
+def _check_snapshot(journal: Journal, refuse: Any) -> None:
+    owner, void = int(journal.snap[0]), int(journal.snap[1])
+    if owner < 0 or void not in (0, 1):
+        raise refuse("snapshot/state", f"[{owner}, {void}] is not a snapshot state")
+    if owner and not pid_alive(owner):
+        journal.snap[0] = 0  # the process taking it died: no snapshot is under way
+    elif owner:
+        dirty = journal.backing.shape_of("snapshot/dirty")
+        if dirty != (journal.lanes.total,):
+            raise refuse("snapshot/state", f"process {owner} takes a snapshot without flags")
+
+
+def _check_sampler(buf: ComposedReplayBuffer, backing: FileBacking, refuse: Any) -> None:
+    size = buf._lanes.total
+    for name in backing.names():
+        if name.startswith("sampler/") and name.endswith("/sum"):
+            sums = backing[name]
+            mins_name = name[: -len("sum")] + "min"
+            mins = backing[mins_name] if mins_name in backing else None
+            problem = tree_problem(sums, mins, max(size, 1))
+            if problem is not None:
+                raise refuse(name, f"the sum tree is damaged ({problem})")
+    if "sampler/priority/scalars" in backing:
+        beta, max_prio, min_prio, stale = backing["sampler/priority/scalars"].tolist()
+        if not (0 <= beta < math.inf):
+            raise refuse("sampler/priority/scalars", f"beta is {beta!r}, not a number >= 0")
+        for key, value in (("max_prio", max_prio), ("min_prio", min_prio)):
+            if not 0 < value < math.inf:
+                raise refuse("sampler/priority/scalars", f"{key} is {value!r}, not positive")
+        if not (0 <= stale < 2**53 and stale == int(stale)):
+            raise refuse("sampler/priority/scalars", f"stale_updates is {stale!r}, not a count")
+    sampler = buf.sampler
+    try:
+        sampler.check_state(sampler.state_dict())
+        sampler.check_loaded()
+    except (TypeError, ValueError) as exc:
+        first = next((n for n in backing.names() if n.startswith("sampler/")), "sampler")
+        raise refuse(first, str(exc)) from None
 
 
 def handle_state(buf: ComposedReplayBuffer) -> dict[str, Any]:

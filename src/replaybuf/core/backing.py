@@ -20,6 +20,7 @@ Contract:
 
 from __future__ import annotations
 
+import contextlib
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
 
@@ -67,6 +68,11 @@ class Backing(ABC):
     def flush(self) -> None:
         """Make what was written durable (nothing to do for RAM)."""
         return None
+
+    def changes(self) -> contextlib.AbstractContextManager[None]:
+        """A context whose allocations, releases and meta changes a process killed
+        inside leaves undone as a whole (files; RAM has nothing to undo)."""
+        return contextlib.nullcontext()
 
     def close(self) -> None:
         """Release every array (nothing to do for RAM: garbage collection frees it)."""

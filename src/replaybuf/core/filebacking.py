@@ -1,11 +1,14 @@
 """Backings whose arrays are files mapped into memory: a directory on disk, or in ``/dev/shm``.
 
-One :class:`FileBacking` is a directory:
+One :class:`FileBacking` is a directory (its names: :mod:`replaybuf.core.dirfiles`):
 
 - ``replaybuf.json``, the manifest: format and version, every array's name,
-  file, dtype and shape in allocation order, and ``meta`` (what the buffer
-  needs besides arrays: its configuration, the column tree). It is replaced
-  atomically whenever it changes (an array allocated, the meta changed).
+  file, dtype and shape in allocation order, ``meta`` (what the buffer
+  needs besides arrays: its configuration, the column tree) and a CRC-32
+  of all that. It is replaced atomically whenever it changes (an array
+  allocated, the meta changed); changes that belong together (a journal
+  grown, a reward shape with its wider returns) are one replacement
+  (:meth:`FileBacking.changes`).
 - ``a<N>.bin``: one raw array each (C order, no header, no pickles), mapped
   with ``mmap`` and seen as plain NumPy arrays.
 - ``lock`` (the cross-process lock of :class:`ProcessLock`) and ``handles``
@@ -14,8 +17,16 @@ One :class:`FileBacking` is a directory:
 ``kind="memmap"`` is a directory the user names; it outlives the process and
 :meth:`replaybuf.ReplayBuffer.open` reopens it. ``kind="shared"`` is a fresh
 directory under ``/dev/shm``: its handle is passed to other processes, and
-the last handle to close (or the last process to exit, even by ``kill -9``:
-the kernel drops its ``flock``) leaves it for the next closer to delete.
+the last handle to close (or be collected, or the last process to exit,
+even by ``kill -9``: the kernel drops its ``flock``) deletes what the buffer
+made there.
+
+A process killed at any instruction leaves a directory that opens: a new
+array's file is named by the manifest only once it is whole, the file of a
+replaced array is unlinked only after the manifest stops naming it, and
+what a dead writer left unnamed (array files, manifest temporaries) is
+removed by the next :meth:`FileBacking.sweep_leftovers` or reused by the
+next allocation.
 
 Both reserve their files' space when allocating (``posix_fallocate``), so a
 full disk or ``/dev/shm`` is a ``MemoryError`` naming the array, never a bus
@@ -29,37 +40,41 @@ adds becomes visible to the others.
 
 from __future__ import annotations
 
-import atexit
 import contextlib
 import fcntl
-import json
 import math
 import mmap
 import os
-import re
 import secrets
-import shutil
-import stat
 import tempfile
-import threading
-import time
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
 
 from replaybuf.core.backing import Backing
+from replaybuf.core.dirfiles import (
+    FORMAT,
+    MANIFEST,
+    VERSION,
+    encode_manifest,
+    is_array_file,
+    open_own,
+    pid_alive,
+    read_manifest,
+    remove_if_unused,
+    sweep_orphans,
+    temp_pid,
+    unfinished,
+)
+from replaybuf.core.processlock import ProcessLock, after_fork_in_child
 from replaybuf.errors import BufferFileError
 from replaybuf.io.atomic import sync_folder
 
-__all__ = ["FORMAT", "FileBacking", "ProcessLock", "shared_root"]
+__all__ = ["FileBacking", "ProcessLock", "shared_root", "sweep_orphans"]
 
-FORMAT = "replaybuf-directory"
-VERSION = 1
-MANIFEST = "replaybuf.json"
-_FILE = re.compile(r"^a\d{1,12}\.bin$")
-_MAX_MANIFEST = 64 << 20
 _NUMBER_KINDS = frozenset("biufc")
 # A small array's contents are kept across an attach (constructors write initial values).
 _SMALL = 1 << 20
@@ -78,6 +93,40 @@ def _free_bytes(folder: str) -> int | None:
     except OSError:
         return None
     return st.f_bavail * st.f_frsize
+
+
+class _Handle:
+    """What a backing holds open: released by :meth:`FileBacking.close` or, for a backing
+    dropped without it, by a finalizer (at the latest when the interpreter exits)."""
+
+    __slots__ = ("fd", "root", "temporary")
+
+    def __init__(self, root: str, fd: int, temporary: bool) -> None:
+        self.root = root
+        self.fd = fd
+        self.temporary = temporary
+
+    def release(self) -> None:
+        fd, self.fd = self.fd, -1
+        if fd < 0:
+            return
+        with contextlib.suppress(OSError):
+            os.close(fd)  # drops this handle's shared lock
+        if self.temporary:
+            remove_if_unused(self.root)
+
+
+@dataclass
+class _Changes:
+    """A group of manifest changes made as one replacement (:meth:`FileBacking.changes`)."""
+
+    entries: dict[str, dict[str, Any]]
+    arrays: dict[str, np.ndarray]
+    maps: dict[str, mmap.mmap]
+    meta: dict[str, Any]
+    created: list[str] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)
+    dirty: bool = False
 
 
 class FileBacking(Backing):
@@ -99,7 +148,9 @@ class FileBacking(Backing):
         self._next = 0
         self.epoch = 0
         self._kept: list[tuple[np.ndarray, np.ndarray]] | None = None
-        self._handle_fd = -1
+        self._changes: _Changes | None = None
+        self._handle = _Handle(self.root, -1, False)
+        self._release: Callable[[], Any] = self._handle.release
         self.header = np.zeros(4, dtype=np.int64)
         self.closed = False
 
@@ -107,7 +158,8 @@ class FileBacking(Backing):
 
     @classmethod
     def create(cls, root: str | None, kind: str) -> FileBacking:
-        """A new backing in directory ``root`` (made; it must not exist or be empty).
+        """A new backing in directory ``root`` (made; it must not exist or be empty, or
+        hold only what a creation that did not finish left).
 
         ``root=None`` (shared) makes a fresh directory under :func:`shared_root`.
         """
@@ -118,7 +170,7 @@ class FileBacking(Backing):
         if os.path.lexists(root):
             if not os.path.isdir(root) or os.path.islink(root):
                 raise FileExistsError(f"{root} exists and is not a directory")
-            if os.listdir(root):
+            if os.listdir(root) and not unfinished(root):
                 raise FileExistsError(
                     f"{root} is not empty: a new buffer needs a new or empty directory "
                     "(reopen an existing one with ReplayBuffer.open)"
@@ -137,19 +189,23 @@ class FileBacking(Backing):
         root = os.fspath(root)
         if not os.path.isdir(root):
             raise BufferFileError(f"{root} is not a directory holding a buffer")
-        manifest = os.path.join(root, MANIFEST)
-        if not os.path.isfile(manifest) or os.path.islink(manifest):
-            raise BufferFileError(f"{root} is not a buffer directory (no {MANIFEST})")
-        probe = _read_manifest(root)
+        probe = read_manifest(root)
+        if probe["meta"].get("class") is None:
+            raise BufferFileError(
+                f"{root} holds no buffer: the process making one there stopped before it "
+                "was made (a new buffer may be made in it)"
+            )
         backing = cls(root, probe["kind"])
-        backing._hold_handle()
-        if not os.path.isfile(manifest):
-            backing.close()
-            raise BufferFileError(f"{root}: the shared buffer was closed by its last user")
-        backing._load(_read_manifest(root))
-        if HEADER not in backing._arrays:
-            backing.close()
-            raise BufferFileError(f"{root}: the manifest lacks '{HEADER}'")
+        try:
+            backing._hold_handle()
+            if not os.path.lexists(os.path.join(root, MANIFEST)):
+                raise BufferFileError(f"{root}: the shared buffer was closed by its last user")
+            backing._load(read_manifest(root))
+            if HEADER not in backing._arrays:
+                raise BufferFileError(f"{root}: the manifest lacks '{HEADER}'")
+        except BaseException:
+            backing.abandon()
+            raise
         backing.header = backing._arrays[HEADER]
         backing._kept = []
         return backing
@@ -166,9 +222,15 @@ class FileBacking(Backing):
         self._kept = None
 
     def _hold_handle(self) -> None:
-        fd = os.open(os.path.join(self.root, "handles"), os.O_RDWR | os.O_CREAT, 0o600)
-        fcntl.flock(fd, fcntl.LOCK_SH)
-        self._handle_fd = fd
+        fd = open_own(os.path.join(self.root, "handles"), "the handle lock file", create=True)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH)
+        except BaseException:
+            os.close(fd)
+            raise
+        self._handle = _Handle(self.root, fd, self.temporary)
+        # A backing dropped without close() lets go when collected, or at exit.
+        self._release = weakref.finalize(self, self._handle.release)
         _LIVE.add(self)
 
     # -- the Backing API ----------------------------------------------------------------------
@@ -183,16 +245,9 @@ class FileBacking(Backing):
                 f"needs dtype {dtype} (objects and strings live in RAM buffers)"
             )
         if self._kept is not None:
-            entry = self._entries.get(name)
-            if entry is not None and tuple(entry["shape"]) == shape and entry["dtype"] == dtype.str:
-                arr = self._arrays[name]
-                if arr.nbytes <= _SMALL:
-                    self._kept.append((arr, arr.copy()))
-                return arr
+            return self._existing(name, shape, dtype)
         nbytes = math.prod(shape) * dtype.itemsize
-        file = f"a{self._next}.bin"
-        self._next += 1
-        arr, mm = self._make_file(file, name, shape, dtype, nbytes)
+        file, arr, mm = self._make_file(name, shape, dtype, nbytes)
         if fill != 0:
             arr[...] = fill
         old = self._entries.get(name)
@@ -205,14 +260,47 @@ class FileBacking(Backing):
             self._maps.pop(name, None)
         self._changed()
         if old is not None:
-            self._unlink(old["file"])
+            self._drop(old["file"])
+        return arr
+
+    def _existing(self, name: str, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+        """While a buffer is rebuilt: the array the directory holds, exactly as asked for."""
+        entry = self._entries.get(name)
+        if entry is None:
+            raise BufferFileError(f"{self.root}: the manifest lacks the array '{name}'")
+        if tuple(entry["shape"]) != shape or entry["dtype"] != dtype.str:
+            raise BufferFileError(
+                f"{self.root}: array '{name}' ({entry['file']}) is {entry['dtype']} "
+                f"{entry['shape']}, the buffer needs {dtype.str} {list(shape)}"
+            )
+        arr = self._arrays[name]
+        if arr.nbytes <= _SMALL:
+            self._kept.append((arr, arr.copy()))  # type: ignore[union-attr]
         return arr
 
     def _make_file(
-        self, file: str, name: str, shape: tuple[int, ...], dtype: np.dtype, nbytes: int
-    ) -> tuple[np.ndarray, mmap.mmap | None]:
-        path = os.path.join(self.root, file)
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        self, name: str, shape: tuple[int, ...], dtype: np.dtype, nbytes: int
+    ) -> tuple[str, np.ndarray, mmap.mmap | None]:
+        named = {e["file"] for e in self._entries.values()}
+        while True:
+            file = f"a{self._next}.bin"
+            self._next += 1
+            if file in named:
+                continue
+            path = os.path.join(self.root, file)
+            try:
+                fd = _create(path)
+            except FileExistsError:
+                # Unnamed by the manifest (we hold the lock): a dead writer's leftover.
+                with contextlib.suppress(OSError):
+                    os.unlink(path)
+                try:
+                    fd = _create(path)
+                except FileExistsError:
+                    continue  # not ours to remove (a folder): take the next name
+            break
+        if self._changes is not None:
+            self._changes.created.append(file)
         try:
             if nbytes:
                 try:
@@ -234,8 +322,8 @@ class FileBacking(Backing):
             raise
         os.close(fd)
         if mm is None:
-            return np.zeros(shape, dtype=dtype), None
-        return np.frombuffer(mm, dtype=dtype).reshape(shape), mm
+            return file, np.zeros(shape, dtype=dtype), None
+        return file, np.frombuffer(mm, dtype=dtype).reshape(shape), mm
 
     def names(self) -> list[str]:
         return list(self._entries)
@@ -247,7 +335,7 @@ class FileBacking(Backing):
         self._arrays.pop(name, None)
         self._maps.pop(name, None)  # unmapped when the last view of it goes
         self._changed()
-        self._unlink(entry["file"])
+        self._drop(entry["file"])
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self._arrays[name]
@@ -259,6 +347,11 @@ class FileBacking(Backing):
         entry = self._entries.get(name)
         return None if entry is None else tuple(entry["shape"])
 
+    def describe(self, name: str) -> str:
+        """``'name' (aN.bin)``: an array and its file, for error messages."""
+        entry = self._entries.get(name)
+        return f"'{name}'" if entry is None else f"'{name}' ({entry['file']})"
+
     def get_meta(self, key: str) -> Any:
         return self.meta.get(key)
 
@@ -269,6 +362,35 @@ class FileBacking(Backing):
         self.meta[key] = value
         self._changed()
 
+    @contextlib.contextmanager
+    def changes(self) -> Iterator[None]:
+        """Make the allocations, releases and meta changes inside one manifest replacement.
+
+        Until the end nothing another process (or a reopen after a crash) reads
+        changes: new arrays live in files the manifest does not name yet, and
+        the files of replaced arrays are unlinked only after the manifest
+        stopped naming them. If the body raises, the backing is as before.
+        """
+        if self._changes is not None:
+            yield
+            return
+        group = _Changes(dict(self._entries), dict(self._arrays), dict(self._maps), dict(self.meta))
+        self._changes = group
+        try:
+            yield
+        except BaseException:
+            self._changes = None
+            self._entries, self._arrays, self._maps = group.entries, group.arrays, group.maps
+            self.meta = group.meta
+            for file in group.created:
+                self._unlink(file)
+            raise
+        self._changes = None
+        if group.dirty:
+            self._changed()
+        for file in group.dropped:
+            self._unlink(file)
+
     def flush(self) -> None:
         """Write every mapped page and the manifest to the device (``msync``, ``fsync``)."""
         for mm in list(self._maps.values()):
@@ -277,34 +399,73 @@ class FileBacking(Backing):
         sync_folder(self.root)
 
     def close(self) -> None:
-        """Let go of this handle; a shared directory goes with its last handle."""
+        """Let go of this handle; a shared directory goes with its last handle.
+
+        Arrays taken from the backing before stay readable (their pages are
+        mapped until the last view of them goes); a shared buffer's memory is
+        freed once its files are deleted and those views are gone.
+        """
         if self.closed:
             return
         self.closed = True
         _LIVE.discard(self)
         self._arrays.clear()
         self._maps.clear()  # each map closes when the last array over it goes
-        fd, self._handle_fd = self._handle_fd, -1
-        if fd < 0:
-            return
-        os.close(fd)  # drops this handle's shared lock
-        if self.temporary:
-            _remove_if_unused(self.root)
+        self._release()
+
+    def abandon(self) -> None:
+        """Let go of this handle without deleting anything (an open that failed)."""
+        self._handle.temporary = False
+        self.close()
 
     def reopen_after_fork(self) -> None:
         """In a forked child: hold a handle of one's own (the parent's lock is shared)."""
-        if self._handle_fd >= 0:
-            os.close(self._handle_fd)  # the parent keeps its lock through its own descriptor
-            self._handle_fd = -1
-            self._hold_handle()
+        handle = self._handle
+        if handle.fd >= 0:
+            os.close(handle.fd)  # the parent keeps its lock through its own descriptor
+            handle.fd = -1
+            fd = open_own(os.path.join(self.root, "handles"), "the handle lock file", create=True)
+            fcntl.flock(fd, fcntl.LOCK_SH)
+            handle.fd = fd
+
+    def sweep_leftovers(self) -> list[str]:
+        """Remove what dead writers left unnamed: array files the manifest does not name
+        and manifest temporaries of processes that are gone. Call holding the lock."""
+        named = {e["file"] for e in self._entries.values()}
+        removed: list[str] = []
+        try:
+            with os.scandir(self.root) as it:
+                entries = list(it)
+        except OSError:
+            return removed
+        for entry in entries:
+            pid = temp_pid(entry.name)
+            stray = is_array_file(entry.name) and entry.name not in named
+            if (stray or (pid is not None and not pid_alive(pid))) and not entry.is_dir(
+                follow_symlinks=False
+            ):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
+                    removed.append(entry.name)
+        return removed
 
     # -- the manifest -------------------------------------------------------------------------
 
     def _changed(self) -> None:
+        if self._changes is not None:
+            self._changes.dirty = True
+            return
         self._write_manifest()
         if HEADER in self._arrays:
             self.header[_EPOCH] += 1
             self.epoch = int(self.header[_EPOCH])
+
+    def _drop(self, file: str) -> None:
+        """The file of an array no longer named: unlinked once the manifest says so."""
+        if self._changes is not None:
+            self._changes.dropped.append(file)
+        else:
+            self._unlink(file)
 
     def stale(self) -> bool:
         """Whether another handle changed the manifest since this one read it."""
@@ -322,7 +483,7 @@ class FileBacking(Backing):
 
     def reload(self) -> None:
         """Read the manifest again and map what changed (another process allocated)."""
-        self._load(_read_manifest(self.root))
+        self._load(read_manifest(self.root))
 
     def _write_manifest(self) -> None:
         doc = {
@@ -333,16 +494,23 @@ class FileBacking(Backing):
             "arrays": [{"name": n, **e} for n, e in self._entries.items()],
             "meta": self.meta,
         }
-        data = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
+        data = encode_manifest(doc)
         tmp = os.path.join(self.root, f".{MANIFEST}.{os.getpid()}.{secrets.token_hex(8)}.tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600)
         try:
-            os.write(fd, data)
-            if not self.temporary:
-                os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, os.path.join(self.root, MANIFEST))
+            try:
+                view = memoryview(data)
+                while view:
+                    view = view[os.write(fd, view) :]
+                if not self.temporary:
+                    os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, os.path.join(self.root, MANIFEST))
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
         if not self.temporary:
             sync_folder(self.root)
 
@@ -374,20 +542,12 @@ class FileBacking(Backing):
         dtype = np.dtype(entry["dtype"])
         shape = tuple(entry["shape"])
         nbytes = math.prod(shape) * dtype.itemsize
-        path = os.path.join(self.root, entry["file"])
+        fd = open_own(os.path.join(self.root, entry["file"]), f"the file of '{name}'")
         try:
-            fd = os.open(path, os.O_RDWR | getattr(os, "O_NOFOLLOW", 0))
-        except OSError as exc:
-            raise BufferFileError(
-                f"{self.root}: the file of '{name}' is missing ({exc.strerror})"
-            ) from None
-        try:
-            st = os.fstat(fd)
-            if not stat.S_ISREG(st.st_mode):
-                raise BufferFileError(f"{self.root}: the file of '{name}' is not a regular file")
-            if st.st_size != nbytes:
+            size = os.fstat(fd).st_size
+            if size != nbytes:
                 raise BufferFileError(
-                    f"{self.root}: the file of '{name}' holds {st.st_size} bytes, "
+                    f"{self.root}: the file of '{name}' ({entry['file']}) holds {size} bytes, "
                     f"its shape {list(shape)} and dtype {dtype} need {nbytes}"
                 )
             if not nbytes:
@@ -402,205 +562,19 @@ class FileBacking(Backing):
             os.unlink(os.path.join(self.root, file))
 
 
-def _read_manifest(root: str) -> dict[str, Any]:
-    """The checked manifest of ``root``; BufferFileError naming what is wrong."""
-    path = os.path.join(root, MANIFEST)
-    try:
-        size = os.path.getsize(path)
-        if size > _MAX_MANIFEST:
-            raise BufferFileError(f"{root}: {MANIFEST} is {size} bytes, more than a manifest holds")
-        with open(path, "rb") as fh:
-            doc = json.loads(fh.read().decode("utf-8"))
-    except FileNotFoundError:
-        raise BufferFileError(f"{root} is not a buffer directory (no {MANIFEST})") from None
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise BufferFileError(f"{root}: {MANIFEST} is not valid JSON ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise BufferFileError(f"{root}: {MANIFEST} is not a replaybuf manifest")
-    version = doc.get("version")
-    if type(version) is not int or version < 1:
-        raise BufferFileError(f"{root}: manifest version {version!r} is not a version")
-    if version > VERSION:
-        raise BufferFileError(
-            f"{root}: manifest version {version} is newer than this replaybuf reads ({VERSION})"
-        )
-    if doc.get("kind") not in ("memmap", "shared"):
-        raise BufferFileError(f"{root}: manifest kind {doc.get('kind')!r} is unknown")
-    if type(doc.get("next_file")) is not int or doc["next_file"] < 0:
-        raise BufferFileError(f"{root}: manifest 'next_file' is not a count")
-    if not isinstance(doc.get("meta"), dict):
-        raise BufferFileError(f"{root}: manifest 'meta' is not an object")
-    arrays = doc.get("arrays")
-    if not isinstance(arrays, list):
-        raise BufferFileError(f"{root}: manifest 'arrays' is not a list")
-    seen: set[str] = set()
-    files: set[str] = set()
-    for item in arrays:
-        if not isinstance(item, dict) or set(item) != {"name", "file", "dtype", "shape"}:
-            raise BufferFileError(f"{root}: manifest entry {item!r} is malformed")
-        name, file, dtype, shape = item["name"], item["file"], item["dtype"], item["shape"]
-        if not isinstance(name, str) or not name or name in seen:
-            raise BufferFileError(f"{root}: manifest array name {name!r} is empty or repeated")
-        if not isinstance(file, str) or not _FILE.match(file) or file in files:
-            raise BufferFileError(f"{root}: array '{name}' names the file {file!r}")
-        try:
-            dt = np.dtype(dtype) if isinstance(dtype, str) else None
-        except TypeError:
-            dt = None
-        if dt is None or dt.kind not in _NUMBER_KINDS or dt.str != dtype:
-            raise BufferFileError(f"{root}: array '{name}' has the dtype {dtype!r}")
-        if (
-            not isinstance(shape, list)
-            or len(shape) > 32
-            or not all(type(n) is int and 0 <= n < 1 << 50 for n in shape)
-            or math.prod(shape) * dt.itemsize >= 1 << 56
-        ):
-            raise BufferFileError(f"{root}: array '{name}' has the shape {shape!r}")
-        seen.add(name)
-        files.add(file)
-    return doc
-
-
-def _remove_if_unused(root: str) -> bool:
-    """Delete the shared directory ``root`` unless another handle holds it."""
-    try:
-        fd = os.open(os.path.join(root, "handles"), os.O_RDWR)
-    except OSError:
-        return False
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return False  # someone still holds it
-        # Holding it exclusively: attachers wait on their shared lock, then find it gone.
-        with contextlib.suppress(OSError):
-            os.unlink(os.path.join(root, MANIFEST))
-        shutil.rmtree(root, ignore_errors=True)
-        return True
-    finally:
-        os.close(fd)
-
-
-_ORPHAN_AGE = 60.0  # seconds: older than any create() between its mkdir and its flock
-
-
-def sweep_orphans(folder: str) -> list[str]:
-    """Delete the shared buffers in ``folder`` that no live process holds; return them.
-
-    Every live handle holds a shared ``flock`` on its directory's ``handles`` file, and
-    the kernel drops it with the process, so a directory whose lock can be taken
-    exclusively was left by processes that all died without closing (``kill -9``).
-    """
-    removed: list[str] = []
-    try:
-        with os.scandir(folder) as entries:
-            candidates = [e.path for e in entries if e.name.startswith("replaybuf-")]
-    except OSError:
-        return removed
-    for root in candidates:
-        try:
-            if time.time() - os.stat(root).st_mtime < _ORPHAN_AGE:
-                continue
-        except OSError:
-            continue
-        if _remove_if_unused(root):
-            removed.append(root)
-    return removed
-
-
-class ProcessLock:
-    """A re-entrant lock across the threads of a process and across processes.
-
-    Threads of one process take a ``threading.RLock``; the outermost holder in
-    a process also takes an exclusive ``flock`` on the directory's ``lock``
-    file, which the kernel drops when the process dies, ``kill -9`` included.
-    ``on_acquire`` runs after every outermost acquisition (the buffer checks
-    there whether the previous holder died half-way, and whether the
-    manifest moved). A forked child opens the lock file again
-    (a descriptor shared with the parent would share its lock).
-    """
-
-    def __init__(self, path: str, on_acquire: Callable[[], None] | None = None) -> None:
-        self._path = path
-        self._rlock = threading.RLock()
-        self._depth = 0
-        self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
-        self._pid = os.getpid()
-        self.on_acquire = on_acquire
-        _LOCKS.add(self)
-
-    def acquire(self, blocking: bool = True, timeout: float = -1) -> bool:
-        if self._fd < 0:
-            raise ValueError(f"this buffer was closed ({os.path.dirname(self._path)})")
-        if not self._rlock.acquire(blocking, timeout):
-            return False
-        if self._depth == 0:
-            try:
-                if self._pid != os.getpid():
-                    self.after_fork()
-                fcntl.flock(self._fd, fcntl.LOCK_EX)
-            except BaseException:
-                self._rlock.release()
-                raise
-            self._depth = 1
-            if self.on_acquire is not None:
-                try:
-                    self.on_acquire()
-                except BaseException:
-                    self._depth = 0
-                    fcntl.flock(self._fd, fcntl.LOCK_UN)
-                    self._rlock.release()
-                    raise
-        else:
-            self._depth += 1
-        return True
-
-    def release(self) -> None:
-        self._depth -= 1
-        if self._depth == 0:
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-        self._rlock.release()
-
-    def __enter__(self) -> bool:
-        return self.acquire()
-
-    def __exit__(self, *exc: object) -> None:
-        self.release()
-
-    def after_fork(self) -> None:
-        """In a forked child: a fresh thread lock and a lock file descriptor of its own."""
-        self._rlock = threading.RLock()
-        self._depth = 0
-        with contextlib.suppress(OSError):
-            os.close(self._fd)
-        self._fd = os.open(self._path, os.O_RDWR | os.O_CREAT, 0o600)
-        self._pid = os.getpid()
-
-    def close(self) -> None:
-        """Close the lock file (the lock must not be held)."""
-        _LOCKS.discard(self)
-        with contextlib.suppress(OSError):
-            os.close(self._fd)
-        self._fd = -1
+def _create(path: str) -> int:
+    # O_EXCL also refuses a symbolic link in the way (it is never followed).
+    return os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600)
 
 
 _LIVE: weakref.WeakSet[FileBacking] = weakref.WeakSet()
-_LOCKS: weakref.WeakSet[ProcessLock] = weakref.WeakSet()
 
 
 def _after_fork_in_child() -> None:
-    for lock in list(_LOCKS):
-        lock.after_fork()
+    after_fork_in_child()
     for backing in list(_LIVE):
-        with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError, BufferFileError):
             backing.reopen_after_fork()
 
 
-def _close_all() -> None:
-    for backing in list(_LIVE):
-        with contextlib.suppress(Exception):
-            backing.close()
-
-
 os.register_at_fork(after_in_child=_after_fork_in_child)
-atexit.register(_close_all)

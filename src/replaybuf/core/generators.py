@@ -109,6 +109,11 @@ class Streams:
             raise ValueError(f"generator 'keys' must be {self.keys.shape} integers")
         if keys.size and (keys.min() < 0 or keys.max() > 0xFFFFFFFF):
             raise ValueError("generator 'keys' must be 32-bit words")
+        # MT19937's state is the top bit of word 0 and words 1..623: all zero, it only
+        # ever gives zeros (every draw would be slot 0).
+        words = keys.astype(np.uint64, copy=False)
+        if keys.size and ((words[:, 0] >> 31 == 0) & ~words[:, 1:].any(axis=1)).any():
+            raise ValueError("generator 'keys' is the all-zero MT19937 state, which gives only 0")
         if pos.shape != self.pos.shape or pos.dtype.kind not in "iu":
             raise ValueError(f"generator 'pos' must be {self.pos.shape} integers")
         if ((pos < 0) | (pos > 624)).any():

@@ -98,7 +98,12 @@ class Journal:
         self.slots = self._array("journal/slots", (cap,), np.int64)
         self.prio = self._array("journal/sampler", (cap,), np.float64)
         self.table = self._array("journal/table", self.lanes.table.shape, np.int64)
-        self.returns = self._array("journal/returns", self.lanes.returns.shape, np.float64)
+        # Kept at its width: a process killed between widening the lanes' returns and its
+        # next touch() leaves it narrower, which touch() and recover() expect.
+        kept = self.backing.shape_of("journal/returns")
+        num = self.lanes.returns.shape[0]
+        width = kept if kept is not None and len(kept) == 2 and kept[0] == num else None
+        self.returns = self._array("journal/returns", width or self.lanes.returns.shape, np.float64)
         self._version = -1
 
     def _array(self, name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
@@ -120,14 +125,15 @@ class Journal:
         if self._version == storage.version:
             return self._columns
         cap = self.capacity
-        self._columns = [
-            (
-                path,
-                column,
-                self._array(f"journal/columns/{path}", (cap, *column.shape[1:]), column.dtype),
-            )
-            for path, column in storage.leaves()
-        ]
+        with self.backing.changes():  # new columns' kept rows in one manifest change
+            self._columns = [
+                (
+                    path,
+                    column,
+                    self._array(f"journal/columns/{path}", (cap, *column.shape[1:]), column.dtype),
+                )
+                for path, column in storage.leaves()
+            ]
         self._version = storage.version
         return self._columns
 
@@ -140,16 +146,19 @@ class Journal:
         n = int(self.head[_COUNT]) if self.head[_STATE] == ADD else 0
         old = [(path, column, rows[:n].copy()) for path, column, rows in self._column_pairs()]
         kept_slots, kept_prio = self.slots[:n].copy(), self.prio[:n].copy()
-        slots = self.backing.allocate("journal/slots", (new,), np.int64)
-        prio = self.backing.allocate("journal/sampler", (new,), np.float64)
-        slots[:n], prio[:n] = kept_slots, kept_prio
-        pairs = []
-        for path, column, rows in old:
-            arr = self.backing.allocate(
-                f"journal/columns/{path}", (new, *column.shape[1:]), column.dtype
-            )
-            arr[:n] = rows
-            pairs.append((path, column, arr))
+        # One manifest change: a process killed half-way leaves the old arrays, whose
+        # kept rows a pending operation's rollback needs, named and whole.
+        with self.backing.changes():
+            slots = self.backing.allocate("journal/slots", (new,), np.int64)
+            prio = self.backing.allocate("journal/sampler", (new,), np.float64)
+            slots[:n], prio[:n] = kept_slots, kept_prio
+            pairs = []
+            for path, column, rows in old:
+                arr = self.backing.allocate(
+                    f"journal/columns/{path}", (new, *column.shape[1:]), column.dtype
+                )
+                arr[:n] = rows
+                pairs.append((path, column, arr))
         self.slots, self.prio, self._columns = slots, prio, pairs
 
     # -- writing ------------------------------------------------------------------------------

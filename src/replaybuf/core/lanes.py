@@ -119,11 +119,13 @@ class LaneState:
             return
         k = int(np.prod(rew_shape)) if rew_shape else 1
         old = self._returns
-        self._returns = self._backing.allocate("lanes/returns", (self.num, k), np.float64)
-        if old.shape[1] == 1:
-            self._returns[...] = old  # a running scalar return spreads over the components
+        with self._backing.changes():  # the returns and their shape change together
+            returns = self._backing.allocate("lanes/returns", (self.num, k), np.float64)
+            if old.shape[1] == 1:
+                returns[...] = old  # a running scalar return spreads over the components
+            self._backing.set_meta("rew_shape", [int(n) for n in rew_shape])
+        self._returns = returns
         self._rew_shape = tuple(rew_shape)
-        self._backing.set_meta("rew_shape", list(self._rew_shape))
 
     def rebind(self) -> None:
         """Take the returns array and reward shape from the backing again (another

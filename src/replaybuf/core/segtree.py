@@ -18,7 +18,7 @@ import numpy as np
 from replaybuf.core.backing import Backing
 from replaybuf.core.lazy import tree_kernels as _kernels
 
-__all__ = ["SegmentTree"]
+__all__ = ["SegmentTree", "rebuild_inner", "tree_problem"]
 
 
 def _is_int_scalar(x: object) -> bool:
@@ -41,6 +41,66 @@ def _as_index_array(index: object) -> np.ndarray:
             return idx.astype(np.int64)
         raise TypeError(f"indices must be integers, got an array of dtype {idx.dtype}")
     return idx
+
+
+def _min_positive(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The min-tree's combination of two children, where 0 stands for "none"."""
+    return np.where(a == 0.0, b, np.where(b == 0.0, a, np.minimum(a, b)))
+
+
+def _levels(nodes: int) -> list[int]:
+    """First node of every inner level, from the one above the leaves up to the root."""
+    out, lo = [], nodes // 2
+    while lo > 1:
+        lo //= 2
+        out.append(lo)
+    return out
+
+
+def rebuild_inner(sums: np.ndarray, mins: np.ndarray | None) -> None:
+    """Recompute every inner node from the leaves, in place (the leaves stay).
+
+    Each node becomes ``left + right`` (and the min-tree's combination), the
+    same IEEE operations the kernels' climbs do, so a consistent tree comes out
+    bit for bit as it was; a process killed half-way leaves the leaves intact.
+    """
+    for lo in _levels(sums.shape[0]):
+        sums[lo : 2 * lo] = sums[2 * lo : 4 * lo : 2] + sums[2 * lo + 1 : 4 * lo : 2]
+        if mins is not None:
+            mins[lo : 2 * lo] = _min_positive(
+                mins[2 * lo : 4 * lo : 2], mins[2 * lo + 1 : 4 * lo : 2]
+            )
+
+
+def tree_problem(sums: np.ndarray, mins: np.ndarray | None, size: int) -> str | None:
+    """What is wrong with the arrays of a tree over ``size`` leaves, or None.
+
+    Leaves must be finite and >= 0, padding leaves 0, every inner node exactly
+    what :func:`rebuild_inner` computes from its children, and a min-tree's
+    leaves equal to the sum tree's.
+    """
+    nodes = sums.shape[0]
+    bound = nodes // 2
+    if sums.ndim != 1 or nodes < 2 or bound & (bound - 1) or not size <= bound < 2 * max(size, 1):
+        return f"it has {nodes} nodes, not those of a tree of {size} leaves"
+    leaves = sums[bound:]
+    if not np.isfinite(leaves).all() or (leaves < 0).any():
+        return "a leaf is negative, NaN or infinite"
+    if leaves[size:].any():
+        return "a padding leaf past the last slot is not 0"
+    for lo in _levels(nodes):
+        if not np.array_equal(
+            sums[lo : 2 * lo], sums[2 * lo : 4 * lo : 2] + sums[2 * lo + 1 : 4 * lo : 2]
+        ):
+            return "an inner node is not the sum of its children"
+    if mins is not None:
+        if mins.shape != sums.shape or not np.array_equal(mins[bound:], leaves):
+            return "the min-tree's leaves differ from the sum tree's"
+        for lo in _levels(nodes):
+            want = _min_positive(mins[2 * lo : 4 * lo : 2], mins[2 * lo + 1 : 4 * lo : 2])
+            if not np.array_equal(mins[lo : 2 * lo], want):
+                return "a min-tree node is not the smaller of its children"
+    return None
 
 
 class SegmentTree:

@@ -282,9 +282,11 @@ class ColumnStorage:
             plan.untouched = self._untouched(plan)
         # Allocate now, before the caller commits anything: a column too large for
         # memory is refused here (MemoryError naming it), not half-way through a write.
-        for _, _, node in plan.new_columns:
-            if isinstance(node, NewColumn):
-                node.array = self._allocate(node)
+        if plan.new_columns:
+            with self.backing.changes():  # the add's new columns in one manifest change
+                for _, _, node in plan.new_columns:
+                    if isinstance(node, NewColumn):
+                        node.array = self._allocate(node)
         return plan
 
     def row_plan(

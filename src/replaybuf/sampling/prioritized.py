@@ -33,7 +33,7 @@ import numpy as np
 
 from replaybuf.batch._convert import tensor_to_numpy
 from replaybuf.core.lazy import imported
-from replaybuf.core.segtree import SegmentTree
+from replaybuf.core.segtree import SegmentTree, rebuild_inner
 from replaybuf.sampling.base import Sampler, SamplerContext, SamplerSpec, empty_slots
 from replaybuf.sampling.sequences import sequence_priorities
 from replaybuf.sampling.stamps import stamp_of, stamped
@@ -454,10 +454,8 @@ class PrioritizedSampler(Sampler):
         self.weight[slots] = values
 
     def rebuild(self) -> None:
-        every = np.arange(self.ctx.maxsize)
-        leaves = self.weight[every]
-        self.weight.clear()
-        self.weight[every] = leaves
+        # In place from the leaves: a process killed while rebuilding loses no priority.
+        rebuild_inner(self.weight._sum, self.weight._min)
 
     def on_reset(self) -> None:
         self.weight.clear()

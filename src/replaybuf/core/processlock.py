@@ -1,0 +1,118 @@
+"""The cross-process lock of a file-backed buffer: a thread lock plus an ``flock``."""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import threading
+import weakref
+from collections.abc import Callable
+
+from replaybuf.core.dirfiles import open_own
+
+__all__ = ["ProcessLock"]
+
+
+class _Fd:
+    """A descriptor that a finalizer closes (the lock may be dropped without ``close``)."""
+
+    __slots__ = ("fd",)
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+
+    def close(self) -> None:
+        fd, self.fd = self.fd, -1
+        if fd >= 0:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+class ProcessLock:
+    """A re-entrant lock across the threads of a process and across processes.
+
+    Threads of one process take a ``threading.RLock``; the outermost holder in
+    a process also takes an exclusive ``flock`` on the directory's ``lock``
+    file, which the kernel drops when the process dies, ``kill -9`` included.
+    ``on_acquire`` runs after every outermost acquisition (the buffer checks
+    there whether the previous holder died half-way, and whether the
+    manifest moved). A forked child opens the lock file again
+    (a descriptor shared with the parent would share its lock). A lock
+    dropped without :meth:`close` closes its file when it is collected.
+    """
+
+    def __init__(self, path: str, on_acquire: Callable[[], None] | None = None) -> None:
+        self._path = path
+        self._rlock = threading.RLock()
+        self._depth = 0
+        self._file = _Fd(open_own(path, "the lock file", create=True))
+        self._fd = self._file.fd
+        self._closer = weakref.finalize(self, self._file.close)
+        self._pid = os.getpid()
+        self.on_acquire = on_acquire
+        _LOCKS.add(self)
+
+    def acquire(self, blocking: bool = True, timeout: float = -1) -> bool:
+        if self._fd < 0:
+            raise ValueError(f"this buffer was closed ({os.path.dirname(self._path)})")
+        if not self._rlock.acquire(blocking, timeout):
+            return False
+        if self._depth == 0:
+            try:
+                if self._pid != os.getpid():
+                    self.after_fork()
+                fcntl.flock(self._fd, fcntl.LOCK_EX)
+            except BaseException:
+                self._rlock.release()
+                raise
+            self._depth = 1
+            if self.on_acquire is not None:
+                try:
+                    self.on_acquire()
+                except BaseException:
+                    self._depth = 0
+                    fcntl.flock(self._fd, fcntl.LOCK_UN)
+                    self._rlock.release()
+                    raise
+        else:
+            self._depth += 1
+        return True
+
+    def release(self) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+        self._rlock.release()
+
+    def __enter__(self) -> bool:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    def after_fork(self) -> None:
+        """In a forked child: a fresh thread lock and a lock file descriptor of its own."""
+        self._rlock = threading.RLock()
+        self._depth = 0
+        if self._fd < 0:
+            return  # closed in the parent
+        self._file.close()
+        self._fd = -1  # closed, should the lock file be refused now
+        self._file.fd = self._fd = open_own(self._path, "the lock file", create=True)
+        self._pid = os.getpid()
+
+    def close(self) -> None:
+        """Close the lock file (the lock must not be held)."""
+        _LOCKS.discard(self)
+        self._closer()
+        self._fd = -1
+
+
+_LOCKS: weakref.WeakSet[ProcessLock] = weakref.WeakSet()
+
+
+def after_fork_in_child() -> None:
+    for lock in list(_LOCKS):
+        with contextlib.suppress(Exception):
+            lock.after_fork()
