@@ -376,3 +376,25 @@ def test_a_directory_a_creation_left_half_made_can_take_a_new_buffer(tmp_path: A
     open(os.path.join(other, "data.csv"), "w").close()
     with pytest.raises(FileExistsError, match="not empty"):
         ReplayBuffer(8, storage="memmap", path=other)
+
+
+def test_a_seeded_sample_of_the_directory_fuzz_holds() -> None:
+    """``benchmarks/dir_fuzz.py`` with 2 cases of each of its 21 mutations: every damaged
+    directory is a BufferFileError, every leftover opens into the buffer that was there.
+    A fresh interpreter: the cases' 3 GiB address-space limit is then this one's."""
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    script = os.path.join(repo, "benchmarks", "dir_fuzz.py")
+    env = dict(os.environ, PYTHONPATH=os.path.join(repo, "src"))
+    done = subprocess.run(
+        [sys.executable, script, "--per", "2", "--seed", "11"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "| **damage** | **all** | **30** | **30** |" in done.stdout, done.stdout
+    assert "| **leftovers** | **all** | **12** | **0** |" in done.stdout, done.stdout

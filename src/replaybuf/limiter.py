@@ -408,21 +408,57 @@ class RateLimiter:
         >>> type(again).__name__, again.error_buffer
         ('SampleToInsertRatio', 2.0)
         """
-        if state.shape != (STATE_SIZE,) or state.dtype != np.float64:
-            raise ValueError(
-                f"{STATE_NAME} must be {STATE_SIZE} float64 values, got {state.shape} {state.dtype}"
-            )
-        if state[LAYOUT_AT] != LAYOUT:
-            raise ValueError(f"{STATE_NAME} has layout {state[LAYOUT_AT]!r}, not {LAYOUT}")
-        kind = cls._by_kind.get(int(state[KIND]))
-        if kind is None:
-            raise ValueError(f"{STATE_NAME} names no known limiter kind ({state[KIND]!r})")
+        kind = cls.check_array(state)
         limiter = kind.__new__(kind)
         RateLimiter.__init__(limiter)
         limiter._adopt(state)
         limiter._ctx = ctx
         limiter._lock = ctx.lock
         return limiter
+
+    @classmethod
+    def check_array(cls, state: np.ndarray) -> type[RateLimiter]:
+        """The kind of limiter whose state ``state`` holds; ValueError (naming the field)
+        unless it is one a limiter can have written (a file's may have been damaged)."""
+        if state.shape != (STATE_SIZE,) or state.dtype != np.float64:
+            raise ValueError(
+                f"{STATE_NAME} must be {STATE_SIZE} float64 values, got {state.shape} {state.dtype}"
+            )
+        if state[LAYOUT_AT] != LAYOUT:
+            raise ValueError(f"{STATE_NAME} has layout {state[LAYOUT_AT]!r}, not {LAYOUT}")
+        kind = cls._by_kind.get(int(state[KIND])) if math.isfinite(state[KIND]) else None
+        if kind is None or state[KIND] != kind.kind:
+            raise ValueError(f"{STATE_NAME} names no known limiter kind ({state[KIND]!r})")
+        values = dict(zip(_FIELDS, state.tolist(), strict=True))
+
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(f"{STATE_NAME}: {name} is {values[name]!r}, {why}")
+
+        for name in _FIELDS[8:]:  # counts and waiting statistics
+            value = values[name]
+            if not (0 <= value < 2**53):
+                raise bad(name, "not a count or time >= 0")
+            if name in _COUNTS and value != int(value):
+                raise bad(name, "not a whole count")
+        spi, min_size = values["samples_per_insert"], values["min_size_to_sample"]
+        low, high, eb = values["min_diff"], values["max_diff"], values["error_buffer"]
+        if not (0 < spi < math.inf):
+            raise bad("samples_per_insert", "not finite and > 0")
+        if not (1 <= min_size < 2**53 and min_size == int(min_size)):
+            raise bad("min_size_to_sample", "not a count >= 1")
+        if not math.isfinite(values["offset"]):
+            raise bad("offset", "not finite")
+        if math.isnan(low) or math.isnan(high) or not low <= high:
+            raise bad("min_diff", f"not a band with max_diff {high!r}")
+        if kind.kind == SampleToInsertRatio.kind and not (
+            math.isfinite(low) and math.isfinite(high) and high - low >= 2 * max(1.0, spi)
+        ):
+            raise bad("min_diff", f"with max_diff {high!r} not a band 2 * max(1, ratio) wide")
+        if not (math.isnan(eb) or math.isfinite(eb)):
+            raise bad("error_buffer", "not finite")
+        if not math.isnan(eb) and (low != values["offset"] - eb or high != values["offset"] + eb):
+            raise bad("offset", f"not the centre of the band [{low!r}, {high!r}]")
+        return kind
 
     @classmethod
     def reopened(cls, ctx: SamplerContext) -> RateLimiter | None:

@@ -186,6 +186,7 @@ def open_buffer(cls: type[_B], path: str, compute_reward_fn: Any = None) -> _B:
         if not isinstance(attrs, dict) or not isinstance(caps, list):
             raise BufferFileError(f"{target}: the manifest lacks the buffer's configuration")
         check_meta(backing)
+        _check_limiter(backing)
         code = {"hindsight": {"compute_reward_fn": compute_reward_fn}}
         try:
             config: BufferConfig = BufferConfig.from_attrs(caps, attrs, code)
@@ -223,9 +224,15 @@ def _drop_leftovers(buf: ComposedReplayBuffer, backing: FileBacking) -> None:
     manifest does not name and dead processes' manifest temporaries are removed.
     """
     leaves = {"columns/" + p for p, _ in buf._storage.leaves()}
-    for name in backing.names():
-        if name.startswith("columns/") and name not in leaves:
-            backing.release(name)
+    unused = [n for n in backing.names() if n.startswith("columns/") and n not in leaves]
+    for name in unused:  # read only after a refused or killed add of a new key
+        if backing[name].any():
+            raise BufferFileError(
+                f"{backing.root}: column {backing.describe(name)} holds data, but the "
+                "manifest's column tree lacks it"
+            )
+    for name in unused:
+        backing.release(name)
     backing.sweep_leftovers()
 
 
@@ -239,7 +246,20 @@ def check_meta(backing: FileBacking) -> None:
         and all(type(n) is int and 0 <= n < 1 << 20 for n in rew_shape)
     ):
         raise BufferFileError(f"{root}: the manifest's reward shape {rew_shape!r} is not a shape")
-    _check_skeleton(root, backing.get_meta("columns") or {}, "")
+    columns = backing.get_meta("columns")
+    _check_skeleton(root, {} if columns is None else columns, "")
+
+
+def _check_limiter(backing: FileBacking) -> None:
+    from replaybuf.limiter import STATE_NAME, RateLimiter
+
+    if STATE_NAME in backing:
+        try:
+            RateLimiter.check_array(backing[STATE_NAME])
+        except ValueError as exc:
+            raise BufferFileError(
+                f"{backing.root}: {backing.describe(STATE_NAME)}: {exc}"
+            ) from None
 
 
 def _check_skeleton(root: str, node: Any, prefix: str) -> None:

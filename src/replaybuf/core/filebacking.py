@@ -535,6 +535,8 @@ class FileBacking(Backing):
         self.meta = doc["meta"]
         self._next = max(self._next, doc["next_file"])
         if HEADER in arrays:
+            if arrays[HEADER].shape != (4,) or arrays[HEADER].dtype != np.int64:
+                raise BufferFileError(f"{self.root}: '{HEADER}' is not 4 int64 (the epoch)")
             self.header = arrays[HEADER]
             self.epoch = int(self.header[_EPOCH])
 

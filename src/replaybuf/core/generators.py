@@ -122,6 +122,8 @@ class Streams:
             raise ValueError(f"generator 'gauss' must be {self.gauss.shape} numbers")
         if not np.isfinite(gauss.astype(np.float64)).all():
             raise ValueError("generator 'gauss' must be finite")
+        if gauss.size and not np.isin(gauss[:, 0], (0, 1)).all():
+            raise ValueError("generator 'gauss' flags (a cached normal or not) must be 0 or 1")
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Adopt ``state`` (checked first; nothing changes if it is refused)."""
