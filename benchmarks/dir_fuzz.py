@@ -311,9 +311,9 @@ def _child(name: str, base: dict[str, Any], seed: int, folder: str) -> dict[str,
     return {"outcome": outcome, "detail": detail, "what": what}
 
 
-def run_case(name: str, base: dict[str, Any], seed: int, work: str) -> dict[str, Any]:
-    """One case in a forked child (3 GiB address space, 20 s); its outcome."""
-    folder = os.path.join(work, f"case-{seed}")
+def run_forked(job: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """``job()`` in a forked child (3 GiB address space, 20 s): its result, or the
+    outcome ``crash``, ``hang`` or ``MemoryError`` (a JSON-able dict with ``outcome``)."""
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child
@@ -322,7 +322,7 @@ def run_case(name: str, base: dict[str, Any], seed: int, work: str) -> dict[str,
         try:
             resource.setrlimit(resource.RLIMIT_AS, (LIMIT_AS, LIMIT_AS))
             try:
-                result = _child(name, base, seed, folder)
+                result = job()
             except MemoryError as exc:
                 result = {"outcome": "MemoryError", "detail": str(exc), "what": "?"}
             os.write(w, json.dumps(result).encode())
@@ -348,9 +348,6 @@ def run_case(name: str, base: dict[str, Any], seed: int, work: str) -> dict[str,
     if hung:
         os.kill(pid, signal.SIGKILL)
     _, status = os.waitpid(pid, 0)
-    with contextlib.suppress(OSError):
-        _chmod_tree(folder)
-    shutil.rmtree(folder, ignore_errors=True)
     if hung:
         return {"outcome": "hang", "detail": f"no answer in {TIMEOUT:g} s", "what": "?"}
     if os.WIFSIGNALED(status):
@@ -359,6 +356,17 @@ def run_case(name: str, base: dict[str, Any], seed: int, work: str) -> dict[str,
     if not chunks:
         return {"outcome": "crash", "detail": f"exit {os.WEXITSTATUS(status)}", "what": "?"}
     return dict(json.loads(b"".join(chunks)))
+
+
+def run_case(name: str, base: dict[str, Any], seed: int, work: str) -> dict[str, Any]:
+    """One case in a forked child (3 GiB address space, 20 s); its outcome."""
+    folder = os.path.join(work, f"case-{seed}")
+    try:
+        return run_forked(lambda: _child(name, base, seed, folder))
+    finally:
+        with contextlib.suppress(OSError):
+            _chmod_tree(folder)
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _chmod_tree(folder: str) -> None:

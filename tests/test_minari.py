@@ -324,3 +324,209 @@ def test_import_replaybuf_does_not_import_minari() -> None:
     env = dict(os.environ, PYTHONPATH=src)
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+# -- malformed datasets --------------------------------------------------------------------------
+
+
+def _broken(home: Path, name: str, edit: Any, source: str = "cartpole/random-v0") -> str:
+    """A copy of ``source`` as ``cartpole/<name>-v0``, its HDF5 file changed by ``edit(f)``."""
+    import h5py
+
+    dataset_id = f"cartpole/{name}-v0"
+    target = home / dataset_id
+    if target.exists():
+        import shutil
+
+        shutil.rmtree(target)
+    import shutil
+
+    shutil.copytree(home / source, target)
+    with h5py.File(target / "data" / "main_data.hdf5", "r+") as f:
+        edit(f)
+    return dataset_id
+
+
+def _replace(f: Any, path: str, value: Any) -> None:
+    del f[path]
+    f[path] = value
+
+
+LAYOUT_CASES: dict[str, tuple[Any, str]] = {
+    **{
+        f"no {key}": (
+            lambda f, key=key: f.__delitem__(f"episode_1/{key}"),
+            f"episode 1 has no '{key}'",
+        )
+        for key in ("observations", "actions", "rewards", "terminations", "truncations")
+    },
+    "missing episode": (lambda f: f.__delitem__("episode_2"), r"episode 2 is missing"),
+    "external link": (
+        lambda f: _replace(f, "episode_1", __import__("h5py").ExternalLink("x.h5", "/episode_1")),
+        "episode 1 is a ExternalLink",
+    ),
+    "episode as a dataset": (
+        lambda f: _replace(f, "episode_1", np.arange(3)),
+        "episode 1 is stored as a Dataset",
+    ),
+    "soft-linked duplicate": (
+        lambda f: _replace(f, "episode_3", __import__("h5py").SoftLink("/episode_1")),
+        "episode 3 is a SoftLink",
+    ),
+    "hard-linked duplicate": (
+        lambda f: _replace(f, "episode_3", f["episode_1"]),
+        "episode 3 is a second name of episode 1",
+    ),
+    "member soft link": (
+        lambda f: _replace(
+            f, "episode_0/rewards", __import__("h5py").SoftLink("/episode_1/rewards")
+        ),
+        r"'/episode_0/rewards' is a SoftLink",
+    ),
+    "observations one row short": (
+        lambda f: _replace(f, "episode_0/observations", f["episode_0/observations"][:-1]),
+        r"episode 0: 'observations' has the shape .* rows expected",
+    ),
+    "total_steps attribute": (
+        lambda f: f["episode_0"].attrs.__setitem__("total_steps", 999),
+        "'total_steps' attribute says 999",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(LAYOUT_CASES))
+def test_a_malformed_dataset_is_a_buffer_file_error_naming_the_episode(
+    minari_home: Path, case: str
+) -> None:
+    edit, match = LAYOUT_CASES[case]
+    dataset_id = _broken(minari_home, case.replace(" ", "-"), edit)
+    with pytest.raises(replaybuf.BufferFileError, match=match):
+        replaybuf.from_minari(dataset_id)
+
+
+def _set(f: Any, path: str, index: int, value: Any, dtype: Any = None) -> None:
+    data = f[path][()]
+    data = data.astype(dtype) if dtype is not None else data
+    data[index] = value
+    _replace(f, path, data)
+
+
+VALUE_CASES: dict[str, tuple[Any, str]] = {
+    "action outside Discrete(2)": (
+        lambda f: _set(f, "episode_0/actions", 1, 7),
+        r"episode 0: actions holds 7 at step 1, outside its space's \[0, 2\)",
+    ),
+    "negative action": (
+        lambda f: _set(f, "episode_2/actions", 0, -1),
+        r"episode 2: actions holds -1 at step 0",
+    ),
+    "fractional action": (
+        lambda f: _set(f, "episode_1/actions", 2, 0.5, np.float64),
+        r"episode 1: actions holds 0.5 at step 2: a discrete space holds whole numbers",
+    ),
+    "NaN reward": (
+        lambda f: _set(f, "episode_0/rewards", 3, np.nan),
+        r"episode 0: rewards hold nan at step 3",
+    ),
+    "infinite reward": (
+        lambda f: _set(f, "episode_1/rewards", 0, -np.inf),
+        r"episode 1: rewards hold -inf at step 0",
+    ),
+    "termination 2": (
+        lambda f: _set(f, "episode_0/terminations", 0, 2, np.int64),
+        r"episode 0: terminations must be .* flags \(0 or 1\)",
+    ),
+    "observation shape": (
+        lambda f: _replace(f, "episode_0/observations", f["episode_0/observations"][:, :3]),
+        r"episode 0: observations has the shape \(\d+, 3\), its Box.* needs \(\d+, 4\)",
+    ),
+    "observation dtype": (
+        lambda f: _replace(
+            f, "episode_0/observations", f["episode_0/observations"][()].astype(np.float64)
+        ),
+        r"episode 0: observations holds float64, which its Box.* cannot hold",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(VALUE_CASES))
+def test_values_outside_the_datasets_spaces_are_a_value_error_naming_episode_and_key(
+    minari_home: Path, case: str
+) -> None:
+    edit, match = VALUE_CASES[case]
+    dataset_id = _broken(
+        minari_home, case.replace(" ", "-").replace("(", "").replace(")", ""), edit
+    )
+    with pytest.raises(ValueError, match=match):
+        replaybuf.from_minari(dataset_id)
+
+
+def test_whole_float_actions_of_a_discrete_space_load_as_integers(minari_home: Path) -> None:
+    want = replaybuf.from_minari("cartpole/random-v0")
+    dataset_id = _broken(
+        minari_home,
+        "float-actions",
+        lambda f: [
+            _replace(f, f"{name}/actions", f[f"{name}/actions"][()].astype(np.float32))
+            for name in list(f)
+        ],
+    )
+    got = replaybuf.from_minari(dataset_id)
+    assert got.act.dtype == np.int64
+    assert np.array_equal(got.act, want.act)
+
+
+def test_damaged_metadata_is_a_buffer_file_error(minari_home: Path) -> None:
+    import json
+
+    dataset_id = _broken(minari_home, "metadata", lambda f: None)
+    meta = minari_home / dataset_id / "data" / "metadata.json"
+    doc = json.loads(meta.read_text())
+    doc["observation_space"] = 3  # Minari asserts it is a str
+    meta.write_text(json.dumps(doc))
+    with pytest.raises(replaybuf.BufferFileError, match="cannot be read: AssertionError"):
+        replaybuf.from_minari(dataset_id)
+
+
+def test_to_minari_refuses_what_minaris_loader_would_reject(minari_home: Path) -> None:
+    buf = ReplayBuffer(10)
+    for t in range(4):
+        buf.add(Batch(obs=np.zeros(2, np.float32), act=t * 3, rew=1.0, terminated=t == 3,
+                      truncated=False))  # fmt: skip
+    with pytest.raises(
+        ValueError, match=r"action space Discrete\(2\) does not hold .* 3 at step 1"
+    ):
+        replaybuf.to_minari(buf, "toy/bad-actions-v0", action_space=gym.spaces.Discrete(2))
+    nan = ReplayBuffer(10)
+    for t in range(3):
+        nan.add(Batch(obs=np.zeros(2, np.float32), act=0, rew=np.nan if t == 1 else 0.0,
+                      terminated=t == 2, truncated=False))  # fmt: skip
+    with pytest.raises(ValueError, match="rewards hold nan at step 1"):
+        replaybuf.to_minari(nan, "toy/nan-v0")
+
+    class Odd(gym.spaces.Space):  # type: ignore[type-arg]
+        def contains(self, x: Any) -> bool:
+            return True
+
+    with pytest.raises(ValueError, match="Minari cannot record the observation space"):
+        replaybuf.to_minari(buf, "toy/odd-v0", observation_space=Odd())
+    for name in ("bad-actions-v0", "nan-v0", "odd-v0"):
+        assert not (minari_home / "toy" / name).exists()  # nothing left behind
+
+
+def test_a_seeded_sample_of_the_minari_fuzz_holds() -> None:
+    """``benchmarks/minari_fuzz.py`` with 2 cases of each of its 11 mutations: every damaged
+    dataset is replaybuf's own error, every valid change loads the same transitions."""
+    repo = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(repo / "src"))
+    done = subprocess.run(
+        [sys.executable, str(repo / "benchmarks" / "minari_fuzz.py"), "--per", "2", "--seed", "3"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "| **layout** | **all** | **10** | **10** |" in done.stdout, done.stdout
+    assert "| **values** | **all** | **8** | **8** |" in done.stdout, done.stdout
+    assert "| **valid** | **all** | **4** | **0** |" in done.stdout, done.stdout

@@ -21,6 +21,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from replaybuf.batch import Batch
+from replaybuf.errors import BufferFileError
+from replaybuf.io.minari_checks import (
+    check_episode,
+    check_hdf5_layout,
+    check_space_round_trip,
+    check_steps,
+    check_value,
+)
 
 if TYPE_CHECKING:
     from replaybuf.buffer.composed import ComposedReplayBuffer
@@ -29,6 +37,7 @@ __all__ = ["from_minari", "to_minari"]
 
 # Rows gathered per lane before one bulk write: bounds the extra memory of a load.
 _CHUNK_ROWS = 1 << 16
+_FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
 
 
 def _minari() -> Any:
@@ -139,8 +148,8 @@ def from_minari(dataset: Any, buffer_cls: type | None = None, **buffer_kwargs: A
     ds = _open(dataset)
     for what, space in (("observation", ds.observation_space), ("action", ds.action_space)):
         _check_space(space, what)
-    indices = np.asarray(ds.episode_indices, dtype=np.int64)
-    total = int(ds.total_steps)
+    indices, total = _counts(ds)
+    check_hdf5_layout(ds, indices, ds.observation_space, ds.action_space)
     # Episode lengths (from the episodes' metadata) are read only to deal them to lanes.
     lengths: np.ndarray | None = None
     kwargs = dict(buffer_kwargs)
@@ -163,7 +172,8 @@ def from_minari(dataset: Any, buffer_cls: type | None = None, **buffer_kwargs: A
     save_obs_next = not buf.config.ignore_obs_next
     feeds = {lane: _LaneFeed(buf, lane) for lane in lanes}
     seen = 0
-    for k, episode in enumerate(ds.iterate_episodes(indices)):
+    spaces = (ds.observation_space, ds.action_space)
+    for k, episode in enumerate(_episodes_of(ds, indices)):
         steps = len(episode.rewards)
         if lengths is not None and steps != lengths[k]:
             raise ValueError(
@@ -171,7 +181,7 @@ def from_minari(dataset: Any, buffer_cls: type | None = None, **buffer_kwargs: A
             )
         seen += steps
         if steps:
-            rows = _transitions(episode, steps, save_obs_next)
+            rows = _transitions(episode, steps, save_obs_next, spaces)
             feeds[lanes[0] if lane_of is None else int(lane_of[k])].push(rows, steps)
     if seen != total:
         raise ValueError(
@@ -185,12 +195,53 @@ def from_minari(dataset: Any, buffer_cls: type | None = None, **buffer_kwargs: A
 def _open(dataset: Any) -> Any:
     minari = _minari()
     if isinstance(dataset, str | os.PathLike):
-        return minari.load_dataset(str(dataset), download=False)
+        try:
+            return minari.load_dataset(str(dataset), download=False)
+        except FileNotFoundError:
+            raise
+        except (AssertionError, KeyError, TypeError, ValueError, OSError) as exc:
+            # Minari's own reading of a damaged metadata file: asserts, KeyErrors, JSON errors.
+            raise BufferFileError(
+                f"Minari dataset {str(dataset)!r} cannot be read: {type(exc).__name__}: {exc}"
+            ) from None
     if not isinstance(dataset, minari.MinariDataset):
         raise TypeError(
             f"dataset must be a minari.MinariDataset or a dataset id, got {type(dataset).__name__}"
         )
     return dataset
+
+
+def _counts(ds: Any) -> tuple[np.ndarray, int]:
+    """The dataset's episode indices and step count (its metadata's), checked."""
+    try:
+        indices = np.asarray(ds.episode_indices)
+        total = ds.total_steps
+    except (TypeError, ValueError, KeyError, AssertionError) as exc:
+        raise BufferFileError(
+            f"the Minari dataset's metadata has no valid episode or step count ({exc})"
+        ) from None
+    if indices.ndim != 1 or (
+        indices.size and (indices.dtype.kind not in "iu" or indices.min() < 0)
+    ):
+        raise BufferFileError(f"the Minari dataset's episode indices {indices!r} are not indices")
+    if isinstance(total, bool) or not isinstance(total, int | np.integer) or total < 0:
+        raise BufferFileError(f"the Minari dataset's metadata counts {total!r} steps")
+    return indices.astype(np.int64), int(total)
+
+
+def _episodes_of(ds: Any, indices: np.ndarray) -> Iterator[Any]:
+    """Minari's episodes, its errors on a damaged file as BufferFileError naming the episode."""
+    it = iter(ds.iterate_episodes(indices))
+    for i in indices.tolist():
+        try:
+            episode = next(it)
+        except StopIteration:
+            return
+        except (AssertionError, KeyError, TypeError, ValueError, OSError) as exc:
+            raise BufferFileError(
+                f"episode {i} of the Minari dataset cannot be read: {type(exc).__name__}: {exc}"
+            ) from None
+        yield episode
 
 
 def _check_space(space: Any, what: str) -> None:
@@ -224,14 +275,18 @@ def _deal(lengths: np.ndarray, lanes: int) -> np.ndarray:
     return out
 
 
-def _transitions(episode: Any, steps: int, save_obs_next: bool) -> dict[str, Any]:
+def _transitions(
+    episode: Any, steps: int, save_obs_next: bool, spaces: tuple[Any, Any]
+) -> dict[str, Any]:
     """The buffer rows of one Minari episode (views of its arrays where possible)."""
     where = f"episode {episode.id}"
-    observations = _tree(episode.observations, steps + 1, f"{where}: observations")
+    fields = {key: getattr(episode, key) for key in _FIELDS}
+    checked = check_episode(fields, steps, *spaces, where)
+    observations = _tree(checked["observations"], steps + 1, f"{where}: observations")
     rows: dict[str, Any] = {"obs": _rows(observations, slice(0, steps))}
     if save_obs_next:
         rows["obs_next"] = _rows(observations, slice(1, steps + 1))
-    rows["act"] = _tree(episode.actions, steps, f"{where}: actions")
+    rows["act"] = _tree(checked["actions"], steps, f"{where}: actions")
     rows["rew"] = _tree(episode.rewards, steps, f"{where}: rewards")
     flags = {}
     for key, name in (("terminated", "terminations"), ("truncated", "truncations")):
@@ -441,17 +496,27 @@ def to_minari(
         made = env if isinstance(env, gym.Env) else gym.make(env)
         observation_space = observation_space or made.observation_space
         action_space = action_space or made.action_space
-    first = episodes[0]
     if observation_space is None:
         observation_space = _space([e["observations"] for e in episodes])
     if action_space is None:
         action_space = _space([e["actions"] for e in episodes])
-    for what, space, value in (
-        ("observation", observation_space, _row(first["observations"], 0)),
-        ("action", action_space, _row(first["actions"], 0)),
-    ):
-        if not space.contains(value):
-            raise ValueError(f"the {what} space {space} does not hold the buffer's {what}s")
+    for what, space in (("observation", observation_space), ("action", action_space)):
+        _check_space(space, what)
+        check_space_round_trip(space, what)
+    # Every episode as from_minari checks it when it loads the dataset back.
+    for k, e in enumerate(episodes):
+        steps = len(e["rewards"])
+        for what, space, key, rows in (
+            ("observation", observation_space, "observations", steps + 1),
+            ("action", action_space, "actions", steps),
+        ):
+            try:
+                check_value(e[key], space, rows, f"episode {k}: {key}")
+            except ValueError as exc:
+                raise ValueError(
+                    f"the {what} space {space} does not hold the buffer's {what}s ({exc})"
+                ) from None
+        check_steps(e, steps, f"the buffer's episode {k}")
     buffers = [EpisodeBuffer(id=k, **e) for k, e in enumerate(episodes)]
     kwargs = {"jpeg_encoding": False, **minari_kwargs}
     try:
@@ -524,12 +589,6 @@ def _with_reset_row(tree: Any) -> Any:
         return {k: _with_reset_row(v) for k, v in tree.items()}
     reset = np.zeros_like(tree[:1]) if tree.dtype.kind != "U" else np.full(1, "", tree.dtype)
     return np.concatenate([reset, tree])
-
-
-def _row(tree: Any, i: int) -> Any:
-    if isinstance(tree, dict):
-        return {k: _row(v, i) for k, v in tree.items()}
-    return tree[i]
 
 
 def _space(trees: list[Any]) -> Any:
