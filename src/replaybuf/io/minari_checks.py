@@ -49,7 +49,11 @@ def _hdf5_file(storage: Any) -> str | None:
 def check_hdf5_layout(ds: Any, indices: np.ndarray, obs_space: Any, act_space: Any) -> None:
     """BufferFileError unless the HDF5 file of ``ds`` holds the episodes ``indices`` as
     the module docstring says, observations and actions laid out as their spaces are
-    (a ``Dict`` space's as a group of its keys). Only the layout is read, no data."""
+    (a ``Dict`` space's as a group of its keys). Only the layout is read, no data.
+
+    One walk of the file's links (HDF5 visits an object reached by two hard links
+    once, so a second name of an episode shows up as a group without members), then
+    each dataset's creation properties: a few dozen microseconds per episode."""
     path = _hdf5_file(ds.storage)
     if path is None:
         return
@@ -59,103 +63,148 @@ def check_hdf5_layout(ds: Any, indices: np.ndarray, obs_space: Any, act_space: A
         f = h5py.File(path, "r")
     except OSError as exc:
         raise BufferFileError(f"{path}: not a readable HDF5 file ({exc})") from None
-    seen: dict[Any, int] = {}
     with f:
+        links: dict[str, int] = {}
+        children: dict[str, list[str]] = {}
+
+        def seen(name: bytes, info: Any) -> None:
+            key = name.decode("utf-8", "replace")
+            links[key] = info.type
+            parent, _, child = key.rpartition("/")
+            children.setdefault(parent, []).append(child)
+
+        f.id.links.visit(seen, info=True)
+        hard = h5py.h5l.TYPE_HARD
+        names = {h5py.h5l.TYPE_SOFT: "SoftLink", h5py.h5l.TYPE_EXTERNAL: "ExternalLink"}
         for i in indices.tolist():
             name = f"episode_{i}"
             where = f"{path}: episode {i}"
-            link = f.get(name, getlink=True)
-            if link is None:
+            kind = links.get(name)
+            if kind is None:
                 raise BufferFileError(f"{where} is missing (no group '{name}')")
-            if not isinstance(link, h5py.HardLink):
+            if kind != hard:
                 raise BufferFileError(
-                    f"{where} is a {type(link).__name__} ('{name}'): an episode must be a "
-                    "group of the file itself"
+                    f"{where} is a {names.get(kind, 'link')} ('{name}'): an episode must be "
+                    "a group of the file itself"
                 )
-            group = f.get(name)
-            if not isinstance(group, h5py.Group):
-                raise BufferFileError(f"{where} is stored as a {type(group).__name__}, not a group")
-            if group.id in seen:
-                raise BufferFileError(
-                    f"{where} is a second name of episode {seen[group.id]}: each episode "
-                    "must be stored once"
-                )
-            seen[group.id] = i
-            _check_episode_group(group, where, h5py)
-            _check_space_layout(group["observations"], obs_space, where, "observations", h5py)
-            _check_space_layout(group["actions"], act_space, where, "actions", h5py)
+            shapes: dict[str, tuple[int, ...]] = {}
+            _check_tree(f, name, links, children, where, names, shapes)
+            members = set(children.get(name, ()))
+            if not members:
+                raise BufferFileError(f"{where} is {_empty(f, name, indices)}")
+            for key in _REQUIRED:
+                if key not in members:
+                    raise BufferFileError(f"{where} has no '{key}'")
+            rewards = shapes.get(f"{name}/rewards")
+            if rewards is None or len(rewards) != 1:
+                raise BufferFileError(f"{where}: 'rewards' is not a dataset of one value per step")
+            steps = rewards[0]
+            for key in ("terminations", "truncations"):
+                if shapes.get(f"{name}/{key}") != (steps,):
+                    raise BufferFileError(
+                        f"{where}: '{key}' is not a dataset of the {steps} steps of 'rewards'"
+                    )
+            for key, space, rows in (
+                ("observations", obs_space, steps + 1),
+                ("actions", act_space, steps),
+            ):
+                _check_layout(f"{name}/{key}", space, children, shapes, rows, where, key)
+            _check_total_steps(f[name].attrs.get("total_steps"), steps, where)
 
 
-def _check_episode_group(group: Any, where: str, h5py: Any) -> None:
-    for key in _REQUIRED:
-        if group.get(key, getlink=True) is None:
-            raise BufferFileError(f"{where} has no '{key}'")
-    _check_members(group, where, h5py)
-    steps = _rows(group["rewards"], where, "rewards")
-    declared = group.attrs.get("total_steps")
-    if declared is not None and (
-        np.ndim(declared) or np.asarray(declared).dtype.kind not in "iu" or int(declared) != steps
-    ):
-        shown = declared.tolist() if isinstance(declared, np.generic | np.ndarray) else declared
+def _check_total_steps(declared: Any, steps: int, where: str) -> None:
+    if declared is None:
+        return
+    value = np.asarray(declared)
+    if value.ndim or value.dtype.kind not in "iu" or int(value) != steps:
         raise BufferFileError(
-            f"{where}: its 'total_steps' attribute says {shown!r}, 'rewards' holds {steps}"
+            f"{where}: its 'total_steps' attribute says {value.tolist()!r}, 'rewards' holds {steps}"
         )
-    for key in ("terminations", "truncations"):
-        if _rows(group[key], where, key) != steps:
-            raise BufferFileError(f"{where}: '{key}' has not the {steps} rows of 'rewards'")
-    for key, rows in (("observations", steps + 1), ("actions", steps)):
-        _check_rows(group[key], rows, where, key, h5py)
 
 
-def _check_space_layout(item: Any, space: Any, where: str, key: str, h5py: Any) -> None:
+def _empty(f: Any, name: str, indices: np.ndarray) -> str:
+    """Why the episode ``name`` has no members (an error's words: rarely called)."""
+    if _is_dataset(f, name):
+        return "stored as a Dataset, not a group"
+    me = f[name].id
+    for j in indices.tolist():
+        other = f"episode_{j}"
+        if other != name and other in f and f[other].id == me:
+            return f"a second name of episode {j}: each episode must be stored once"
+    return "an empty group"
+
+
+def _is_dataset(f: Any, path: str) -> bool:
+    import h5py
+
+    try:
+        h5py.h5d.open(f.id, path.encode())
+    except (KeyError, ValueError, OSError):
+        return False
+    return True
+
+
+def _check_tree(
+    f: Any,
+    prefix: str,
+    links: dict[str, int],
+    children: dict[str, list[str]],
+    where: str,
+    names: dict[int, str],
+    shapes: dict[str, tuple[int, ...]],
+) -> None:
+    """Every link under ``prefix`` hard, every dataset's data in this file; the datasets'
+    shapes into ``shapes``."""
+    import h5py
+
+    for child in children.get(prefix, ()):
+        path = f"{prefix}/{child}"
+        kind = links[path]
+        if kind != h5py.h5l.TYPE_HARD:
+            raise BufferFileError(
+                f"{where}: '/{path}' is a {names.get(kind, 'link')}: episodes hold only data"
+            )
+        if path in children:
+            _check_tree(f, path, links, children, where, names, shapes)
+            continue
+        try:
+            dataset = h5py.h5d.open(f.id, path.encode())
+        except (KeyError, ValueError, OSError):
+            continue  # an empty group
+        plist = dataset.get_create_plist()
+        if plist.get_layout() == h5py.h5d.VIRTUAL:
+            raise BufferFileError(f"{where}: '/{path}' is a virtual dataset (it reads other files)")
+        if plist.get_external_count() > 0:
+            raise BufferFileError(f"{where}: '/{path}' keeps its data in external files")
+        shapes[path] = tuple(dataset.shape)
+
+
+def _check_layout(
+    path: str,
+    space: Any,
+    children: dict[str, list[str]],
+    shapes: dict[str, tuple[int, ...]],
+    rows: int,
+    where: str,
+    key: str,
+) -> None:
     from gymnasium import spaces
 
+    members = children.get(path)
     if isinstance(space, spaces.Dict):
-        if not isinstance(item, h5py.Group) or set(item) != set(space.spaces):
-            got = sorted(item) if isinstance(item, h5py.Group) else "a dataset"
+        if members is None or set(members) != set(space.spaces):
+            got = sorted(members) if members is not None else "a dataset"
             raise BufferFileError(
                 f"{where}: '{key}' holds {got}; its Dict space the keys {sorted(space.spaces)}"
             )
         for name, sub in space.spaces.items():
-            _check_space_layout(item[name], sub, where, f"{key}/{name}", h5py)
-    elif not isinstance(item, h5py.Dataset):
+            _check_layout(f"{path}/{name}", sub, children, shapes, rows, where, f"{key}/{name}")
+        return
+    shape = shapes.get(path)
+    if shape is None:
         raise BufferFileError(f"{where}: '{key}' is a group; its {space} is stored as a dataset")
-
-
-def _check_members(group: Any, where: str, h5py: Any) -> None:
-    """Every member of ``group`` (recursively) a hard link to a group or to a dataset
-    whose data is in this file."""
-    for name in group:
-        link = group.get(name, getlink=True)
-        path = f"{where}: '{group.name}/{name}'"
-        if not isinstance(link, h5py.HardLink):
-            raise BufferFileError(f"{path} is a {type(link).__name__}: episodes hold only data")
-        item = group.get(name)
-        if isinstance(item, h5py.Group):
-            _check_members(item, where, h5py)
-        elif isinstance(item, h5py.Dataset):
-            if item.is_virtual:
-                raise BufferFileError(f"{path} is a virtual dataset (it reads other files)")
-            if item.id.get_create_plist().get_external_count() > 0:
-                raise BufferFileError(f"{path} keeps its data in external files")
-        else:
-            raise BufferFileError(f"{path} is neither a group nor a dataset")
-
-
-def _rows(item: Any, where: str, key: str) -> int:
-    import h5py
-
-    if not isinstance(item, h5py.Dataset) or len(item.shape) != 1:
-        raise BufferFileError(f"{where}: '{key}' is not a dataset of one value per step")
-    return int(item.shape[0])
-
-
-def _check_rows(item: Any, rows: int, where: str, key: str, h5py: Any) -> None:
-    if isinstance(item, h5py.Group):
-        for name in item:
-            _check_rows(item[name], rows, where, f"{key}/{name}", h5py)
-    elif not item.shape or item.shape[0] != rows:
-        raise BufferFileError(f"{where}: '{key}' has the shape {item.shape}; {rows} rows expected")
+    if not shape or shape[0] != rows:
+        raise BufferFileError(f"{where}: '{key}' has the shape {shape}; {rows} rows expected")
 
 
 # -- values ------------------------------------------------------------------------------------
