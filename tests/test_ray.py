@@ -330,6 +330,98 @@ def test_writer_actors_add_through_the_handle_with_bounded_calls_in_flight() -> 
         buf.close()
 
 
+@ray.remote(num_cpus=0)
+class Writer:
+    """An actor that adds rows through its handle and then waits (never flushing)."""
+
+    def __init__(self, buf: DistributedReplayBuffer) -> None:
+        self.buf = buf
+
+    def add(self, lanes: list[int], count: int, start: int = 0) -> int:
+        ids = np.array(lanes)
+        for t in range(start, start + count):
+            self.buf.add(steps(ids, t), buffer_ids=ids)
+        return count * len(ids)
+
+    def flush(self) -> None:
+        self.buf.flush()
+
+
+def _stored(shards: tuple[object, ...]) -> int:
+    """Transitions the shards hold, asked of them directly (``len`` would send this
+    handle's own buffered rows first)."""
+    statuses = ray.get([shard.status.remote() for shard in shards])  # type: ignore[attr-defined]
+    return sum(status["transitions"] for status in statuses)
+
+
+def _wait_for(what: object, count: int, timeout: float = 60.0) -> int:
+    """Poll ``what()`` until it reaches ``count`` (a generous bound: the machine may be busy)."""
+    deadline = time.monotonic() + timeout
+    while (got := what()) < count and time.monotonic() < deadline:  # type: ignore[operator]
+        time.sleep(0.05)
+    return got  # type: ignore[no-any-return]
+
+
+def test_rows_a_writer_leaves_buffered_reach_the_shards_after_max_add_delay() -> None:
+    buf = DistributedReplayBuffer(80, 4, 2, add_batch_rows=64, random_seed=3)  # delay 0.05 s
+    try:
+        writer = Writer.remote(buf)
+        # 3 rows for each shard, far fewer than a batch, and the actor never flushes
+        assert ray.get(writer.add.remote([1, 3], 3)) == 6
+        assert _wait_for(lambda: len(buf), 6) == 6
+        ray.get(writer.add.remote([0], 2, start=3))  # the actor's timer keeps working
+        assert _wait_for(lambda: len(buf), 8) == 8
+        got = buf.get(np.array([20, 21, 22, 60, 61, 62, 0, 1]))
+        assert got.obs.tolist() == [1000, 1001, 1002, 3000, 3001, 3002, 3, 4]
+        # The learner's own handle: its buffered rows go out without len/sample/flush.
+        fill(buf, {2: 2}, start=10)
+        assert _wait_for(lambda: _stored(buf.shards), 10) == 10
+        timer = buf._linger
+        assert timer is not None and timer._thread.daemon and timer._thread.is_alive()
+    finally:
+        buf.close()
+    timer._thread.join(10)
+    assert not timer._thread.is_alive()  # close() ends the timer
+
+
+def test_without_max_add_delay_rows_wait_for_a_batch_or_flush() -> None:
+    buf = DistributedReplayBuffer(80, 4, 2, add_batch_rows=64, max_add_delay=None)
+    try:
+        writer = Writer.remote(buf)
+        assert ray.get(writer.add.remote([1], 3)) == 3
+        time.sleep(1.0)
+        assert len(buf) == 0  # nothing sends them: they are in the actor's handle
+        ray.get(writer.flush.remote())
+        assert len(buf) == 3
+        fill(buf, {0: 2})
+        assert buf._linger is None  # no timer was started
+    finally:
+        buf.close()
+    with pytest.raises(ValueError, match="max_add_delay"):
+        DistributedReplayBuffer(40, 4, 2, max_add_delay=-1.0)
+    with pytest.raises(TypeError, match="max_add_delay"):
+        DistributedReplayBuffer(40, 4, 2, max_add_delay="soon")  # type: ignore[arg-type]
+
+
+def test_a_dropped_handle_ends_its_timer() -> None:
+    import gc
+
+    buf = DistributedReplayBuffer(40, 4, 2, add_batch_rows=64)
+    shards = buf.shards
+    try:
+        fill(buf, {0: 1, 3: 1})
+        assert _wait_for(lambda: _stored(shards), 2) == 2
+        assert buf._linger is not None
+        thread = buf._linger._thread
+        del buf
+        gc.collect()
+        thread.join(10)  # it holds its handle weakly and notices within a second
+        assert not thread.is_alive()
+    finally:
+        for shard in shards:
+            ray.kill(shard, no_restart=True)
+
+
 def test_add_checks_ids_now_and_a_shard_refusal_names_the_shard() -> None:
     buf = DistributedReplayBuffer(40, 4, 2, add_batch_rows=1)
     try:

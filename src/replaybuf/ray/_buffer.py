@@ -21,14 +21,16 @@ formula as the one-machine sampler.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import sys
+import threading
 import time
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -39,6 +41,7 @@ from replaybuf.errors import BufferFileError, ReplayBufError
 from replaybuf.limiter import RateLimiter, timeout_seconds
 from replaybuf.ray import _manifest
 from replaybuf.ray._limiter import MAX_WAITERS, LimiterServer, RemoteRateLimiter
+from replaybuf.ray._linger import Linger
 from replaybuf.ray._shard import ShardServer, buffer_config
 from replaybuf.sampling.prioritized import check_beta, check_number
 from replaybuf.sampling.stamps import stamp_of, stamped
@@ -52,6 +55,34 @@ _DEFAULT_SHARD_OPTIONS: dict[str, Any] = {"num_cpus": 0}
 _MAX_HELD_UPDATES = 8
 # How long a call waits for a shard that Ray is restarting before giving up.
 _RESTART_TIMEOUT = 60.0
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _locked(method: _F) -> _F:
+    """Run ``method`` holding the handle's lock (its timer thread sends from the same
+    state), first raising an error the timer met since the last call."""
+
+    @functools.wraps(method)
+    def locked(self: DistributedReplayBuffer, *args: Any, **kwargs: Any) -> Any:
+        with self._mutex:
+            if self._deferred is not None:
+                exc, self._deferred = self._deferred, None
+                raise exc
+            return method(self, *args, **kwargs)
+
+    return locked  # type: ignore[return-value]
+
+
+def _delay(value: Any) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise TypeError(f"max_add_delay must be None or seconds, got {type(value).__name__}")
+    seconds = float(value)
+    if not (0 <= seconds < math.inf):
+        raise ValueError(f"max_add_delay must be None or finite seconds >= 0, got {value!r}")
+    return seconds
 
 
 class ShardUnavailableError(ReplayBufError, RuntimeError):
@@ -250,7 +281,8 @@ class DistributedReplayBuffer:
 
     The object is a handle: pass it to other Ray actors or tasks, and each
     copy adds from there. Adds are buffered per shard (``add_batch_rows``
-    rows per remote call) and sent asynchronously; at most
+    rows per remote call, or what has gathered once the oldest row has waited
+    ``max_add_delay`` seconds) and sent asynchronously; at most
     ``max_adds_in_flight`` calls of one handle are in flight, so a slow shard
     slows its writers instead of queueing without bound. :meth:`flush` sends
     what is buffered and waits for it; ``sample`` and ``len`` send this
@@ -277,6 +309,12 @@ class DistributedReplayBuffer:
     max_adds_in_flight:
         Remote calls (adds and priority updates) one handle may have
         unanswered; the next one waits.
+    max_add_delay:
+        Seconds a buffered row waits at most before the handle sends it with
+        whatever else has gathered for its shard (a background thread of the
+        handle's process, started by its first add; with a rate limiter, rows
+        not admitted yet wait on). ``None``: rows are sent only once
+        ``add_batch_rows`` have gathered, or by ``flush``/``sample``/``len``.
     shard_options:
         Options for the shard actors (``ray.remote(...).options(**)``:
         ``num_cpus``, ``resources``, ``scheduling_strategy``, ...), or a
@@ -323,6 +361,7 @@ class DistributedReplayBuffer:
         max_restarts: int = 0,
         add_batch_rows: int = 64,
         max_adds_in_flight: int = 8,
+        max_add_delay: float | None = 0.05,
         shard_options: Mapping[str, Any] | Sequence[Mapping[str, Any]] | None = None,
         rate_limiter: RateLimiter | None = None,
         **buffer_kwargs: Any,
@@ -339,6 +378,7 @@ class DistributedReplayBuffer:
             shard_options,
             rate_limiter,
             restore=False,
+            max_add_delay=max_add_delay,
         )
 
     def _start(
@@ -351,6 +391,7 @@ class DistributedReplayBuffer:
         shard_options: Any,
         rate_limiter: RateLimiter | None,
         restore: bool,
+        max_add_delay: Any = 0.05,
     ) -> None:
         """Check the handle's options, then start the shard actors (the only place that does)."""
         if rate_limiter is not None:
@@ -381,6 +422,7 @@ class DistributedReplayBuffer:
             positive_int(max_adds_in_flight, "max_adds_in_flight"),
             int(max_restarts),
             folder,
+            _delay(max_add_delay),
         )
         import ray
 
@@ -438,9 +480,16 @@ class DistributedReplayBuffer:
         max_adds_in_flight: int,
         max_restarts: int,
         checkpoint_dir: str | None,
+        max_add_delay: float | None,
     ) -> None:
         """Set what every handle knows; fresh local state (buffered adds, calls in flight)."""
         self._layout = layout
+        self._max_add_delay = max_add_delay
+        # The handle's state is shared with its timer thread (one per process, lazily).
+        self._mutex = threading.RLock()
+        self._linger: Linger | None = None
+        self._deferred: BaseException | None = None
+        self._closed = False
         self._add_batch_rows = add_batch_rows
         self._max_in_flight = max_adds_in_flight
         self._max_restarts = max_restarts
@@ -453,6 +502,7 @@ class DistributedReplayBuffer:
         self._rng = _learner_rng(layout.random_seed)
         self._pending: list[list[tuple[Batch, np.ndarray]]] = [[] for _ in per]
         self._pending_rows = [0] * layout.num_shards
+        self._since: list[float | None] = [None] * layout.num_shards  # oldest buffered row
         self._updates: list[list[tuple[Any, ...]]] = [[] for _ in per]
         self._in_flight: list[tuple[str, int, Any, int]] = []
         self.lost_rows = 0
@@ -471,14 +521,15 @@ class DistributedReplayBuffer:
                 self._max_in_flight,
                 self._max_restarts,
                 self._checkpoint_dir,
+                self._max_add_delay,
             ),
             "beta": self._beta,
             "coordinator": self._coordinator,
         }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        batch_rows, in_flight, restarts, folder = state["options"]
-        self._configure(state["layout"], batch_rows, in_flight, restarts, folder)
+        batch_rows, in_flight, restarts, folder, delay = state["options"]
+        self._configure(state["layout"], batch_rows, in_flight, restarts, folder, delay)
         self._shards = tuple(state["shards"])
         self._tokens = list(state["tokens"])
         self._seen_inserted = list(state["seen_inserted"])
@@ -539,6 +590,7 @@ class DistributedReplayBuffer:
             raise TypeError("a uniform DistributedReplayBuffer has no beta (prioritized=False)")
         self._beta = check_beta(beta)
 
+    @_locked
     def __len__(self) -> int:
         return sum(s["transitions"] for s in self._statuses())
 
@@ -711,6 +763,7 @@ class DistributedReplayBuffer:
             raise ValueError(f"the batch has {rows} rows for {ids.size} buffer ids")
         return ids
 
+    @_locked
     def add(
         self, batch: Batch | Mapping[str, Any], buffer_ids: Any = None, *, timeout: Any = None
     ) -> None:
@@ -751,10 +804,39 @@ class DistributedReplayBuffer:
             self._queue(int(k), data[take], ids[take] - self._lane_start[k], limit)
 
     def _queue(self, k: int, part: Batch, local: np.ndarray, timeout: float | None) -> None:
+        first = not self._pending[k]
+        if first:
+            self._since[k] = time.monotonic()
         self._pending[k].append((part, local))
         self._pending_rows[k] += local.size
         if self._pending_rows[k] >= self._add_batch_rows:
             self._send(k, timeout)
+        elif first and self._max_add_delay is not None:
+            if self._linger is None or not self._linger.alive:
+                self._linger = Linger(self, self._max_add_delay)
+            self._linger.poke()
+
+    def _send_overdue(self, delay: float) -> float | None:
+        """From the timer: send every shard's rows whose oldest has waited ``delay``; when
+        the next ones fall due (None: nothing is buffered)."""
+        with self._mutex:
+            if self._closed:
+                return None
+            now, due = time.monotonic(), None
+            for k, since in enumerate(self._since):
+                if since is not None and now - since >= delay:
+                    try:  # a limiter's admission is asked for, not waited for
+                        self._send(k, 0.0 if self._coordinator is not None else None)
+                    except TimeoutError:
+                        self._since[k] = now  # not admitted yet: asked again after a delay
+                    except Exception as exc:  # raised by this handle's next call
+                        self._since[k] = now if self._pending[k] else None
+                        if self._deferred is None:
+                            self._deferred = exc
+                since = self._since[k]
+                if since is not None:
+                    due = since + delay if due is None else min(due, since + delay)
+            return due
 
     def _send(self, k: int, timeout: float | None = None) -> None:
         chunks, rows = self._pending[k], self._pending_rows[k]
@@ -766,13 +848,14 @@ class DistributedReplayBuffer:
             self._limited(self._coordinator.insert.remote(per_lane, timeout))
         self._send_updates(k)  # held updates came first: keep this handle's order
         self._make_room()
-        self._pending[k], self._pending_rows[k] = [], 0
+        self._pending[k], self._pending_rows[k], self._since[k] = [], 0, None
         self._submit("add", k, self._shards[k].add_many.remote(chunks), rows)
 
     def _send_all(self, timeout: float | None = None) -> None:
         for k in range(self._layout.num_shards):
             self._send(k, timeout)
 
+    @_locked
     def flush(self, timeout: float | None = None) -> None:
         """Send this handle's buffered adds and wait until every call it made is answered.
 
@@ -788,6 +871,7 @@ class DistributedReplayBuffer:
 
     # -- sampling ------------------------------------------------------------------------------
 
+    @_locked
     def sample(self, batch_size: int | None, *, timeout: Any = None) -> tuple[Batch, np.ndarray]:
         """``(batch, indices)`` drawn as one buffer of all shards' transitions would draw them.
 
@@ -807,6 +891,7 @@ class DistributedReplayBuffer:
         """
         return self._sample("sample", batch_size, {}, timeout)
 
+    @_locked
     def sample_nstep(
         self, batch_size: int | None, n_step: int, gamma: float, *, timeout: Any = None
     ) -> tuple[Batch, np.ndarray]:
@@ -818,6 +903,7 @@ class DistributedReplayBuffer:
         args = {"n_step": n_step, "gamma": gamma}
         return self._sample("sample_nstep", batch_size, args, timeout)
 
+    @_locked
     def sample_sequences(
         self,
         batch_size: int,
@@ -917,6 +1003,7 @@ class DistributedReplayBuffer:
 
     # -- priorities ----------------------------------------------------------------------------
 
+    @_locked
     def update_weight(self, index: Any, new_weight: Any, eta: float = 0.9) -> None:
         """Send new priorities to the shards that own ``index``; stale slots are skipped there.
 
@@ -964,6 +1051,7 @@ class DistributedReplayBuffer:
             self._make_room()
             self._submit("update", k, self._shards[k].update_many.remote(items), 0)
 
+    @_locked
     def stats(self) -> list[dict[str, Any]]:
         """Each shard's counters (transitions, inserts, stale updates), after :meth:`flush`."""
         self.flush()
@@ -974,6 +1062,7 @@ class DistributedReplayBuffer:
         """Priority updates the shards skipped because their slot was rewritten since."""
         return sum(s["stale_updates"] for s in self.stats())
 
+    @_locked
     def get(self, index: Any) -> Batch:
         """The transitions at global ``index`` (in its order), read from their shards."""
         idx = np.asarray(index, dtype=np.int64).reshape(-1)
@@ -995,6 +1084,7 @@ class DistributedReplayBuffer:
 
     # -- checkpoints ---------------------------------------------------------------------------
 
+    @_locked
     def save(self, path: str | os.PathLike[str] | None = None) -> None:
         """Write a checkpoint: every shard's file plus a manifest, atomic as a whole.
 
@@ -1032,6 +1122,7 @@ class DistributedReplayBuffer:
         max_restarts: int = 0,
         add_batch_rows: int = 64,
         max_adds_in_flight: int = 8,
+        max_add_delay: float | None = 0.05,
         shard_options: Mapping[str, Any] | Sequence[Mapping[str, Any]] | None = None,
         rate_limiter: RateLimiter | None = None,
     ) -> DistributedReplayBuffer:
@@ -1074,6 +1165,7 @@ class DistributedReplayBuffer:
             shard_options,
             rate_limiter,
             True,
+            max_add_delay=max_add_delay,
         )
         learner = manifest["learner"]
         if learner.get("beta") is not None:
@@ -1091,7 +1183,17 @@ class DistributedReplayBuffer:
         """Flush this handle, then end the shard actors (their data is gone; save first)."""
         import ray
 
+        with self._mutex:
+            linger, self._linger = self._linger, None
+            if linger is not None:
+                linger.stop(wait=0.0)  # it may be waiting for this lock
+            deferred, self._deferred = self._deferred, None
+            self._closed = True
+        if linger is not None:
+            linger.stop()
         try:
+            if deferred is not None:
+                raise deferred
             self.flush()
         finally:
             for shard in self._shards:
