@@ -383,10 +383,6 @@ LAYOUT_CASES: dict[str, tuple[Any, str]] = {
         ),
         r"'/episode_0/rewards' is a SoftLink",
     ),
-    "observations one row short": (
-        lambda f: _replace(f, "episode_0/observations", f["episode_0/observations"][:-1]),
-        r"episode 0: 'observations' has the shape .* rows expected",
-    ),
     "total_steps attribute": (
         lambda f: f["episode_0"].attrs.__setitem__("total_steps", 999),
         "'total_steps' attribute says 999",
@@ -435,6 +431,10 @@ VALUE_CASES: dict[str, tuple[Any, str]] = {
     "termination 2": (
         lambda f: _set(f, "episode_0/terminations", 0, 2, np.int64),
         r"episode 0: terminations must be .* flags \(0 or 1\)",
+    ),
+    "observations one row short": (
+        lambda f: _replace(f, "episode_0/observations", f["episode_0/observations"][:-1]),
+        r"episode 0: observations has the shape \(\d+, 4\), its Box.* needs \(\d+, 4\)",
     ),
     "observation shape": (
         lambda f: _replace(f, "episode_0/observations", f["episode_0/observations"][:, :3]),

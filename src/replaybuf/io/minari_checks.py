@@ -53,7 +53,9 @@ def check_hdf5_layout(ds: Any, indices: np.ndarray, obs_space: Any, act_space: A
 
     One walk of the file's links (HDF5 visits an object reached by two hard links
     once, so a second name of an episode shows up as a group without members), then
-    each dataset's creation properties: a few dozen microseconds per episode."""
+    each dataset's creation properties and the ``total_steps`` attribute, through
+    h5py's low-level calls (its objects cost several times more). Row counts are left
+    to :func:`check_episode`, which sees the data."""
     path = _hdf5_file(ds.storage)
     if path is None:
         return
@@ -98,25 +100,34 @@ def check_hdf5_layout(ds: Any, indices: np.ndarray, obs_space: Any, act_space: A
             rewards = shapes.get(f"{name}/rewards")
             if rewards is None or len(rewards) != 1:
                 raise BufferFileError(f"{where}: 'rewards' is not a dataset of one value per step")
-            steps = rewards[0]
             for key in ("terminations", "truncations"):
-                if shapes.get(f"{name}/{key}") != (steps,):
-                    raise BufferFileError(
-                        f"{where}: '{key}' is not a dataset of the {steps} steps of 'rewards'"
-                    )
-            for key, space, rows in (
-                ("observations", obs_space, steps + 1),
-                ("actions", act_space, steps),
-            ):
-                _check_layout(f"{name}/{key}", space, children, shapes, rows, where, key)
-            _check_total_steps(f[name].attrs.get("total_steps"), steps, where)
+                if f"{name}/{key}" not in shapes:
+                    raise BufferFileError(f"{where}: '{key}' is a group, not a dataset")
+            for key, space in (("observations", obs_space), ("actions", act_space)):
+                _check_layout(f"{name}/{key}", space, children, shapes, where, key)
+            _check_total_steps(_attribute(f, name, "total_steps"), rewards[0], where)
+
+
+def _attribute(f: Any, name: str, attr: str) -> Any:
+    """Attribute ``attr`` of the object ``name`` (None if it has none), read low-level."""
+    import h5py
+
+    loc = name.encode()
+    if not h5py.h5a.exists(f.id, attr.encode(), obj_name=loc):
+        return None
+    aid = h5py.h5a.open(f.id, attr.encode(), obj_name=loc)
+    if aid.dtype.kind not in "biuf":
+        return aid.dtype  # not a number: refused by the caller
+    out = np.empty(aid.shape, dtype=aid.dtype)
+    aid.read(out)
+    return out
 
 
 def _check_total_steps(declared: Any, steps: int, where: str) -> None:
     if declared is None:
         return
     value = np.asarray(declared)
-    if value.ndim or value.dtype.kind not in "iu" or int(value) != steps:
+    if value.ndim or value.dtype.kind not in "iu" or int(value) != steps:  # dtype: not a number
         raise BufferFileError(
             f"{where}: its 'total_steps' attribute says {value.tolist()!r}, 'rewards' holds {steps}"
         )
@@ -176,7 +187,7 @@ def _check_tree(
             raise BufferFileError(f"{where}: '/{path}' is a virtual dataset (it reads other files)")
         if plist.get_external_count() > 0:
             raise BufferFileError(f"{where}: '/{path}' keeps its data in external files")
-        shapes[path] = tuple(dataset.shape)
+        shapes[path] = tuple(dataset.shape) if child == "rewards" else ()
 
 
 def _check_layout(
@@ -184,7 +195,6 @@ def _check_layout(
     space: Any,
     children: dict[str, list[str]],
     shapes: dict[str, tuple[int, ...]],
-    rows: int,
     where: str,
     key: str,
 ) -> None:
@@ -198,13 +208,10 @@ def _check_layout(
                 f"{where}: '{key}' holds {got}; its Dict space the keys {sorted(space.spaces)}"
             )
         for name, sub in space.spaces.items():
-            _check_layout(f"{path}/{name}", sub, children, shapes, rows, where, f"{key}/{name}")
+            _check_layout(f"{path}/{name}", sub, children, shapes, where, f"{key}/{name}")
         return
-    shape = shapes.get(path)
-    if shape is None:
+    if path not in shapes:
         raise BufferFileError(f"{where}: '{key}' is a group; its {space} is stored as a dataset")
-    if not shape or shape[0] != rows:
-        raise BufferFileError(f"{where}: '{key}' has the shape {shape}; {rows} rows expected")
 
 
 # -- values ------------------------------------------------------------------------------------
