@@ -113,9 +113,13 @@ def from_minari(dataset: Any, buffer_cls: type | None = None, **buffer_kwargs: A
         Minari is not installed (the ``minari`` extra).
     FileNotFoundError
         No dataset of that id in the local Minari data directory.
+    BufferFileError
+        The dataset's files are damaged: its metadata, or the layout of its
+        HDF5 file (:mod:`replaybuf.io.minari_checks`), naming the episode and key.
     TypeError, ValueError
-        The dataset has a space a buffer cannot hold (Tuple) or inconsistent
-        episodes (naming the episode and key); the buffer arguments are wrong.
+        The dataset has a space a buffer cannot hold (Tuple), values outside its
+        spaces (an action out of bounds, a NaN reward; naming the episode, key and
+        step) or inconsistent episodes; the buffer arguments are wrong.
 
     Examples
     --------
@@ -451,8 +455,10 @@ def to_minari(
     Raises
     ------
     ValueError
-        The buffer holds no complete episode, the dataset exists, or a given
-        space does not hold the data. Nothing is left behind by a failed call.
+        The buffer holds no complete episode, the dataset exists, a space does
+        not hold the data (every row is checked as ``from_minari`` checks it),
+        a reward is NaN or infinite, or Minari cannot record a space. Nothing
+        is left behind by a failed call.
 
     Examples
     --------

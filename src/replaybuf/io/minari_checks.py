@@ -7,12 +7,14 @@
   dataset in its place are refused), holding ``observations``, ``actions``,
   ``rewards``, ``terminations`` and ``truncations`` (``infos`` optional), every
   member a hard link to a group or dataset whose data lives in this file (no
-  external or virtual storage), with the step counts its attributes declare.
+  external or virtual storage), observations and actions laid out as their spaces
+  (a ``Dict``'s as a group of its keys), ``total_steps`` agreeing with the rewards.
 - The values of every episode (:func:`check_episode`), against the dataset's spaces:
-  the shape and dtype a ``Box`` declares (its bounds are not checked: a dataset may
-  hold observations outside them), ``Discrete`` and ``MultiDiscrete`` values that are
-  whole numbers within their bounds, ``MultiBinary`` values 0 or 1, a ``Dict``'s keys;
-  finite rewards; terminations and truncations 0 or 1.
+  row counts (``T + 1`` observations, ``T`` of the rest), the shape and dtype a
+  ``Box`` declares (its bounds are not checked: a dataset may hold observations
+  outside them), ``Discrete`` and ``MultiDiscrete`` values that are whole numbers
+  within their bounds, ``MultiBinary`` values 0 or 1, a ``Dict``'s keys; finite
+  rewards; terminations and truncations 0 or 1.
 
 Structure is a :class:`~replaybuf.BufferFileError`, values a ``ValueError``; both name
 the episode and the key.
