@@ -147,6 +147,8 @@ def describe(
             d[at_] = at(source)
             d[at_ + 1] = source.strides[0] if source.ndim else source.itemsize
             d[at_ + 2] = at(rows)
+    if _crash is not None:
+        d[k.D_CRASH] = at(_crash)
     if tree is not None:
         d[k.D_TREE_SUM] = at(tree.sums)
         d[k.D_TREE_MIN] = 0 if tree.mins is None else at(tree.mins)
@@ -166,6 +168,26 @@ def describe(
         d[at_ + k.V_NDIM] = len(row)
         d[at_ + k.V_DIMS : at_ + k.V_DIMS + len(row)] = row
     return Descriptor(d, keep, epoch)
+
+
+# The kill tests' countdown (see crash_countdown); None in use.
+_crash: np.ndarray | None = None
+
+
+def crash_countdown(cell: np.ndarray | None) -> None:
+    """A test hook: descriptors made from now on count down ``cell[0]`` at every point of
+    a commit where a process may die, and exit the process (status
+    :data:`~replaybuf.core.commit_kernels.CRASH_EXIT`, no clean-up, as ``kill -9``
+    would) when it reaches 0. ``cell`` is an int64 array ``[countdown, 0]``; None
+    turns the hook off. A test shares the cell with its own countdown of Python steps.
+    """
+    global _crash
+    if cell is not None:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        cell[1] = ctypes.cast(libc._exit, ctypes.c_void_p).value
+    _crash = cell
 
 
 # A descriptor whose value offset is 0 makes the per-add entries return at once.

@@ -33,6 +33,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from llvmlite import ir
 from numba import carray, literal_unroll, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic, overload
@@ -47,7 +48,11 @@ D_JHEAD, D_JSLOTS, D_JCAP, D_JTABLE, D_JRETURNS, D_NKEEP, D_KEEP = 12, 13, 14, 1
 D_TREE_SUM, D_TREE_MIN, D_TREE_BOUND, D_TREE_SCALARS, D_TREE_ALPHA = 19, 20, 21, 22, 23
 D_SNAP, D_DIRTY = 24, 25
 D_NVAL, D_VAL = 26, 27
-HEADER = 28
+# A test hook (0 in use): the address of [countdown, address of libc's _exit].
+D_CRASH = 28
+HEADER = 29
+# The exit status of a commit the crash countdown stopped (the kill tests' "died").
+CRASH_EXIT = 77
 # Per kept (journaled) array: address, bytes per slot, address of its journal rows.
 KEEP_WIDTH = 3
 # Per value: column address, bytes per row, dtype code, row ndim, then up to MAX_DIMS dims.
@@ -115,7 +120,21 @@ def _fence_typing(typingctx):
     return sig, codegen
 
 
+def _exit_typing(typingctx, fn, code):
+    """Call the C function ``void f(int)`` at address ``fn`` (libc's ``_exit``)."""
+    sig = types.void(types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        fnty = ir.FunctionType(ir.VoidType(), [ir.IntType(32)])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        builder.call(f, [builder.trunc(args[1], ir.IntType(32))])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 _ptr: Any = intrinsic(_ptr_typing)
+_exit: Any = intrinsic(_exit_typing)
 _fence: Any = intrinsic(_fence_typing)
 # Options of the overloads' compiled implementations (a plain dict: numba's stubs type
 # jit_options without "cache").
@@ -135,6 +154,17 @@ def _f64(addr, n):
 @njit(inline="always")
 def _u8(addr, n):
     return carray(_ptr(addr), (n,), np.uint8)
+
+
+@njit(inline="always")
+def step(desc):
+    """A point where a process may die (kill tests): with the crash countdown set, count
+    down, and exit as ``kill -9`` would (no clean-up) when it reaches 0."""
+    if desc[D_CRASH] != 0:
+        cell = _i64(desc[D_CRASH], 2)
+        cell[0] -= 1
+        if cell[0] == 0:
+            _exit(cell[1], CRASH_EXIT)
 
 
 @njit(inline="always")
@@ -320,8 +350,11 @@ def journal_keep(desc: np.ndarray, slots: np.ndarray, added: int) -> int:
         return GROW
     if head[J_STATE] == J_IDLE:
         nlanes = desc[D_LANES]
+        step(desc)
         _bytes_copy(desc[D_JTABLE], desc[D_TABLE], nlanes * 5 * 8)
+        step(desc)
         _bytes_copy(desc[D_JRETURNS], desc[D_RETURNS], nlanes * desc[D_K] * 8)
+        step(desc)
         head[J_ADDED] = 0
     kept = _i64(desc[D_JSLOTS], desc[D_JCAP])
     base = desc[D_KEEP]
@@ -330,18 +363,24 @@ def journal_keep(desc: np.ndarray, slots: np.ndarray, added: int) -> int:
         width = desc[base + a * KEEP_WIDTH + 1]
         dst = desc[base + a * KEEP_WIDTH + 2]
         for r in range(k):
+            step(desc)
             _bytes_copy(dst + (n + r) * width, src + slots[r] * width, width)
     for r in range(k):
+        step(desc)
         kept[n + r] = slots[r]
     snap = _i64(desc[D_SNAP], 2)
     if snap[0] != 0:
         dirty = _u8(desc[D_DIRTY], desc[D_TOTAL])
         for r in range(k):
+            step(desc)
             dirty[slots[r]] = 1
+    step(desc)
     head[J_ADDED] += added
     _fence()
+    step(desc)
     head[J_COUNT] = n + k  # the kept rows are complete before they count
     _fence()
+    step(desc)
     head[J_STATE] = J_ADD
     _fence()
     return OK
@@ -378,6 +417,7 @@ def commit_steps(
     steps = book and write_steps
     rew_f32 = desc[D_REW_KIND] == REW_F32
     for r in range(lanes.shape[0]):
+        step(desc)
         j = lanes[r]
         t = j * 5
         offset = edges[j]
@@ -412,6 +452,7 @@ def commit_steps(
             out[1, r] = 0
             table[t + EP_LEN] += 1
         if steps:
+            step(desc)
             carray(_ptr(desc[D_TERM] + slot), (1,), np.bool_)[0] = term[r]
             carray(_ptr(desc[D_TRUNC] + slot), (1,), np.bool_)[0] = trunc[r]
             carray(_ptr(desc[D_DONE] + slot), (1,), np.bool_)[0] = done
@@ -448,9 +489,11 @@ def enter_tree(desc: np.ndarray, slots: np.ndarray) -> None:
     if desc[D_TREE_MIN] != 0:
         mins = _f64(desc[D_TREE_MIN], 2 * bound)
         for r in range(slots.shape[0]):
+            step(desc)
             climb_both(sums, mins, bound, slots[r], value)
     else:
         for r in range(slots.shape[0]):
+            step(desc)
             climb_sum(sums, bound, slots[r], value)
 
 
@@ -484,6 +527,7 @@ def put_values(desc, slots, rows, *values):
     """Write every value (checked) at ``slots``."""
     base = desc[D_VAL]
     for v in literal_unroll(values):
+        step(desc)
         put_value(desc, base, v, slots, rows)
         base += VALUE_WIDTH
 
