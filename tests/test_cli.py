@@ -207,6 +207,35 @@ def test_inspect_foreign_and_truncated_hdf5(tmp_path: Path, demo_file: tuple[Pat
     assert_one_line_error(run_cli("inspect", str(tmp_path)))  # a directory
 
 
+TIANSHOU_FILES = ROOT / "tests" / "data" / "tianshou_2.0.1"
+
+
+def test_inspect_a_tianshou_file_with_numpy_scalars() -> None:
+    # Tianshou pickles _max_prio/_min_prio/_ep_return when they are np.float32 (a DQN's
+    # float32 TD errors, float32 rewards): inspect reads them as numbers
+    proc = run_cli("inspect", str(TIANSHOU_FILES / "prioritized_f32.h5"))
+    assert proc.returncode == 0, proc.stderr
+    assert re.search(r"^class\s+PrioritizedReplayBuffer$", proc.stdout, re.M)
+    assert re.search(r"^transitions\s+12 of maxsize 12", proc.stdout, re.M)
+    assert re.search(r"^options\s+stack_num=1, alpha=0.6, beta=0.4$", proc.stdout, re.M)
+    assert re.search(r"^priority\s+\d", proc.stdout, re.M)
+
+
+def test_inspect_drop_unknown_is_the_flag_its_error_advises(tmp_path: Path) -> None:
+    h5py = pytest.importorskip("h5py")
+    path = tmp_path / "ts.h5"
+    path.write_bytes((TIANSHOU_FILES / "plain.h5").read_bytes())
+    with h5py.File(path, "r+") as f:
+        f.attrs["my_setting"] = 3  # a key Tianshou's buffers do not write
+    refused = run_cli("inspect", str(path))
+    assert_one_line_error(refused)
+    assert "'@my_setting'" in refused.stderr and "--drop-unknown" in refused.stderr
+    proc = run_cli("inspect", "--drop-unknown", str(path))
+    assert proc.returncode == 0, proc.stderr
+    assert re.search(r"^class\s+ReplayBuffer$", proc.stdout, re.M)
+    assert re.search(r"^transitions\s+10 of maxsize 10", proc.stdout, re.M)
+
+
 def test_inspect_counts_episodes_per_lane(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -38,6 +38,7 @@ FACES = {
     "vector": "VectorReplayBuffer",
     "prioritized": "PrioritizedReplayBuffer",
     "prioritized_vector": "PrioritizedVectorReplayBuffer",
+    "prioritized_f32": "PrioritizedReplayBuffer",
     "cached": "CachedReplayBuffer",
     "her": "HERReplayBuffer",
     "her_vector": "HERVectorReplayBuffer",
@@ -152,8 +153,18 @@ def test_loaded_priorities_update_as_the_reference_does(
     index, td = np.array([0, 2, 9, 16]), np.array([9.0, 0.01, 3.0, 0.5])
     buf.update_weight(index, td)
     ref.update_weight(index, td)
-    assert describe(buf)["sampler"] == maker.describe(ref)["sampler"]
-    np.testing.assert_array_equal(buf.weight[index], ref.weight[index])
+    got, want = describe(buf)["sampler"], maker.describe(ref)["sampler"]
+    # (|td| + eps) ** alpha: replaybuf's compiled pow and NumPy's may differ in the last bit
+    assert_ulp_close(got.pop("priorities"), want.pop("priorities"))
+    assert got == want  # beta, max_prio and min_prio: maxima and minima of the same inputs
+    assert_ulp_close(buf.weight[index], ref.weight[index])
+
+
+def assert_ulp_close(got: Any, want: Any, ulps: int = 4) -> None:
+    """Equal up to ``ulps`` units in the last place (powers computed by different libraries)."""
+    got, want = np.asarray(got, dtype=np.float64), np.asarray(want, dtype=np.float64)
+    assert got.shape == want.shape
+    np.testing.assert_array_max_ulp(got, want, maxulp=ulps)
 
 
 def test_loaded_her_buffer_relabels_with_the_reward_function(

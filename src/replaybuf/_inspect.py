@@ -210,8 +210,9 @@ def _priority_histogram(ax: Any, priorities: np.ndarray) -> None:
     ax.set_title(f"priorities of the {values.size} stored transitions", fontsize=10)
 
 
-def load(path: str) -> Any:
-    """Load any buffer file (raises :class:`~replaybuf.errors.BufferFileError`)."""
+def load(path: str, drop_unknown: bool = False) -> Any:
+    """Load any buffer file (raises :class:`~replaybuf.errors.BufferFileError`);
+    ``drop_unknown`` as for ``load_hdf5``."""
     from replaybuf.buffer.composed import ComposedReplayBuffer as ReplayBuffer
 
-    return ReplayBuffer.load_hdf5(path)
+    return ReplayBuffer.load_hdf5(path, drop_unknown=drop_unknown)

@@ -7,7 +7,8 @@ summary ending in the command that inspects the file (needs the ``gym`` extra).
 ``replaybuf inspect FILE`` describes a buffer file: size, lanes, keys,
 episode statistics; ``--plot`` draws returns and lengths per episode and the
 priority distribution to a PNG next to the file or at ``--plot-out`` (needs
-the ``plot`` extra). Errors print one line on stderr; a missing or unreadable file
+the ``plot`` extra); ``--drop-unknown`` loads a Tianshou file without its keys
+outside replaybuf's allow-list. Errors print one line on stderr; a missing or unreadable file
 exits with status 2.
 """
 
@@ -85,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     inspect.add_argument("file", metavar="FILE", help="an HDF5 file written by save_hdf5")
     inspect.add_argument(
+        "--drop-unknown",
+        action="store_true",
+        help="of a file written by Tianshou, leave out the keys that hold values outside "
+        "replaybuf's allow-list instead of refusing the file (load_hdf5's drop_unknown)",
+    )
+    inspect.add_argument(
         "--plot",
         action="store_true",
         help="draw returns and lengths per episode and the priority distribution to a PNG "
@@ -105,7 +112,7 @@ def _inspect(args: argparse.Namespace) -> int:
     from replaybuf.errors import BufferFileError
 
     try:
-        buf = ins.load(args.file)
+        buf = ins.load(args.file, drop_unknown=args.drop_unknown)
     except (BufferFileError, OSError) as exc:
         _error("inspect", str(exc))
         return EXIT_BAD_FILE

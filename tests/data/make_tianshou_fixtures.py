@@ -2,7 +2,7 @@
 
 Run it with a venv that holds the reference (``tianshou==2.0.1``; replaybuf is not needed)::
 
-    /tmp/ts/venv/bin/python tests/data/make_tianshou_fixtures.py
+    /tmp/ts/venv/bin/python tests/data/make_tianshou_fixtures.py [NAME ...]
 
 Each file is saved by the reference's own ``save_hdf5``; ``expected.json`` records, from
 the reference objects, what replaybuf must read back: the lanes' pointers and running
@@ -23,7 +23,7 @@ import numpy as np
 
 OUT = Path(__file__).parent / "tianshou_2.0.1"
 # The buffers committed as fixtures (the test run makes every kind of build()).
-COMMITTED = ("plain", "vector", "prioritized_vector", "her")
+COMMITTED = ("plain", "vector", "prioritized_vector", "her", "prioritized_f32")
 
 
 def her_reward(achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
@@ -31,11 +31,13 @@ def her_reward(achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
     return -(np.abs(achieved - desired).sum(-1) > 0.5).astype(np.float64)
 
 
-def _step(t: int, lanes: int, rng: np.random.RandomState) -> dict[str, Any]:
+def _step(
+    t: int, lanes: int, rng: np.random.RandomState, rew_dtype: Any = np.float64
+) -> dict[str, Any]:
     return {
         "obs": rng.rand(lanes, 3).astype(np.float32) + t,
         "act": np.arange(lanes) + t,
-        "rew": rng.rand(lanes),
+        "rew": rng.rand(lanes).astype(rew_dtype),
         "terminated": np.array([(t + j) % 5 == 4 for j in range(lanes)]),
         "truncated": np.array([(t + j) % 7 == 6 for j in range(lanes)]),
         "obs_next": rng.rand(lanes, 3).astype(np.float32) + t + 1,
@@ -62,12 +64,12 @@ def _goal_step(t: int, lanes: int) -> dict[str, Any]:
     }
 
 
-def _fill(buf: Any, steps: int, lanes: int, goal: bool = False) -> Any:
+def _fill(buf: Any, steps: int, lanes: int, goal: bool = False, rew_dtype: Any = np.float64) -> Any:
     from tianshou.data import Batch
 
     rng = np.random.RandomState(7)
     for t in range(steps):
-        data = _goal_step(t, lanes) if goal else _step(t, lanes, rng)
+        data = _goal_step(t, lanes) if goal else _step(t, lanes, rng, rew_dtype)
         if lanes == 1 and not hasattr(buf, "buffers"):
             data = _row(data)
             buf.add(Batch(data))
@@ -89,11 +91,16 @@ def build() -> dict[str, Any]:
     prio.update_weight(np.array([0, 3, 5]), np.array([2.5, 0.1, 7.0]))
     pvec = _fill(ts.PrioritizedVectorReplayBuffer(24, 3, alpha=0.7, beta=0.5), 11, 3)
     pvec.update_weight(np.array([1, 9, 17]), np.array([0.3, 4.0, 1.5]))
+    # What a DQN run leaves: float32 TD errors make _max_prio/_min_prio np.float32, float32
+    # rewards make _ep_return one; save_hdf5 pickles those (it keeps Python numbers only).
+    p32 = _fill(ts.PrioritizedReplayBuffer(12, alpha=0.6, beta=0.4), 17, 1, rew_dtype=np.float32)
+    p32.update_weight(np.array([0, 4, 7]), np.array([2.5, 0.01, 0.7], dtype=np.float32))
     return {
         "plain": _fill(ts.ReplayBuffer(10), 13, 1),
         "vector": _fill(ts.VectorReplayBuffer(20, 2), 13, 2),
         "prioritized": prio,
         "prioritized_vector": pvec,
+        "prioritized_f32": p32,
         "cached": _fill(ts.CachedReplayBuffer(ts.ReplayBuffer(20), 2, 8), 14, 2),
         "her": _fill(ts.HERReplayBuffer(16, her_reward, horizon=6, future_k=4.0), 15, 1, True),
         "her_vector": _fill(
@@ -162,14 +169,16 @@ def describe(buf: Any) -> dict[str, Any]:
 
 
 def main() -> None:
+    """Write the fixtures named on the command line (default: every committed one)."""
     OUT.mkdir(exist_ok=True)
     buffers = build()
-    expected = {}
-    for name in COMMITTED:
+    path = OUT / "expected.json"
+    expected = json.loads(path.read_text()) if path.exists() else {}
+    for name in sys.argv[1:] or COMMITTED:
         buffers[name].save_hdf5(str(OUT / f"{name}.h5"))
         expected[name] = describe(buffers[name])
-    (OUT / "expected.json").write_text(json.dumps(expected, indent=1) + "\n")
-    print(f"wrote {len(COMMITTED)} files to {OUT}", file=sys.stderr)
+    path.write_text(json.dumps(expected, indent=1) + "\n")
+    print(f"wrote {len(sys.argv[1:] or COMMITTED)} files to {OUT}", file=sys.stderr)
 
 
 if __name__ == "__main__":

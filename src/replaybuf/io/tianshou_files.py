@@ -126,6 +126,7 @@ class _Reader:
         self, cls: type[ComposedReplayBuffer], compute_reward_fn: Any
     ) -> tuple[type[ComposedReplayBuffer], BufferConfig, dict[str, Any]]:
         self._check_keys()
+        self._scalar_items()
         self._claim(sum(e.size * _itemsize(e) for e in self.entries.values() if not e.is_group))
         maxsize = self._count(self.attrs, "maxsize", "maxsize")
         many = "buffers" in self.f
@@ -170,15 +171,44 @@ class _Reader:
 
     def _check_keys(self) -> None:
         unknown = [f"@{k}" for k in self.attrs if k not in _KNOWN_ATTRS]
-        unknown += [k for k in self.f if k not in _KNOWN_ITEMS]
+        unknown += [k for k in self.f if k not in _KNOWN_ITEMS | _KNOWN_ATTRS]
         for key in sorted(unknown):
             self._foreign(key, "a key Tianshou's buffers do not write")
+
+    def _scalar_items(self) -> None:
+        """Numbers that Tianshou wrote as datasets, moved to ``self.attrs``.
+
+        ``to_hdf5`` keeps Python ints and floats (``np.float64`` is one) as
+        attributes but pickles any other scalar: a DQN's float32 TD errors make
+        ``_max_prio``/``_min_prio`` ``np.float32``, float32 rewards make
+        ``_ep_return`` one. A 0-d array or tensor is a dataset of its own.
+        """
+        for key in sorted(_KNOWN_ATTRS.intersection(self.f)):
+            entry = self.entries.get("/" + key)
+            if entry is None or entry.is_group:
+                raise BufferFileError(f"'{key}' should be a number, not a group")
+            if key in self.attrs:
+                raise BufferFileError(f"'{key}' is both an attribute and a dataset")
+            kind = dict(entry.attrs).get(_DATA_TYPE)
+            if kind in _ARRAY_TYPES:
+                if key == "_ep_return" and entry.shape != ():
+                    continue  # vector rewards: an array of running returns (_root_lane)
+                value = self._array(key, "biuf", 1)
+                if value.shape != ():
+                    raise BufferFileError(f"'{key}' should be a number, not {value.shape} values")
+                value = value[()]
+            else:
+                value = self._unpickle(key)
+            if not isinstance(value, np.generic) or value.dtype.kind not in "biuf":
+                raise BufferFileError(f"'{key}' should be a number, not a {_kind_of(value)}")
+            self.attrs[key] = value.item()
 
     def _foreign(self, key: str, what: str) -> Any:
         if not self.drop:
             raise BufferFileError(
-                f"'{key}' holds {what}, which replaybuf does not read "
-                "(pass drop_unknown=True to load_hdf5 to load the file without it)"
+                f"'{key}' holds {what}, which replaybuf does not read (pass "
+                "drop_unknown=True to load_hdf5, or --drop-unknown to replaybuf inspect, "
+                "to load the file without it)"
             )
         self.dropped.append(key)
         return _DROPPED
@@ -221,7 +251,7 @@ class _Reader:
 
     def _root_lane(self) -> dict[str, Any]:
         fields = {k: self.attrs[k] for k in _COMMON if k in self.attrs}
-        if "_ep_return" in self.f:
+        if "_ep_return" in self.f and "_ep_return" not in self.attrs:
             fields["_ep_return"] = self._array("_ep_return", "fiu", 1 << 20)
         fields["last_index"] = self._array("last_index", "iu", 1)
         return fields
@@ -461,8 +491,10 @@ class _Reader:
 
     def _number(self, name: str) -> float:
         value = self.attrs.get(name)
+        if isinstance(value, np.generic) and value.dtype.kind in "iuf":
+            value = value.item()  # a HER sub-buffer's own fields
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise BufferFileError(f"'@{name}' should be a number")
+            raise BufferFileError(f"'@{name}' should be a number, got {_kind_of(value)}")
         return float(value)
 
     def _flag(self, name: str, default: bool) -> bool:
@@ -490,6 +522,17 @@ class _Source:
         for lo, hi in ranges:
             if hi > lo:
                 self.ds.read_direct(out, np.s_[lo:hi], np.s_[lo:hi])
+
+
+def _kind_of(value: Any) -> str:
+    """A short name of what ``value`` is, for messages."""
+    if isinstance(value, safe_pickle.Foreign):
+        return f"{value.what} (outside replaybuf's allow-list)"
+    if isinstance(value, safe_pickle.Record):
+        return value.cls
+    if isinstance(value, np.ndarray | np.generic):
+        return f"{type(value).__name__} of dtype {value.dtype}"
+    return type(value).__name__
 
 
 def _itemsize(entry: Entry) -> int:
