@@ -1,13 +1,16 @@
-"""A short, seeded Tianshou 2.0.1 DQN run on CartPole, with the buffer passed in.
+"""Short, seeded Tianshou 2.0.1 DQN runs on CartPole, with the buffer passed in.
 
 Everything but the buffer is Tianshou's own: its vector env, ``Collector``,
 ``DQN`` (double Q, n-step returns), ``OffPolicyTrainer``. Used by the tests
-that check replaybuf's buffers train as Tianshou's do.
+that check replaybuf's buffers train as Tianshou's do (:func:`train`) and by
+those that load the files of real runs (:class:`Run`: training that can go on
+with another buffer).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -20,6 +23,7 @@ from tianshou.data import Collector
 from tianshou.env import DummyVectorEnv
 from tianshou.trainer import OffPolicyTrainerParams
 from tianshou.utils.net.common import Net
+from tianshou.utils.space_info import SpaceInfo
 
 ENVS = 4
 
@@ -78,3 +82,74 @@ def train(
     train_envs.close()
     test_envs.close()
     return float(stats.returns.mean()), buffer
+
+
+@dataclass
+class Run:
+    """A DQN on CartPole, its training envs and a ``Collector`` over some buffer.
+
+    ``frames`` > 0 stacks that many observations in the env (as Atari runs do,
+    for buffers with ``stack_num=frames, save_only_last_obs=True``); ``f32_rewards``
+    makes the env's rewards float32 (the buffers' running returns become
+    ``np.float32``).
+    """
+
+    algorithm: Any
+    envs: Any
+    collector: Any = None
+
+    @classmethod
+    def make(
+        cls, seed: int, *, envs: int = ENVS, n_step: int = 3, frames: int = 0,
+        f32_rewards: bool = False,
+    ) -> Run:  # fmt: skip
+        torch.set_num_threads(1)
+        torch.manual_seed(seed)
+        np.random.seed(seed)
+
+        def make_env() -> gym.Env[Any, Any]:
+            env: gym.Env[Any, Any] = gym.make("CartPole-v1")
+            if frames:
+                env = gym.wrappers.FrameStackObservation(env, frames)
+            if f32_rewards:
+                env = gym.wrappers.TransformReward(env, np.float32)
+            return env
+
+        vec = DummyVectorEnv([make_env for _ in range(envs)])
+        vec.seed(seed)
+        space = SpaceInfo.from_env(make_env())
+        net = Net(state_shape=space.observation_info.obs_shape, action_shape=2, hidden_sizes=[32])
+        policy = DiscreteQLearningPolicy(
+            model=net, action_space=make_env().action_space, eps_training=0.2
+        )
+        algorithm = DQN(
+            policy=policy,
+            optim=AdamOptimizerFactory(lr=1e-3),
+            gamma=0.95,
+            n_step_return_horizon=n_step,
+            target_update_freq=50,
+        )
+        return cls(algorithm, vec)
+
+    def train(self, buffer: Any, steps: int, warmup: int = 0) -> Any:
+        """Collect into ``buffer`` (``warmup`` random steps first) and train for ``steps``
+        env steps: 2 gradient steps of 32 per 8 env steps, each updating priorities."""
+        self.collector = Collector(self.algorithm, self.envs, buffer, exploration_noise=True)
+        self.collector.reset(reset_buffer=False)  # a loaded buffer keeps what it holds
+        if warmup:
+            self.collector.collect(n_step=warmup, random=True)
+        self.algorithm.run_training(
+            OffPolicyTrainerParams(
+                training_collector=self.collector,
+                test_collector=None,
+                max_epochs=1,
+                epoch_num_steps=steps,
+                collection_step_num_env_steps=8,
+                update_step_num_gradient_steps_per_sample=0.25,
+                batch_size=32,
+                verbose=False,
+                show_progress=False,
+                test_in_training=False,
+            )
+        )
+        return buffer
