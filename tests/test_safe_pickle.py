@@ -1,4 +1,6 @@
-"""The allow-list pickle decoder: allowed values come back as pickle makes them; nothing runs."""
+"""The allow-list pickle decoder: allowed values come back as pickle makes them; nothing runs;
+hostile pickles are refused with a ``PickleDataError`` before they can crash the process, hang
+it or take its memory (the cases that would crash or hang if a check failed run in a child)."""
 
 from __future__ import annotations
 
@@ -11,7 +13,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from replaybuf.io.safe_pickle import Foreign, PickleDataError, Record, decode, first_foreign
+from _limited import run_limited
+from replaybuf.io.safe_pickle import (
+    MAX_DEPTH,
+    Foreign,
+    PickleDataError,
+    Record,
+    decode,
+    decode_sized,
+    first_foreign,
+    foreign_parts,
+)
 
 PROTOCOLS = range(pickle.HIGHEST_PROTOCOL + 1)
 VALUES: list[Any] = [
@@ -126,12 +138,194 @@ def test_array_sizes_must_match_their_bytes() -> None:
         decode(short)
 
 
-def test_deep_and_shared_structures_decode_without_recursion() -> None:
-    n = 100_000  # lists nested n deep: pickle.dumps itself cannot write this
-    deep = decode(b"\x80\x04" + b"]" * n + b"a" * (n - 1) + b".")
-    for _ in range(n - 1):
-        deep = deep[0]
-    assert deep == []
+def test_values_nested_up_to_the_limit_decode() -> None:
+    deep: Any = {"k": (1,)}  # two levels
+    for _ in range(MAX_DEPTH - 2):
+        deep = [deep, {"k": 2}]
+    for protocol in (0, 2, 5):
+        data = pickle.dumps(deep, protocol=protocol)
+        assert decode(data) == pickle.loads(data)
+    with pytest.raises(PickleDataError, match=f"more than {MAX_DEPTH} levels deep"):
+        decode(pickle.dumps([deep]))
     shared = decode(pickle.dumps([np.arange(3)] * 1000))
     assert first_foreign(shared) is None
     assert shared[0] is shared[999]
+
+
+P4 = b"\x80\x04"
+
+
+def _deep(kind: str, n: int) -> bytes:
+    """A pickle nesting ``n`` levels of ``kind``, written opcode by opcode (pickle.dumps
+    itself cannot write most of these)."""
+    return {
+        "lists": P4 + b"]" * n + b"a" * (n - 1) + b".",
+        "dicts": P4 + b"}" + b"X\x01\x00\x00\x00k}" * (n - 1) + b"s" * (n - 1) + b".",
+        "tuples": P4 + b"(" * n + b"t" * n + b".",
+        # the crash of issue 22: a tuple n deep, hashed as a dict key, a set item, in a frozenset
+        "tuple_key": P4 + b"}" + b")" + b"\x85" * n + b"Ns.",
+        "tuple_in_set": P4 + b"\x8f(" + b")" + b"\x85" * n + b"\x90.",
+        "tuple_in_frozenset": P4 + b"(" + b")" + b"\x85" * n + b"\x91.",
+        # object arrays holding object arrays: freed recursively in C
+        "object_arrays": P4 + _object_array_of(n),
+    }[kind]
+
+
+def _object_array_of(n: int) -> bytes:
+    """Object arrays n deep, each holding the next: ``_reconstruct`` then ``BUILD`` with
+    ``(1, (1,), dtype("O"), False, [inner])``."""
+    head = b"cnumpy._core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85C\x01b\x87R"
+    dtype = (
+        b"cnumpy\ndtype\nX\x02\x00\x00\x00O8\x89\x88\x87R"
+        b"(K\x03X\x01\x00\x00\x00|NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK?tb"
+    )
+    return (head + b"(K\x01K\x01\x85" + dtype + b"\x89]") * n + b"N" + b"atb" * n + b"."
+
+
+DEEP_IN_CHILD = """
+import json, sys, time
+sys.path.insert(0, sys.argv[1])
+from test_safe_pickle import _deep
+from replaybuf.io.safe_pickle import decode, PickleDataError
+for kind in sys.argv[3].split(","):
+    data = _deep(kind, int(sys.argv[2]))
+    start = time.process_time()
+    try:
+        decode(data)
+        out = "decoded"
+    except PickleDataError as exc:
+        out = str(exc)
+    print("RESULT", json.dumps([kind, out, time.process_time() - start]), flush=True)
+"""
+TESTS = str(Path(__file__).parent)
+
+
+def test_deep_nesting_is_refused_before_it_is_built() -> None:
+    # 200k levels: the 200 KB tuple key that killed the process with SIGSEGV;
+    # benchmarks/pickle_fuzz.py --depth-timings times 100k and 1M levels
+    kinds = ["lists", "dicts", "tuples", "tuple_key", "tuple_in_set", "tuple_in_frozenset",
+             "object_arrays"]  # fmt: skip
+    child = run_limited(DEEP_IN_CHILD, TESTS, "200000", ",".join(kinds), timeout=600)
+    assert child.returncode == 0, child.stderr[-3000:]  # no SIGSEGV, no MemoryError
+    assert [r[0] for r in child.results] == kinds
+    for kind, out, _ in child.results:
+        assert "levels deep" in out or "marks at once" in out, (kind, out)
+
+
+def test_object_arrays_nested_within_the_limit_decode() -> None:
+    got = decode(_deep("object_arrays", MAX_DEPTH - 1))
+    for _ in range(MAX_DEPTH - 1):
+        assert isinstance(got, np.ndarray) and got.dtype == object and got.shape == (1,)
+        got = got[0]
+    assert got is None
+
+
+class _Zero:
+    """Pickles as an array of an itemsize-0 dtype (``S0``/``U0``) of any shape, no bytes."""
+
+    def __init__(self, spec: str, shape: tuple[int, ...]) -> None:
+        self.spec, self.shape = spec, shape
+
+    def __reduce__(self) -> Any:
+        from numpy._core.multiarray import _reconstruct
+
+        state = (1, self.shape, np.dtype(self.spec), False, b"")
+        return (_reconstruct, (np.ndarray, (0,), b"b"), state)
+
+
+@pytest.mark.parametrize("spec", ["S0", "U0"])
+def test_zero_itemsize_arrays_take_memory_all_the_same(spec: str) -> None:
+    data = pickle.dumps(_Zero(spec, (1 << 40,)))
+    assert len(data) < 200
+    with pytest.raises(PickleDataError, match="bytes of memory"):
+        decode(data)  # before: ~1 GiB allocated from 135 bytes (and 2**40 items here)
+    small = decode(pickle.dumps(_Zero(spec, (3, 2))))
+    assert small.shape == (3, 2) and small.dtype.kind == spec[0]
+    assert decode(pickle.dumps(np.bytes_(b""))) == b""
+
+
+def test_memory_is_bounded_before_values_are_made() -> None:
+    many = pickle.dumps([[] for _ in range(100_000)])  # 56 bytes each from 2 of the pickle
+    value, nbytes = decode_sized(many)
+    assert len(value) == 100_000 and nbytes > 100_000 * 56
+    with pytest.raises(PickleDataError, match="more than 1000000 bytes of memory"):
+        decode(many, max_bytes=1_000_000)
+    with pytest.raises(PickleDataError, match="bytes of memory"):
+        decode(pickle.dumps(b"x" * 100_000), max_bytes=50_000)
+
+
+def test_keys_must_be_flat_values() -> None:
+    flat = {None: 1, True: 2, 3: 3, 4.5: 4, "s": 5, b"b": 6, -(2**63): 7, 2**64 - 1: 8}
+    assert decode(pickle.dumps(flat)) == flat
+    assert decode(pickle.dumps({1, "a", b"b", None})) == {1, "a", b"b", None}
+    for value in ({(1, 2): 3}, {frozenset([1]): 1}, {(1,)}, frozenset([(1,)]), {2**64: 1},
+                  {1j: 1}, [{(): 0}]):  # fmt: skip
+        for protocol in PROTOCOLS:
+            with pytest.raises(PickleDataError, match="dict key or set item"):
+                decode(pickle.dumps(value, protocol=protocol))
+
+
+def test_cycles_and_values_changed_after_use_are_refused() -> None:
+    loop: list[Any] = []
+    loop.append(loop)
+    mapping: dict[str, Any] = {}
+    mapping["self"] = mapping
+    for value in (loop, mapping, [loop]):
+        with pytest.raises(PickleDataError, match="a cycle"):
+            decode(pickle.dumps(value))
+    # a list placed in another, then grown: the depth count would miss what it gains
+    forged = P4 + b"]\x94]h\x00a" + b"h\x00]a" + b"."
+    with pytest.raises(PickleDataError, match="after placing it inside another"):
+        decode(forged)
+
+
+def test_unfinished_arrays_cannot_be_used() -> None:
+    head = b"cnumpy._core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85C\x01b\x87R"
+    with pytest.raises(PickleDataError, match="unfinished array"):
+        decode(P4 + b"]" + head + b"a.")
+    with pytest.raises(PickleDataError, match="unfinished array"):
+        decode(P4 + head + b".")
+
+
+SHARED_IN_CHILD = """
+import json, os, pickle, sys
+sys.path.insert(0, sys.argv[1])
+from test_safe_pickle import _Reduce
+from replaybuf.io.safe_pickle import decode, first_foreign
+from replaybuf.io import plain
+t = ()
+for _ in range(90):
+    t = (t, t, t, t)  # 4 ** 90 parts when expanded; pickle shares them
+data = pickle.dumps(_Reduce(os.system, t, t))
+foreign = decode(data)
+print("RESULT", json.dumps([len(data), len(foreign.what)]), flush=True)
+got = decode(pickle.dumps({"t": t, "l": [t] * 1000}))
+print("RESULT", json.dumps(first_foreign(got) is None), flush=True)
+row = [1]
+for _ in range(60):
+    row = [row, row]
+check = plain.PlainCheck()
+print("RESULT", json.dumps([check.first_unplain(decode(pickle.dumps(row))) is plain.PLAIN,
+                            check.parts]), flush=True)
+"""
+
+
+def test_shared_parts_are_visited_once() -> None:
+    child = run_limited(SHARED_IN_CHILD, TESTS, timeout=120)
+    assert child.returncode == 0, child.stderr[-3000:]
+    (size, described), walked, (is_plain, parts) = child.results
+    assert size < 5000 and described < 2000  # a description of one level, not of 4 ** 90
+    assert walked is True
+    assert is_plain is True and parts == 3 * 2**60 - 1  # counted, not walked
+
+
+def test_foreign_calls_say_what_they_call() -> None:
+    value = {"a": _Reduce(os.getcwd), "b": [np.int64(3), _Reduce(getattr, "", "join")]}
+    found = list(foreign_parts(decode(pickle.dumps(value))))
+    assert [path for path, _ in found] == [".a", ".b[1]"]
+    names = [(item.name, item.call) for _, item in found]
+    assert names == [(f"{os.getcwd.__module__}.getcwd", True), ("builtins.getattr", True)]
+    torch = pytest.importorskip("torch")
+    tensor = decode(pickle.dumps(torch.zeros(2, 3)))
+    assert isinstance(tensor, Foreign) and tensor.call
+    assert tensor.name == "torch._utils._rebuild_tensor_v2"

@@ -19,6 +19,7 @@ import h5py
 import numpy as np
 import pytest
 
+from _limited import run_limited
 from _tianshou_files import describe, maker
 from replaybuf import (
     Batch,
@@ -289,6 +290,65 @@ def test_hostile_parts_of_a_sub_buffer(reference: dict[str, Any], tmp_path: Path
     with pytest.raises(BufferFileError, match=r"'buffers\[1\]._size'.*cannot be dropped"):
         _load(tmp_path / "size.h5", drop_unknown=True)
     assert not marker.exists()
+
+
+def test_tensor_columns_of_a_reference_file_load(tmp_path: Path) -> None:
+    # A recurrent policy's hidden states are torch tensors: _meta keeps them as "Tensor"
+    # datasets, the sub-buffers' pickled copies as calls of torch's rebuild functions
+    # (not rebuilt, not read, not refused)
+    torch = pytest.importorskip("torch")
+    ts = pytest.importorskip("tianshou.data", reason="needs the tianshou extra")
+    ref = ts.VectorReplayBuffer(20, 2)
+    rng = np.random.RandomState(0)
+    for t in range(13):
+        step = maker._step(t, 2, rng)
+        hidden = torch.from_numpy(rng.rand(2, 8).astype(np.float32))
+        step["policy"] = ts.Batch(hidden_state=ts.Batch(hidden=hidden, cell=hidden + 1))
+        ref.add(ts.Batch(step), buffer_ids=[0, 1])
+    ref.save_hdf5(str(tmp_path / "rnn.h5"))
+    buf = _load(tmp_path / "rnn.h5")
+    stored = ref.sample_indices(0)
+    assert len(buf) == len(ref) == 20
+    np.testing.assert_array_equal(np.sort(buf.sample_indices(0)), np.sort(stored))
+    for key in ("obs", "act", "rew", "done"):
+        np.testing.assert_array_equal(getattr(buf, key)[stored], getattr(ref, key)[stored])
+    for key in ("hidden", "cell"):
+        got = buf.policy.hidden_state[key][stored]
+        np.testing.assert_array_equal(got, ref.policy.hidden_state[key][stored].numpy())
+    # Other objects in those copies are still refused (test_hostile_parts_of_a_sub_buffer).
+
+
+SHARING_ROWS = """
+import json, sys
+from replaybuf import BufferFileError, ComposedReplayBuffer
+try:
+    ComposedReplayBuffer.load_hdf5(sys.argv[1])
+    print("RESULT", json.dumps("loaded"))
+except BufferFileError as exc:
+    print("RESULT", json.dumps(str(exc)))
+"""
+
+
+def test_object_column_that_expands_exponentially_is_refused(tmp_path: Path) -> None:
+    row: Any = [1]
+    for _ in range(60):
+        row = [row, row]  # 3 * 2 ** 60 parts when expanded (as JSON text, or compared)
+    column = np.empty(10, dtype=object)
+    column[:] = [row] * 10
+    path = _with_dataset(
+        FIXTURES / "plain.h5", tmp_path / "f.h5", "_meta/info/env",
+        pickle.dumps(column), "pickled_ndarray",
+    )  # fmt: skip
+    assert path.stat().st_size < 64 << 10
+    child = run_limited(SHARING_ROWS, str(path), timeout=120)  # a hang would end the test
+    assert child.returncode == 0, child.stderr[-2000:]
+    assert "'_meta/info/env' holds values that expand to more than" in child.results[0]
+    column[:] = [[1, [2, "x"]]] * 10  # shared by the rows, plain and small: loads
+    path = _with_dataset(
+        FIXTURES / "plain.h5", tmp_path / "g.h5", "_meta/info/env",
+        pickle.dumps(column), "pickled_ndarray",
+    )  # fmt: skip
+    assert _load(path).info.env.tolist() == [[1, [2, "x"]]] * 10
 
 
 def test_unknown_keys_are_refused_or_dropped(tmp_path: Path) -> None:

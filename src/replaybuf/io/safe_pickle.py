@@ -1,10 +1,10 @@
 """Reading pickles without running them: a pickle machine with an allow-list.
 
 Files written by Tianshou's ``save_hdf5`` hold pickles (its generator, its
-priority tree, a vector buffer's sub-buffers, object columns). ``pickle.loads``
-would run whatever a file names; :func:`decode` runs nothing. It walks the
-opcodes (tokenised by :func:`pickletools.genops`, which executes nothing) with
-its own stack and memo, and builds only:
+priority tree, a vector buffer's sub-buffers, object columns, NumPy scalars).
+``pickle.loads`` would run whatever a file names; :func:`decode` runs nothing.
+It walks the opcodes (tokenised by :func:`pickletools.genops`, which executes
+nothing) with its own stack and memo, and builds only:
 
 - plain values: None, bools, ints, floats, complex numbers, str, bytes, and
   lists, tuples, dicts, sets and frozensets of values;
@@ -19,115 +19,99 @@ its own stack and memo, and builds only:
 Any other global is pushed as an inert :class:`Foreign` (nothing is imported)
 and any call of it, or of an allow-listed name with arguments it does not
 take, yields another :class:`Foreign` holding the call; :func:`first_foreign`
-finds them in a result, so the caller refuses (or drops) that value. Malformed
-data (truncated, garbled, inconsistent sizes) raises :class:`PickleDataError`.
+finds them in a result, so the caller refuses (or drops) that value.
+
+A hostile pickle cannot make decoding crash, hang or exhaust memory; each of
+these is a :class:`PickleDataError` raised before the value is built:
+
+- nesting deeper than :data:`MAX_DEPTH` levels (Tianshou's pickles nest about
+  five; CPython and NumPy recurse in C through nested values, when hashing,
+  comparing or freeing them, and a deep enough value overflows the C stack);
+- a container changed after it was placed inside another (a cycle, or a
+  pickle forged to grow a value's depth behind the count): buffer files
+  never hold cycles;
+- a dict key or set item other than None, a bool, a 64-bit int, a float, text
+  or bytes: those hash in constant time without recursion (text and bytes
+  with a randomised hash that a file cannot aim collisions at);
+- more than ``max_bytes`` of memory, estimated before each part is made (an
+  array whose dtype has no size, such as ``S0``, still takes a byte an item);
+- malformed data (truncated, garbled, inconsistent sizes, forbidden opcodes).
+
+Decoding takes time linear in the pickle's length.
 """
 
 from __future__ import annotations
 
-import math
 import pickletools
-import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from replaybuf.io._pickle_values import (
+    ALLOWED,
+    BIT_GENERATOR,
+    RANDOM_STATE,
+    RECORD_BYTES,
+    RECORD_CLASSES,
+    REFUSED,
+    Name,
+    Pending,
+    PickleDataError,
+    Record,
+    call_allowed,
+    finish,
+    new_record,
+    set_record_state,
+)
+
 __all__ = [
+    "BIT_GENERATOR",
+    "DEFAULT_MAX_BYTES",
+    "MAX_DEPTH",
+    "RANDOM_STATE",
     "RECORD_CLASSES",
     "Foreign",
     "PickleDataError",
     "Record",
     "decode",
+    "decode_sized",
     "first_foreign",
+    "foreign_parts",
 ]
 
-# Classes rebuilt as Records: (module, name) -> the class name a Record carries.
-RECORD_CLASSES: dict[tuple[str, str], str] = {
-    **{
-        (module, name): name
-        for module in ("tianshou.data.buffer.buffer_base", "tianshou.data.buffer.base")
-        for name in ("ReplayBuffer",)
-    },
-    ("tianshou.data.buffer.prio", "PrioritizedReplayBuffer"): "PrioritizedReplayBuffer",
-    ("tianshou.data.buffer.her", "HERReplayBuffer"): "HERReplayBuffer",
-    ("tianshou.data.buffer.manager", "ReplayBufferManager"): "ReplayBufferManager",
-    ("tianshou.data.buffer.vecbuf", "VectorReplayBuffer"): "VectorReplayBuffer",
-    ("tianshou.data.batch", "Batch"): "Batch",
-    ("tianshou.data.utils.segtree", "SegmentTree"): "SegmentTree",
-}
-RANDOM_STATE = "RandomState"
-BIT_GENERATOR = "MT19937"
-
-
-class PickleDataError(ValueError):
-    """The bytes are not a well-formed pickle of allowed values (message says where)."""
-
-
-@dataclass(eq=False)
-class Record:
-    """An object of an allow-listed class, as its class name and its state (never built)."""
-
-    cls: str
-    state: dict[str, Any] = field(default_factory=dict)
+MAX_DEPTH = 100
+DEFAULT_MAX_BYTES = 1 << 30
+_MAX_MARKS = 2 * MAX_DEPTH  # open marks: one per container being filled, at most
+_KEY_INTS = (-(1 << 63), 1 << 64)
+_KEY_TYPES = (str, bytes, bool, int, float, type(None))
+# Estimated bytes: a stack slot, a small object, an empty container, an item in a
+# dict or set (its entry and table share), a memo entry.
+_SLOT, _SMALL, _CONTAINER, _ENTRY, _MEMO = 8, 32, 232, 64, 64
 
 
 @dataclass(eq=False)
 class Foreign:
     """Something outside the allow-list: a global (``module.name``), or a call of one.
 
-    Nothing of it was imported or run; ``what`` says what the pickle asked for.
+    Nothing of it was imported or run; ``what`` says what the pickle asked for,
+    ``name`` is the global's ``module.name`` ("" for a call of anything else)
+    and ``call`` whether this is a call of it.
     """
 
     what: str
+    name: str = field(default="", repr=False)
+    call: bool = field(default=False, repr=False)
 
 
-@dataclass(eq=False)
-class _Name:
-    """An allow-listed global as pushed on the stack (a callable or a class marker)."""
-
-    module: str
-    name: str
-
-
-@dataclass(eq=False)
-class _Pending:
-    """A value finished by the BUILD that follows (an array or a dtype awaiting its state)."""
-
-    kind: str  # "array" or "dtype"
-    spec: Any = None
-
-
-_NUMPY_CORE = ("numpy.core.multiarray", "numpy._core.multiarray")
-_NUMPY_NUMERIC = ("numpy.core.numeric", "numpy._core.numeric")
-_BUILTINS = ("builtins", "__builtin__")
-_ALLOWED: frozenset[tuple[str, str]] = frozenset(
-    {
-        *((m, n) for m in _NUMPY_CORE for n in ("_reconstruct", "scalar")),
-        *((m, "_frombuffer") for m in _NUMPY_NUMERIC),
-        ("numpy", "ndarray"),
-        ("numpy", "dtype"),
-        ("numpy.random._pickle", "__randomstate_ctor"),
-        ("numpy.random._pickle", "__bit_generator_ctor"),
-        ("numpy.random._mt19937", "MT19937"),
-        *((m, n) for m in _BUILTINS for n in ("set", "frozenset", "bytearray", "bytes")),
-        *((m, n) for m in _BUILTINS for n in ("complex", "object")),
-        ("_codecs", "encode"),
-        ("copyreg", "_reconstructor"),
-        ("copy_reg", "_reconstructor"),
-        ("collections", "OrderedDict"),
-    }
-)
-# Dtype strings an array may have: bools, numbers, bytes, text and objects.
-_DTYPE_SPEC = re.compile(r"^[biufcSUO]\d{0,9}$")
-_BIG = 1 << 62
-
-
-def decode(data: bytes) -> Any:
+def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
     """The value the pickle ``data`` holds, rebuilt from allow-listed parts only.
 
-    Raises :class:`PickleDataError` for malformed data. Values outside the
-    allow-list come back as :class:`Foreign` records (see :func:`first_foreign`).
+    Raises :class:`PickleDataError` for malformed or hostile data (see the
+    module docstring), including a value that would take more than
+    ``max_bytes`` of memory. Values outside the allow-list come back as
+    :class:`Foreign` records (see :func:`first_foreign`).
 
     Examples
     --------
@@ -142,13 +126,21 @@ def decode(data: bytes) -> Any:
     >>> decode(pickle.dumps(Evil()))
     Foreign(what="a call of posix.system with ('echo pwned',)")
     """
+    return decode_sized(data, max_bytes)[0]
+
+
+def decode_sized(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> tuple[Any, int]:
+    """:func:`decode` and the bytes of memory the value was estimated to take."""
     try:
-        return _Machine(bytes(data)).run()
+        machine = _Machine(bytes(data), max_bytes)
+        return machine.run(), machine.spent
     except PickleDataError:
         raise
-    except (ValueError, TypeError, KeyError, IndexError, OverflowError, MemoryError) as exc:
+    except (ValueError, TypeError, KeyError, IndexError, OverflowError) as exc:
         raise PickleDataError(f"malformed pickle ({type(exc).__name__}: {exc})") from None
-    except RecursionError:
+    except MemoryError:
+        raise PickleDataError("the pickle's values do not fit in this process's memory") from None
+    except RecursionError:  # not expected: depths are bounded well below the limit
         raise PickleDataError("malformed pickle (nested too deeply)") from None
 
 
@@ -165,75 +157,123 @@ def first_foreign(value: Any) -> tuple[str, Foreign] | None:
     >>> first_foreign([1, 2]) is None
     True
     """
+    return next(foreign_parts(value), None)
+
+
+def foreign_parts(value: Any) -> Iterator[tuple[str, Foreign]]:
+    """Every :class:`Foreign` inside ``value`` with its path, depth first (see
+    :func:`first_foreign`); a bare reference to an allowed global counts as one."""
     for path, item in _walk(value):
         if isinstance(item, Foreign):
-            return path, item
-        if isinstance(item, _Name):  # a bare reference to an allowed global, as data
-            return path, Foreign(f"{item.module}.{item.name}")
+            yield path(), item
+        elif isinstance(item, Name):  # a bare reference to an allowed global, as data
+            what = f"{item.module}.{item.name}"
+            yield path(), Foreign(what, what)
+
+
+def _children(item: Any) -> list[tuple[Any, Any]] | None:
+    """``(label, child)`` of a container, None for anything else."""
+    if isinstance(item, list | tuple | set | frozenset):
+        return list(enumerate(item))
+    if isinstance(item, dict):
+        return [(("key", k), v) for k, v in item.items()]
+    if isinstance(item, Record):
+        return [(("key", k), v) for k, v in item.state.items()]
+    if isinstance(item, np.ndarray) and item.dtype.hasobject:
+        return list(enumerate(item.reshape(-1)))
     return None
 
 
-def _walk(value: Any) -> Any:
-    """Every part of ``value`` with its path, depth first; shared parts once."""
+def _walk(value: Any) -> Iterator[tuple[Any, Any]]:
+    """``(path, part)`` of every part of ``value``, depth first, shared parts entered once.
+
+    ``path`` is a function that builds the part's path (only when asked: paths of
+    every part would take time quadratic in the depth).
+    """
     seen: set[int] = set()
-    todo: list[tuple[str, Any]] = [("", value)]
+    links: list[tuple[int, Any]] = [(-1, None)]  # per node: (its parent's node, its label)
+    todo: list[tuple[int, Any]] = [(0, value)]
     while todo:
-        path, item = todo.pop()
-        yield path, item
+        node, item = todo.pop()
+        yield (lambda node=node: _path(links, node)), item
         if id(item) in seen:
             continue
-        if isinstance(item, list | tuple | set | frozenset):
-            seen.add(id(item))
-            todo.extend((f"{path}[{i}]", v) for i, v in reversed(list(enumerate(item))))
-        elif isinstance(item, dict):
-            seen.add(id(item))
-            todo.extend((f"{path}.{k}", v) for k, v in reversed(list(item.items())))
-        elif isinstance(item, Record):
-            seen.add(id(item))
-            todo.extend((f"{path}.{k}", v) for k, v in reversed(list(item.state.items())))
-        elif isinstance(item, np.ndarray) and item.dtype.hasobject:
-            seen.add(id(item))
-            flat = item.reshape(-1)
-            todo.extend((f"{path}[{i}]", flat[i]) for i in range(len(flat) - 1, -1, -1))
+        children = _children(item)
+        if children is None:
+            continue
+        seen.add(id(item))
+        for label, child in reversed(children):
+            links.append((node, label))
+            todo.append((len(links) - 1, child))
+
+
+def _path(links: list[tuple[int, Any]], node: int) -> str:
+    parts = []
+    while node > 0:
+        node, label = links[node]
+        if isinstance(label, tuple):
+            text = str(label[1]) if isinstance(label[1], str | int) else type(label[1]).__name__
+            parts.append("." + (text if len(text) <= 40 else text[:37] + "..."))
+        else:
+            parts.append(f"[{label}]")
+    return "".join(reversed(parts))
 
 
 def _describe(value: Any) -> str:
-    """A short description for messages (never a repr of arbitrary data)."""
-    if isinstance(value, _Name):
+    """A short description for messages: one level of a tuple, never a repr of arbitrary data."""
+    if isinstance(value, tuple):
+        inner = ", ".join(_describe_flat(v) for v in value[:4])
+        return f"({inner}{', ...' if len(value) > 4 else ''}{',' if len(value) == 1 else ''})"
+    return _describe_flat(value)
+
+
+def _describe_flat(value: Any) -> str:
+    if isinstance(value, Name):
         return f"{value.module}.{value.name}"
     if isinstance(value, Foreign):
-        return value.what
-    if isinstance(value, str | int | float | bool) or value is None:
+        return value.what if len(value.what) <= 200 else value.what[:197] + "..."
+    if isinstance(value, str | float | bool) or value is None:
         text = repr(value)
-        return text if len(text) <= 60 else text[:57] + "..."
-    if isinstance(value, tuple):
-        inner = ", ".join(_describe(v) for v in value[:4])
-        return f"({inner}{', ...' if len(value) > 4 else ''}{',' if len(value) == 1 else ''})"
-    return type(value).__name__
+    elif isinstance(value, int):
+        text = repr(value) if value.bit_length() < 200 else "a large int"
+    else:
+        return type(value).__name__
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 class _Machine:
-    """The pickle machine: a stack, a mark stack and a memo, driven by the opcodes."""
+    """The pickle machine: a stack, a mark stack and a memo, driven by the opcodes.
 
-    def __init__(self, data: bytes) -> None:
-        self.data = data
+    Every container it makes is registered with its nesting depth (``depths``);
+    one placed inside another is sealed: changing it later is refused, so the
+    depths stay exact (see the module docstring).
+    """
+
+    def __init__(self, data: bytes, max_bytes: int) -> None:
+        self.data, self.budget = data, max_bytes
+        self.spent = len(data)
         self.stack: list[Any] = []
         self.marks: list[list[Any]] = []
         self.memo: dict[int, Any] = {}
         # Memo keys of each value still pending a BUILD, so BUILD can update them.
         self.pending_keys: dict[int, list[int]] = {}
+        self.depths: dict[int, int] = {}
+        self.sealed: set[int] = set()
+        self.keep: list[Any] = []  # every registered container, so that ids stay theirs
 
     def run(self) -> Any:
         if not self.data:
             raise PickleDataError("empty pickle")
         end = -1
+        ops = _OPS
         for op, arg, pos in pickletools.genops(self.data):
-            handler = _OPS.get(op.name)
+            handler = ops.get(op.name)
             if handler is None:
                 raise PickleDataError(f"opcode {op.name} at byte {pos} is not allowed")
-            if op.name == "STOP":
+            if handler is _stop:
                 end = pos if pos is not None else -1
                 break
+            self.spent += _SLOT  # the stack slot or memo key each opcode may add
             handler(self, arg)
         if end < 0:
             raise PickleDataError("pickle ends before its STOP opcode")
@@ -242,10 +282,78 @@ class _Machine:
         if len(self.stack) != 1 or self.marks:
             raise PickleDataError("pickle leaves a malformed stack")
         value = self.stack[0]
-        for path, item in _walk(value):
-            if isinstance(item, _Pending):
-                raise PickleDataError(f"pickle leaves an unfinished {item.kind} at {path or 'top'}")
+        if isinstance(value, Pending):
+            raise PickleDataError(f"pickle leaves an unfinished {value.kind}")
         return value
+
+    # -- budgets, depths, seals ---------------------------------------------------------------
+
+    def charge(self, nbytes: int) -> None:
+        """Count ``nbytes`` more of memory, before they are taken."""
+        self.spent += nbytes
+        if self.spent > self.budget:
+            raise PickleDataError(
+                f"the pickle's values need more than {self.budget} bytes of memory"
+            )
+
+    def made(self, obj: Any, items: Any, nbytes: int) -> Any:
+        """Register the new container ``obj`` holding ``items`` (``nbytes`` of memory)."""
+        self.charge(nbytes)
+        depth = 1 + self._take(items)
+        if depth > MAX_DEPTH:
+            raise PickleDataError(f"pickle nests values more than {MAX_DEPTH} levels deep")
+        self.depths[id(obj)] = depth
+        self.keep.append(obj)
+        return obj
+
+    def grow(self, target: Any, items: Any, nbytes: int) -> None:
+        """Account for ``items`` about to be added to the container ``target``."""
+        key = id(target)
+        if key in self.sealed:
+            raise PickleDataError(
+                f"pickle changes a {type(target).__name__} after placing it inside another "
+                "value (a cycle, which buffer files do not hold)"
+            )
+        self.charge(nbytes)
+        depth = 1 + self._take(items, key)
+        if depth > self.depths.get(key, 1):
+            if depth > MAX_DEPTH:
+                raise PickleDataError(f"pickle nests values more than {MAX_DEPTH} levels deep")
+            self.depths[key] = depth
+
+    def _take(self, items: Any, into: int = 0) -> int:
+        """Seal the containers among ``items`` (placed inside another, the container of id
+        ``into`` if given); their greatest depth.
+
+        A container placed in itself is the one cycle a seal cannot see coming: any
+        other needs a container that is already inside another to change.
+        """
+        deepest = 0
+        for item in items:
+            if isinstance(item, Pending):
+                raise PickleDataError(f"pickle uses an unfinished {item.kind} inside a value")
+            depth = self.depths.get(id(item))
+            if depth is not None:
+                if id(item) == into:
+                    raise PickleDataError(
+                        f"pickle places a {type(item).__name__} inside itself (a cycle, which "
+                        "buffer files do not hold)"
+                    )
+                self.sealed.add(id(item))
+                deepest = max(deepest, depth)
+        return deepest
+
+    def check_keys(self, keys: Any) -> None:
+        """Refuse dict keys or set items that are not flat values (module docstring)."""
+        for key in keys:
+            if not isinstance(key, _KEY_TYPES) or (
+                isinstance(key, int) and not _KEY_INTS[0] <= key < _KEY_INTS[1]
+            ):
+                what = "an int beyond 64 bits" if isinstance(key, int) else type(key).__name__
+                raise PickleDataError(
+                    f"a dict key or set item is {what}: keys in buffer files are text, bytes, "
+                    "numbers or None"
+                )
 
     # -- stack helpers ------------------------------------------------------------------------
 
@@ -268,8 +376,9 @@ class _Machine:
 
     def memoize(self, key: int) -> None:
         value = self.top()
+        self.charge(_MEMO)
         self.memo[key] = value
-        if isinstance(value, _Pending):
+        if isinstance(value, Pending):
             self.pending_keys.setdefault(id(value), []).append(key)
 
     def get(self, key: int) -> None:
@@ -282,230 +391,65 @@ class _Machine:
     def global_(self, module: str, name: str) -> None:
         if not isinstance(module, str) or not isinstance(name, str):
             raise PickleDataError("a global's module and name must be text")
-        if (module, name) in RECORD_CLASSES or (module, name) in _ALLOWED:
-            self.stack.append(_Name(module, name))
+        self.charge(RECORD_BYTES + len(module) + len(name))
+        if (module, name) in RECORD_CLASSES or (module, name) in ALLOWED:
+            self.stack.append(Name(module, name))
         else:
-            self.stack.append(Foreign(f"{module}.{name}"))
+            self.stack.append(Foreign(f"{module}.{name}", f"{module}.{name}"))
 
     def call(self, func: Any, args: Any) -> Any:
         """What calling ``func(*args)`` rebuilds, for the allow-listed calls only."""
         if not isinstance(args, tuple):
             raise PickleDataError(f"call of {_describe(func)} with arguments that are not a tuple")
-        if not isinstance(func, _Name):
-            return Foreign(f"a call of {_describe(func)} with {_describe(args)}")
-        key = (func.module, func.name)
-        out = _call_allowed(key, args)
-        if out is _REFUSED:
-            return Foreign(f"a call of {_describe(func)} with {_describe(args)}")
+        if isinstance(func, Pending):
+            raise PickleDataError(f"pickle calls an unfinished {func.kind}")
+        self._take(args)  # the arguments are placed inside the call: they cannot change
+        if not isinstance(func, Name):
+            return self.foreign(f"a call of {_describe(func)} with {_describe(args)}", func)
+        out = call_allowed(self, (func.module, func.name), args)
+        if out is REFUSED:
+            return self.foreign(f"a call of {_describe(func)} with {_describe(args)}", func)
         return out
+
+    def foreign(self, what: str, func: Any) -> Foreign:
+        """An inert record of a call of ``func`` (nothing of it is kept but ``what``)."""
+        self.charge(RECORD_BYTES + len(what))
+        if isinstance(func, Name):
+            return Foreign(what, f"{func.module}.{func.name}", True)
+        if isinstance(func, Foreign) and not func.call:
+            return Foreign(what, func.name, True)
+        return Foreign(what, "", True)
 
     def build(self, state: Any) -> None:
         obj = self.pop()
         if isinstance(obj, Record):
-            _set_record_state(obj, state)
+            self.grow(obj, (state,), 0)
+            set_record_state(obj, state)
             self.stack.append(obj)
-        elif isinstance(obj, _Pending):
-            done = _finish(obj, state)
+        elif isinstance(obj, Pending):
+            self._take((state,))
+            done = finish(self, obj, state)
             for key in self.pending_keys.pop(id(obj), []):
                 self.memo[key] = done
             self.stack.append(done)
         elif isinstance(obj, Foreign):
+            self._take((state,))
             self.stack.append(obj)  # stays inert: its state is never applied
         else:
             raise PickleDataError(f"BUILD on a {type(obj).__name__}, which takes no state")
 
 
-_REFUSED: Any = object()
-
-
-def _call_allowed(key: tuple[str, str], args: tuple[Any, ...]) -> Any:
-    module, name = key
-    if key in RECORD_CLASSES:  # copyreg-free protocol 0/1 pickles call the class
-        return _REFUSED
-    if name == "_reconstruct" and module in _NUMPY_CORE:
-        cls = args[0] if args else None
-        if not (isinstance(cls, _Name) and (cls.module, cls.name) == ("numpy", "ndarray")):
-            return _REFUSED
-        return _Pending("array")
-    if name == "scalar" and module in _NUMPY_CORE:
-        return _scalar(args)
-    if name == "_frombuffer" and module in _NUMPY_NUMERIC:
-        return _frombuffer(args)
-    if key == ("numpy", "dtype"):
-        if not args or not isinstance(args[0], str) or not _DTYPE_SPEC.match(args[0]):
-            return _REFUSED
-        return _Pending("dtype", args[0])
-    if key == ("numpy.random._pickle", "__bit_generator_ctor"):
-        if args not in (("MT19937",), ()) and not (
-            len(args) == 1 and _is_name(args[0], "numpy.random._mt19937", "MT19937")
-        ):
-            return _REFUSED
-        return Record(BIT_GENERATOR)
-    if key == ("numpy.random._pickle", "__randomstate_ctor"):
-        ok = all(
-            a == "MT19937"
-            or _is_name(a, "numpy.random._mt19937", "MT19937")
-            or _is_name(a, "numpy.random._pickle", "__bit_generator_ctor")
-            or (isinstance(a, Record) and a.cls == BIT_GENERATOR)
-            for a in args
-        )
-        return Record(RANDOM_STATE) if ok and len(args) <= 2 else _REFUSED
-    if key in (("copyreg", "_reconstructor"), ("copy_reg", "_reconstructor")):
-        if len(args) == 3 and isinstance(args[0], _Name) and args[2] is None:
-            cls = (args[0].module, args[0].name)
-            if cls in RECORD_CLASSES and _is_builtin(args[1], "object"):
-                return _new_record(cls)
-        return _REFUSED
-    if module in _BUILTINS:
-        return _builtin(name, args)
-    if key == ("collections", "OrderedDict"):
-        return {} if args == () else _REFUSED
-    if key == ("_codecs", "encode"):
-        if len(args) == 2 and isinstance(args[0], str) and args[1] in ("latin1", "latin-1"):
-            return args[0].encode("latin-1")
-        return _REFUSED
-    return _REFUSED
-
-
-def _is_name(value: Any, module: str, name: str) -> bool:
-    return isinstance(value, _Name) and (value.module, value.name) == (module, name)
-
-
-def _is_builtin(value: Any, name: str) -> bool:
-    return isinstance(value, _Name) and value.module in _BUILTINS and value.name == name
-
-
-def _new_record(cls: tuple[str, str]) -> Record:
-    return Record(RECORD_CLASSES[cls])
-
-
-def _builtin(name: str, args: tuple[Any, ...]) -> Any:
-    if name in ("set", "frozenset") and len(args) <= 1:
-        items = list(args[0]) if args else []
-        return set(items) if name == "set" else frozenset(items)
-    if name == "bytearray" and len(args) <= 1 and all(isinstance(a, bytes) for a in args):
-        return bytes(args[0]) if args else b""
-    if name == "bytes" and not args:
-        return b""
-    if name == "complex" and len(args) <= 2 and all(_is_real(a) for a in args):
-        return complex(*args)
-    return _REFUSED
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _set_record_state(record: Record, state: Any) -> None:
-    slots = None
-    if isinstance(state, tuple) and len(state) == 2:
-        state, slots = state
-    if slots is not None and not isinstance(slots, dict):
-        slots = {"_extra_state": slots}  # kept, so that first_foreign sees what it holds
-    for part in (state, slots):
-        if part is None:
-            continue
-        if not isinstance(part, dict) or not all(isinstance(k, str) for k in part):
-            raise PickleDataError(f"the state of a {record.cls} is not a dict of names")
-        record.state.update(part)
-
-
-def _checked_dtype(value: Any) -> np.dtype[Any]:
-    if not isinstance(value, np.dtype):
-        raise PickleDataError(f"an array's dtype is a {type(value).__name__}, not a dtype")
-    return value
-
-
-def _shape(value: Any) -> tuple[int, ...]:
-    if not isinstance(value, tuple) or len(value) > 32:
-        raise PickleDataError("an array's shape is not a tuple of at most 32 sizes")
-    for n in value:
-        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n < _BIG:
-            raise PickleDataError("an array's shape holds a size that is not a count")
-    if math.prod(value) >= _BIG:
-        raise PickleDataError("an array's shape is beyond any memory")
-    return value
-
-
-def _from_bytes(raw: Any, dtype: np.dtype[Any], shape: tuple[int, ...], order: str) -> np.ndarray:
-    if not isinstance(raw, bytes):
-        raise PickleDataError("an array's data is not bytes")
-    if dtype.hasobject:
-        raise PickleDataError("an object array's data is raw bytes")
-    need = math.prod(shape) * dtype.itemsize
-    if len(raw) != need:
-        raise PickleDataError(f"an array of shape {shape} and dtype {dtype} has {len(raw)} bytes")
-    if dtype.itemsize == 0:
-        return np.zeros(shape, dtype=dtype)
-    return np.frombuffer(raw, dtype=dtype).reshape(shape, order=order)  # type: ignore[call-overload]
-
-
-def _finish(pending: _Pending, state: Any) -> Any:
-    if pending.kind == "dtype":
-        return _finish_dtype(pending.spec, state)
-    # ndarray.__setstate__: (version, shape, dtype, is_fortran, data), version optional
-    if isinstance(state, tuple) and len(state) == 5:
-        state = state[1:]
-    if not isinstance(state, tuple) or len(state) != 4:
-        raise PickleDataError("an array's state is not (shape, dtype, is_fortran, data)")
-    shape, dtype, fortran, raw = _shape(state[0]), _checked_dtype(state[1]), state[2], state[3]
-    if not isinstance(fortran, bool):
-        raise PickleDataError("an array's order flag is not a bool")
-    order: Any = "F" if fortran else "C"
-    if not dtype.hasobject:
-        return _from_bytes(raw, dtype, shape, order)
-    if not isinstance(raw, list) or len(raw) != math.prod(shape):
-        raise PickleDataError(f"an object array of shape {shape} does not list its items")
-    out = np.empty(len(raw), dtype=object)
-    for i, item in enumerate(raw):
-        out[i] = item
-    return out.reshape(shape, order=order)
-
-
-def _finish_dtype(spec: str, state: Any) -> np.dtype[Any]:
-    # (version, byte order, subarray, names, fields, elsize, alignment, flags)
-    if not isinstance(state, tuple) or len(state) not in (8, 9) or state[0] not in (3, 4):
-        raise PickleDataError(f"the state of dtype {spec!r} is not a plain dtype's")
-    order, sub, names, fields, elsize = state[1:6]
-    if sub is not None or names is not None or fields is not None:
-        raise PickleDataError(f"dtype {spec!r} is structured or a sub-array")
-    if order not in ("<", ">", "|", "="):
-        raise PickleDataError(f"dtype {spec!r} has byte order {order!r}")
-    dtype = np.dtype(spec)
-    if order in "<>":
-        dtype = dtype.newbyteorder(order)
-    if elsize != -1 and elsize != dtype.itemsize:
-        raise PickleDataError(f"dtype {spec!r} claims {elsize} bytes an item")
-    return dtype
-
-
-def _scalar(args: tuple[Any, ...]) -> Any:
-    if len(args) not in (1, 2):
-        return _REFUSED
-    dtype = _checked_dtype(args[0])
-    if dtype.hasobject:
-        return args[1] if len(args) == 2 else None
-    if len(args) != 2:
-        return _REFUSED
-    return _from_bytes(args[1], dtype, (), "C")[()]
-
-
-def _frombuffer(args: tuple[Any, ...]) -> Any:
-    if len(args) != 4 or args[3] not in ("C", "F"):
-        return _REFUSED
-    return _from_bytes(args[0], _checked_dtype(args[1]), _shape(args[2]), args[3])
-
-
 # -- opcodes ----------------------------------------------------------------------------------
 
 
-def _append(m: _Machine, value: Any) -> None:
+def _scalar_value(m: _Machine, value: Any) -> None:
+    if isinstance(value, str | bytes):
+        m.charge(64 + len(value))
+    elif isinstance(value, int):
+        m.charge(_SMALL + value.bit_length() // 8)
+    else:
+        m.charge(_SMALL)
     m.stack.append(value)
-
-
-def _text_int(m: _Machine, arg: Any) -> None:
-    # protocol 0 writes True/False as the ints "01"/"00"; genops gives bools then
-    m.stack.append(arg)
 
 
 def _tuple(n: int) -> Any:
@@ -514,9 +458,30 @@ def _tuple(n: int) -> Any:
             raise PickleDataError("pickle builds a tuple from too few items")
         items = tuple(m.stack[len(m.stack) - n :]) if n else ()
         del m.stack[len(m.stack) - n :]
-        m.stack.append(items)
+        m.stack.append(m.made(items, items, 56 + 8 * n))
 
     return op
+
+
+def _tuple_from_mark(m: _Machine, _arg: Any) -> None:
+    items = tuple(m.pop_mark())  # first: it swaps m.stack
+    m.stack.append(m.made(items, items, 56 + 8 * len(items)))
+
+
+def _empty(factory: Any, nbytes: int) -> Any:
+    def op(m: _Machine, _arg: Any) -> None:
+        m.charge(nbytes)
+        made = factory()
+        m.depths[id(made)] = 1  # as m.made(made, (), nbytes) does, without its loop
+        m.keep.append(made)
+        m.stack.append(made)
+
+    return op
+
+
+def _list_from_mark(m: _Machine, _arg: Any) -> None:
+    items = m.pop_mark()  # first: it swaps m.stack
+    m.stack.append(m.made(list(items), items, 56 + 8 * len(items)))
 
 
 def _appends(m: _Machine, _arg: Any) -> None:
@@ -524,6 +489,7 @@ def _appends(m: _Machine, _arg: Any) -> None:
     target = m.top()
     if not isinstance(target, list):
         raise PickleDataError("APPENDS on something that is not a list")
+    m.grow(target, items, 8 * len(items))
     target.extend(items)
 
 
@@ -532,14 +498,25 @@ def _append_one(m: _Machine, _arg: Any) -> None:
     target = m.top()
     if not isinstance(target, list):
         raise PickleDataError("APPEND on something that is not a list")
+    m.grow(target, (item,), 8)
     target.append(item)
+
+
+def _pairs(m: _Machine, items: list[Any], what: str) -> list[Any]:
+    if len(items) % 2:
+        raise PickleDataError(f"{what} with an odd number of items")
+    keys = items[0::2]
+    m.check_keys(keys)
+    return keys
 
 
 def _setitems(m: _Machine, _arg: Any) -> None:
     items = m.pop_mark()
     target = m.top()
-    if not isinstance(target, dict) or len(items) % 2:
-        raise PickleDataError("SETITEMS on something that is not a dict, or an odd count")
+    if not isinstance(target, dict):
+        raise PickleDataError("SETITEMS on something that is not a dict")
+    _pairs(m, items, "SETITEMS")
+    m.grow(target, items, _ENTRY * (len(items) // 2))
     for i in range(0, len(items), 2):
         target[items[i]] = items[i + 1]
 
@@ -549,7 +526,16 @@ def _setitem(m: _Machine, _arg: Any) -> None:
     target = m.top()
     if not isinstance(target, dict):
         raise PickleDataError("SETITEM on something that is not a dict")
+    m.check_keys((key,))
+    m.grow(target, (key, value), _ENTRY)
     target[key] = value
+
+
+def _dict_from_mark(m: _Machine, _arg: Any) -> None:
+    items = m.pop_mark()
+    _pairs(m, items, "DICT")
+    out = {items[i]: items[i + 1] for i in range(0, len(items), 2)}
+    m.stack.append(m.made(out, items, _CONTAINER + _ENTRY * (len(items) // 2)))
 
 
 def _additems(m: _Machine, _arg: Any) -> None:
@@ -557,17 +543,21 @@ def _additems(m: _Machine, _arg: Any) -> None:
     target = m.top()
     if not isinstance(target, set):
         raise PickleDataError("ADDITEMS on something that is not a set")
+    m.check_keys(items)
+    m.grow(target, items, _ENTRY * len(items))
     target.update(items)
 
 
-def _dict_from_mark(m: _Machine, _arg: Any) -> None:
-    items = m.pop_mark()
-    if len(items) % 2:
-        raise PickleDataError("DICT with an odd number of items")
-    m.stack.append({items[i]: items[i + 1] for i in range(0, len(items), 2)})
+def _frozenset(m: _Machine, _arg: Any) -> None:
+    items = m.pop_mark()  # first: it swaps m.stack
+    m.check_keys(items)
+    m.stack.append(m.made(frozenset(items), items, _CONTAINER + _ENTRY * len(items)))
 
 
 def _mark(m: _Machine, _arg: Any) -> None:
+    if len(m.marks) >= _MAX_MARKS:
+        raise PickleDataError(f"pickle opens more than {_MAX_MARKS} marks at once")
+    m.charge(56)
     m.marks.append(m.stack)
     m.stack = []
 
@@ -613,19 +603,21 @@ def _reduce(m: _Machine, _arg: Any) -> None:
 
 def _newobj(m: _Machine, _arg: Any) -> None:
     args, cls = m.pop(), m.pop()
-    m.stack.append(_new(cls, args, {}))
+    m.stack.append(_new(m, cls, args, {}))
 
 
 def _newobj_ex(m: _Machine, _arg: Any) -> None:
     kwargs, args, cls = m.pop(), m.pop(), m.pop()
-    m.stack.append(_new(cls, args, kwargs))
+    m.stack.append(_new(m, cls, args, kwargs))
 
 
-def _new(cls: Any, args: Any, kwargs: Any) -> Any:
-    if isinstance(cls, _Name) and (cls.module, cls.name) in RECORD_CLASSES:
+def _new(m: _Machine, cls: Any, args: Any, kwargs: Any) -> Any:
+    if isinstance(cls, Name) and (cls.module, cls.name) in RECORD_CLASSES:
         if args == () and kwargs == {}:
-            return _new_record((cls.module, cls.name))
-    return Foreign(f"an object of {_describe(cls)} made with {_describe(args)}")
+            return new_record(m, (cls.module, cls.name))
+    if isinstance(args, tuple):
+        m._take(args)
+    return m.foreign(f"an object of {_describe(cls)} made with {_describe(args)}", cls)
 
 
 def _build(m: _Machine, _arg: Any) -> None:
@@ -633,55 +625,45 @@ def _build(m: _Machine, _arg: Any) -> None:
     m.build(state)
 
 
-def _frozenset(m: _Machine, _arg: Any) -> None:
-    items = m.pop_mark()  # first: it swaps m.stack
-    m.stack.append(frozenset(items))
-
-
-def _list_from_mark(m: _Machine, _arg: Any) -> None:
-    items = m.pop_mark()  # first: it swaps m.stack
-    m.stack.append(list(items))
-
-
-def _tuple_from_mark(m: _Machine, _arg: Any) -> None:
-    items = m.pop_mark()  # first: it swaps m.stack
-    m.stack.append(tuple(items))
-
-
 def _ascii(m: _Machine, arg: Any) -> None:
     # Python 2 str: read as ASCII text, as pickle.loads does by default
     raw = arg if isinstance(arg, bytes) else str(arg).encode("latin-1")
-    m.stack.append(raw.decode("ascii"))
+    _scalar_value(m, raw.decode("ascii"))
 
 
 def _bytes(m: _Machine, arg: Any) -> None:
-    m.stack.append(bytes(arg))
+    _scalar_value(m, bytes(arg))
 
 
 def _nothing(m: _Machine, _arg: Any) -> None:
     return None
 
 
+def _stop(m: _Machine, _arg: Any) -> None:
+    return None
+
+
 _OPS: dict[str, Any] = {
     "PROTO": _nothing,
     "FRAME": _nothing,
-    "STOP": _nothing,
+    "STOP": _stop,
     "MARK": _mark,
     "POP": _pop,
     "POP_MARK": _pop_mark,
     "DUP": _dup,
-    "NONE": lambda m, a: _append(m, None),
-    "NEWTRUE": lambda m, a: _append(m, True),
-    "NEWFALSE": lambda m, a: _append(m, False),
-    "INT": _text_int,
-    "BININT": _append,
-    "BININT1": _append,
-    "BININT2": _append,
-    "LONG": _append,
-    "LONG1": _append,
-    "LONG4": _append,
-    "FLOAT": _append,
-    "BINFLOAT": _append,
+    "NONE": lambda m, a: _scalar_value(m, None),
+    "NEWTRUE": lambda m, a: _scalar_value(m, True),
+    "NEWFALSE": lambda m, a: _scalar_value(m, False),
+    # protocol 0 writes True/False as the ints "01"/"00"; genops gives bools then
+    "INT": _scalar_value,
+    "BININT": _scalar_value,
+    "BININT1": _scalar_value,
+    "BININT2": _scalar_value,
+    "LONG": _scalar_value,
+    "LONG1": _scalar_value,
+    "LONG4": _scalar_value,
+    "FLOAT": _scalar_value,
+    "BINFLOAT": _scalar_value,
     "STRING": _ascii,
     "BINSTRING": _ascii,
     "SHORT_BINSTRING": _ascii,
@@ -689,24 +671,24 @@ _OPS: dict[str, Any] = {
     "SHORT_BINBYTES": _bytes,
     "BINBYTES8": _bytes,
     "BYTEARRAY8": _bytes,
-    "UNICODE": _append,
-    "BINUNICODE": _append,
-    "SHORT_BINUNICODE": _append,
-    "BINUNICODE8": _append,
+    "UNICODE": _scalar_value,
+    "BINUNICODE": _scalar_value,
+    "SHORT_BINUNICODE": _scalar_value,
+    "BINUNICODE8": _scalar_value,
     "EMPTY_TUPLE": _tuple(0),
     "TUPLE1": _tuple(1),
     "TUPLE2": _tuple(2),
     "TUPLE3": _tuple(3),
     "TUPLE": _tuple_from_mark,
-    "EMPTY_LIST": lambda m, a: _append(m, []),
+    "EMPTY_LIST": _empty(list, 56),
     "LIST": _list_from_mark,
     "APPEND": _append_one,
     "APPENDS": _appends,
-    "EMPTY_DICT": lambda m, a: _append(m, {}),
+    "EMPTY_DICT": _empty(dict, _CONTAINER),
     "DICT": _dict_from_mark,
     "SETITEM": _setitem,
     "SETITEMS": _setitems,
-    "EMPTY_SET": lambda m, a: _append(m, set()),
+    "EMPTY_SET": _empty(set, _CONTAINER),
     "ADDITEMS": _additems,
     "FROZENSET": _frozenset,
     "GET": _get,

@@ -86,6 +86,16 @@ _KNOWN_ITEMS = {
     "_original_meta",
 }
 _SUB_CLASSES = ("ReplayBuffer", "PrioritizedReplayBuffer", "HERReplayBuffer")
+# How torch pickles a tensor (its storage inside): a call of one of these.
+_TENSOR_REBUILDS = frozenset(
+    {
+        "torch._utils._rebuild_tensor_v2",
+        "torch._utils._rebuild_tensor_v3",
+        "torch._utils._rebuild_parameter",
+        "torch._tensor._rebuild_from_type_v2",
+    }
+)
+_PART_BYTES = 16  # the least a plain part takes, in memory or as JSON text
 _DROPPED: Any = object()
 
 
@@ -232,12 +242,13 @@ class _Reader:
             raise BufferFileError(f"'{key}' should hold a pickle as bytes, not {entry.dtype}")
         if dict(entry.attrs).get(_DATA_TYPE) in _ARRAY_TYPES:
             raise BufferFileError(f"'{key}' should hold a pickle, but is marked as an array")
-        self._claim(8 * entry.size)  # what the decoded values may take, about
-        raw = np.asarray(self.f[key][()]).tobytes()
+        raw = np.asarray(self.f[key][()]).tobytes()  # its bytes were claimed with the file's
         try:
-            return safe_pickle.decode(raw)
+            value, nbytes = safe_pickle.decode_sized(raw, max(0, self.budget - self.spent))
         except safe_pickle.PickleDataError as exc:
-            raise BufferFileError(f"'{key}' holds a damaged pickle: {exc}") from None
+            raise BufferFileError(f"'{key}' holds a damaged or hostile pickle: {exc}") from None
+        self._claim(nbytes)
+        return value
 
     def _checked(self, key: str, value: Any, path: str = "") -> Any:
         """``value`` (part of key ``key`` at ``path``), or _DROPPED/raise if it holds Foreign."""
@@ -308,9 +319,11 @@ class _Reader:
                 raise BufferFileError(f"'buffers[{j}]' is a {sub.cls}, expected a {expected}")
             fields = dict(sub.state)
             fields.pop("compute_reward_fn", None)  # code: load_hdf5 takes it instead
-            for name in ("_meta", "_random_state"):  # data copies / generators: droppable
-                if name in fields and self._checked(where + name, fields[name]) is _DROPPED:
-                    fields[name] = _DROPPED
+            if "_meta" in fields:  # a copy of the data, never read
+                fields["_meta"] = self._data_copy(where + "_meta", fields["_meta"])
+            if "_random_state" in fields:  # droppable: the lane's generator starts from a seed
+                if self._checked(where + "_random_state", fields["_random_state"]) is _DROPPED:
+                    fields["_random_state"] = _DROPPED
             self._checked_fatal(where, fields)
             capacity = self._count(fields, "maxsize", where + "maxsize")
             lanes.append(self._lane(fields, capacity, where))
@@ -326,6 +339,19 @@ class _Reader:
         if self._count({"n": declared}, "n", "@buffer_num") != len(caps):
             raise BufferFileError(f"'@buffer_num' does not match the {len(caps)} sub-buffers")
         return lanes, states
+
+    def _data_copy(self, key: str, value: Any) -> Any:
+        """A sub-buffer's copy of the data (never read): _DROPPED, unless it holds values
+        outside the allow-list other than tensors (which refuses or drops as for any key).
+
+        Tianshou pickles a sub-buffer whole, so columns of torch tensors (an RNN
+        policy's hidden states) come as calls of torch's rebuild functions: never
+        rebuilt, and not needed, since the columns are read from ``_meta``.
+        """
+        for path, item in safe_pickle.foreign_parts(value):
+            if not (item.call and item.name in _TENSOR_REBUILDS):
+                return self._foreign(key + path, f"{item.what} (outside replaybuf's allow-list)")
+        return _DROPPED
 
     def _checked_fatal(self, where: str, fields: Mapping[str, Any]) -> None:
         found = safe_pickle.first_foreign({k: v for k, v in fields.items() if v is not _DROPPED})
@@ -418,10 +444,17 @@ class _Reader:
         if not isinstance(value, np.ndarray) or value.ndim == 0 or value.shape[0] != rows:
             raise BufferFileError(f"column '{key}' should be an array of {rows} rows")
         if value.dtype.hasobject:
+            check = plain.PlainCheck()  # parts shared by rows are checked once
+            limit = max(0, self.budget - self.spent) // _PART_BYTES
             for item in value.reshape(-1):
-                bad = plain.first_unplain(item)
+                bad = check.first_unplain(item)
                 if bad is not plain.PLAIN:
                     return self._foreign(key, f"an object of type {type(bad).__name__}")
+                if check.parts > limit:  # what copies, comparisons and saves go through
+                    raise BufferFileError(
+                        f"column '{key}' holds values that expand to more than {limit} parts "
+                        "(parts they share counted where they occur), more than memory allows"
+                    )
         elif value.dtype.kind not in "biufcSU":
             return self._foreign(key, f"a column of dtype {value.dtype}")
         return np.array(value)  # writable, native
