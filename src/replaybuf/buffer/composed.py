@@ -1039,7 +1039,9 @@ class ComposedReplayBuffer:
         (buffers hold numpy arrays). A hindsight buffer's reward function is
         code, so the file does not hold it: pass it as ``compute_reward_fn``.
         ``max_bytes`` bounds the memory the file's columns may claim (default:
-        this machine's physical memory), checked before anything is read.
+        what this process can allocate: the least of its address-space limit,
+        its cgroup's memory limit and the available memory), checked before
+        anything is read; data a file declares but does not hold is damage.
 
         A file written by Tianshou 2.0.1's ``save_hdf5`` is recognised by its
         layout and read without running any of its pickles (README, "Migrating

@@ -353,10 +353,20 @@ class ColumnStorage:
         Only the rows ``ranges`` (``[start, stop)`` pairs; default: all) are
         copied, the others are zero (the rows of slots that hold nothing).
         Leaves are arrays, or column sources with ``read_into(out, ranges)``
-        (a file's columns), read straight into the new column. The copies are
-        allocated through the backing; the old columns are released.
+        (a file's columns), read straight into the new column; a source with
+        ``check_rows(ranges)`` is asked, for every column before any is
+        allocated, whether it holds those rows (it raises if not). The copies are
+        allocated through the backing; the old columns are released. Memory
+        that cannot be had is a MemoryError naming the column and its size.
         """
         rows = [(0, self.capacity)] if ranges is None else [(a, b) for a, b in ranges if b > a]
+        nodes: list[Any] = [tree]
+        while nodes:
+            for value in nodes.pop().values():
+                if isinstance(value, Mapping):
+                    nodes.append(value)
+                elif (check := getattr(value, "check_rows", None)) is not None:
+                    check(rows)
         for path, _ in list(self.leaves()):
             self.backing.release("columns/" + path)
         self.tree = self._copy_node(tree, "", rows)
@@ -372,12 +382,20 @@ class ColumnStorage:
             if isinstance(value, Mapping):
                 out[key] = self._copy_node(value, path + "/", rows)
                 continue
-            arr = self.backing.allocate("columns/" + path, tuple(value.shape), value.dtype)
-            if isinstance(value, np.ndarray):
-                for lo, hi in rows:
-                    arr[lo:hi] = value[lo:hi]
-            else:
-                value.read_into(arr, rows)
+            shape, dtype = tuple(value.shape), np.dtype(value.dtype)
+            try:
+                arr = self.backing.allocate("columns/" + path, shape, dtype)
+                if isinstance(value, np.ndarray):
+                    for lo, hi in rows:
+                        arr[lo:hi] = value[lo:hi]
+                else:
+                    value.read_into(arr, rows)
+            except MemoryError as exc:
+                nbytes = math.prod(shape) * dtype.itemsize
+                raise MemoryError(
+                    f"key '{path}': cannot allocate and fill its column (shape {shape}, "
+                    f"dtype {dtype}, {nbytes} bytes): {exc or 'out of memory'}"
+                ) from None
             out[key] = arr
         return out
 

@@ -38,8 +38,9 @@ by their layout and read by :mod:`replaybuf.io.tianshou_files`.
 Loading runs no code from the file and never half-loads: the path must be a
 regular file; the header's checksum must hold; the whole structure is
 inventoried and checked (links, external or virtual storage, dtypes,
-attributes, declared sizes against the lanes and the machine's memory) before
-any data is read; data is read straight into the
+attributes, declared sizes against the lanes and the memory this process can
+allocate, declared rows that are not stored in the file) before any data is
+read or allocated; data is read straight into the
 new buffer, which is returned only once every part and their consistency were
 checked. Anything wrong is a :class:`BufferFileError` naming what.
 """
@@ -59,7 +60,16 @@ from replaybuf.errors import BufferFileError, BufferFileNotFoundError
 from replaybuf.io import plain, tianshou_files
 from replaybuf.io.atomic import replace_atomically
 from replaybuf.io.registry import buffer_class
-from replaybuf.io.safety import SEAL_BYTES, Entry, check_seal, inventory, plain_attr, seal
+from replaybuf.io.safety import (
+    SEAL_BYTES,
+    Entry,
+    check_seal,
+    check_stored,
+    inventory,
+    memory_budget,
+    plain_attr,
+    seal,
+)
 
 if TYPE_CHECKING:
     from replaybuf.buffer.composed import ComposedReplayBuffer
@@ -295,8 +305,9 @@ def load(
     (:mod:`replaybuf.io.tianshou_files`); raise :class:`BufferFileError` for anything else.
 
     ``max_bytes`` bounds the memory the file's columns may claim (default:
-    this machine's physical memory). ``drop_unknown`` (Tianshou's files only)
-    drops the keys that hold values outside the allow-list instead of refusing.
+    what this process can allocate, :func:`replaybuf.io.safety.memory_budget`).
+    ``drop_unknown`` (Tianshou's files only) drops the keys that hold values
+    outside the allow-list instead of refusing.
     """
     target = os.fspath(path)
     _check_regular(target)
@@ -311,7 +322,7 @@ def load(
     with f:
         try:
             if not sealed and tianshou_files.looks_like_tianshou(f):
-                budget = _memory_limit() if max_bytes is None else max_bytes
+                budget = memory_budget() if max_bytes is None else max_bytes
                 file_cls, config, state = tianshou_files.read(
                     cls, f, compute_reward_fn, budget, drop_unknown
                 )
@@ -323,11 +334,20 @@ def load(
             raise BufferFileError(f"{target}: {exc}") from None
         except (KeyError, OSError, ValueError, TypeError, RuntimeError, AttributeError) as exc:
             raise BufferFileError(f"{target} is damaged or incomplete: {exc}") from None
+        except MemoryError as exc:
+            raise BufferFileError(
+                f"{target} needs more memory than this process has: {exc or 'out of memory'}"
+            ) from None
         try:
             # Columns are still sources: they are read into the new buffer here.
             return file_cls.from_state(config, state)
         except BufferFileError as exc:
             raise BufferFileError(f"{target}: {exc}") from None
+        except MemoryError as exc:  # the storage names the column and its bytes
+            raise BufferFileError(
+                f"{target} needs more memory than this process has: {exc} "
+                "(max_bytes= bounds what a file may claim)"
+            ) from None
         except OSError as exc:
             raise BufferFileError(f"{target} is damaged or incomplete: {exc}") from None
         except (ValueError, TypeError, KeyError) as exc:
@@ -344,13 +364,6 @@ def _check_regular(target: str) -> None:
         raise BufferFileError(f"{target} cannot be read ({exc})") from None
     if not stat.S_ISREG(info.st_mode):
         raise BufferFileError(f"{target} is not a regular file")
-
-
-def _memory_limit() -> int:
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return 2**40
 
 
 def _read(
@@ -413,7 +426,7 @@ def _read(
     else:
         config = BufferConfig.from_attrs(capacities.tolist(), attrs, code)
         state["sampler"] = reader.part("sampler", "biuf", lanes_limit)
-    budget = _memory_limit() if max_bytes is None else max_bytes
+    budget = memory_budget() if max_bytes is None else max_bytes
     state["data"] = reader.columns(maxsize, budget)
     return file_cls, config, state
 
@@ -528,6 +541,12 @@ class _ColumnSource:
             self.dtype = np.dtype(entry.dtype)
         if nones is not None and (nones.shape != entry.shape or nones.dtype != "|b1"):
             raise BufferFileError(f"'nones/{key}' does not fit column '{key}'")
+
+    def check_rows(self, ranges: list[tuple[int, int]]) -> None:
+        """Refuse the column if the rows ``ranges`` were declared but never written."""
+        check_stored(self.f["data/" + self.key], f"data/{self.key}", ranges)
+        if self.nones is not None:
+            check_stored(self.f["nones/" + self.key], f"nones/{self.key}", ranges)
 
     def read_into(self, out: np.ndarray, ranges: list[tuple[int, int]]) -> None:
         """Fill the rows ``ranges`` of ``out`` from the file."""

@@ -12,6 +12,11 @@ before anything is allocated.
 a header with the length and CRC-32 of the rest of the file; :func:`check_seal`
 verifies it before HDF5 opens the file, so a changed byte is detected before
 libhdf5 parses structures it could hang or crash on.
+
+:func:`check_stored` refuses a dataset whose rows to be read were declared
+but never written (a small file can declare gigabytes it does not hold; HDF5
+would hand out its fill value for them), and :func:`memory_budget` says how
+much memory this process can take for a file's data.
 """
 
 from __future__ import annotations
@@ -28,7 +33,16 @@ import numpy as np
 
 from replaybuf.errors import BufferFileError
 
-__all__ = ["SEAL_BYTES", "Entry", "check_seal", "inventory", "plain_attr", "seal"]
+__all__ = [
+    "SEAL_BYTES",
+    "Entry",
+    "check_seal",
+    "check_stored",
+    "inventory",
+    "memory_budget",
+    "plain_attr",
+    "seal",
+]
 
 SEAL_BYTES = 512  # the HDF5 user block that holds the header
 _MAGIC = b"REPLAYBUF "
@@ -169,3 +183,156 @@ def check_seal(path: str) -> bool:
     if actual_crc != crc:
         raise BufferFileError("does not match its checksum: it was changed or damaged")
     return True
+
+
+# -- declared data that is not in the file -----------------------------------------------------
+
+
+def check_stored(ds: h5py.Dataset, path: str, ranges: list[tuple[int, int]]) -> None:
+    """Refuse ``ds`` unless its rows ``ranges`` (``[lo, hi)`` of the first axis) are stored.
+
+    Contiguous data is stored whole or not at all; chunked data chunk by chunk,
+    and every chunk that holds a row to be read must be there. Counted from the
+    chunk index only: nothing of the data is read or allocated.
+    """
+    rows = _merged([(lo, hi) for lo, hi in ranges if hi > lo])
+    if not rows or ds.size == 0:
+        return
+    plist = ds.id.get_create_plist()
+    layout = plist.get_layout()
+    if layout == h5py.h5d.COMPACT:
+        return  # kept in the object's header, always there
+    if layout == h5py.h5d.CONTIGUOUS:
+        if ds.id.get_storage_size() == 0:
+            raise BufferFileError(
+                f"'{path}' declares {_declared(ds)} that the file does not hold (never written)"
+            )
+        return
+    if layout != h5py.h5d.CHUNKED:
+        raise BufferFileError(f"'{path}' has an unknown storage layout")
+    chunks = ds.chunks
+    per_row = math.prod(-(-n // c) for n, c in zip(ds.shape[1:], chunks[1:], strict=True))
+    need = [(lo // chunks[0], (hi - 1) // chunks[0] + 1) for lo, hi in rows]
+    need = _merged(need)
+    wanted = sum(hi - lo for lo, hi in need) * per_row
+    have = ds.id.get_num_chunks()
+    if have < wanted:
+        raise BufferFileError(
+            f"'{path}' declares {_declared(ds)}, of which the rows to be read need {wanted} "
+            f"chunks; the file holds {have} (the others were never written)"
+        )
+    counts: dict[int, int] = {}
+
+    def count(info: Any) -> None:
+        if info.size:
+            k = info.chunk_offset[0] // chunks[0]
+            counts[k] = counts.get(k, 0) + 1
+
+    ds.id.chunk_iter(count)
+    for lo, hi in need:
+        for k in range(lo, hi):  # at most `have` of them, as checked above
+            if counts.get(k, 0) < per_row:
+                first = k * chunks[0]
+                raise BufferFileError(
+                    f"'{path}' declares rows {first} to {min(first + chunks[0], ds.shape[0]) - 1} "
+                    "that the file does not hold (never written)"
+                )
+
+
+def _merged(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    out: list[tuple[int, int]] = []
+    for lo, hi in sorted(ranges):
+        if out and lo <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], hi))
+        else:
+            out.append((lo, hi))
+    return out
+
+
+def _declared(ds: h5py.Dataset) -> str:
+    return f"{ds.shape} values ({ds.size * ds.dtype.itemsize} bytes)"
+
+
+# -- how much memory this process can take -------------------------------------------------------
+
+_UNLIMITED = 1 << 60
+
+
+def memory_budget() -> int:
+    """Bytes this process can still allocate, about: the least of what its address-space
+    limit leaves (``RLIMIT_AS`` less what it maps), what its cgroup's memory limit
+    leaves, and the available memory (``MemAvailable``); the physical memory where
+    none of these can be read."""
+    limits = [_rlimit_left(), _cgroup_left(), _meminfo_available()]
+    known = [n for n in limits if n is not None]
+    if not known:
+        try:
+            return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+        except (ValueError, OSError, AttributeError):
+            return 1 << 40
+    return max(0, min(known))
+
+
+def _read_int(path: str) -> int | None:
+    try:
+        with open(path, encoding="ascii") as fh:
+            text = fh.read().strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    if text == "max":
+        return _UNLIMITED
+    try:
+        return int(text)
+    except ValueError:
+        return None
+
+
+def _rlimit_left() -> int | None:
+    try:
+        import resource
+    except ImportError:  # Windows
+        return None
+    soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    if soft == resource.RLIM_INFINITY or soft >= _UNLIMITED:
+        return None
+    return soft - _status_kib("VmSize") * 1024
+
+
+def _status_kib(field: str) -> int:
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
+def _cgroup_left() -> int | None:
+    pairs = [
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),  # v2
+        (
+            "/sys/fs/cgroup/memory/memory.limit_in_bytes",  # v1
+            "/sys/fs/cgroup/memory/memory.usage_in_bytes",
+        ),
+    ]
+    for limit_path, usage_path in pairs:
+        limit = _read_int(limit_path)
+        if limit is None:
+            continue
+        if limit >= _UNLIMITED:
+            return None
+        return limit - (_read_int(usage_path) or 0)
+    return None
+
+
+def _meminfo_available() -> int | None:
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None

@@ -22,8 +22,9 @@ never read: pass ``compute_reward_fn`` to ``load_hdf5``.
 
 Checked as for replaybuf's own files (:func:`replaybuf.io.safety.inventory`):
 a regular file, hard links only, no external or virtual storage, plain dtypes
-and attributes, declared sizes within ``max_bytes``; then every part's shape,
-type and consistency. There is no checksum to verify.
+and attributes, declared sizes within ``max_bytes``, the rows and pickles to be
+read stored in the file (:func:`replaybuf.io.safety.check_stored`); then every
+part's shape, type and consistency. There is no checksum to verify.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import numpy as np
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.errors import BufferFileError
 from replaybuf.io import plain, safe_pickle
-from replaybuf.io.safety import Entry, inventory
+from replaybuf.io.safety import Entry, check_stored, inventory
 
 if TYPE_CHECKING:
     from replaybuf.buffer.composed import ComposedReplayBuffer
@@ -242,7 +243,13 @@ class _Reader:
             raise BufferFileError(f"'{key}' should hold a pickle as bytes, not {entry.dtype}")
         if dict(entry.attrs).get(_DATA_TYPE) in _ARRAY_TYPES:
             raise BufferFileError(f"'{key}' should hold a pickle, but is marked as an array")
-        raw = np.asarray(self.f[key][()]).tobytes()  # its bytes were claimed with the file's
+        check_stored(self.f[key], key, [(0, entry.size)])
+        try:
+            raw = np.asarray(self.f[key][()]).tobytes()  # its bytes were claimed with the file's
+        except MemoryError:
+            raise BufferFileError(
+                f"'{key}': its pickle of {entry.size} bytes does not fit in memory"
+            ) from None
         try:
             value, nbytes = safe_pickle.decode_sized(raw, max(0, self.budget - self.spent))
         except safe_pickle.PickleDataError as exc:
@@ -433,8 +440,9 @@ class _Reader:
             if len(entry.shape) == 0 or entry.shape[0] != rows:
                 raise BufferFileError(f"column '{key}' has {entry.shape[:1]} rows, not {rows}")
             if key == "_meta/rew" and np.dtype(entry.dtype).kind in "biu":
-                # replaybuf keeps rewards as floats
-                return np.asarray(self.f[key][()], dtype=np.float64)
+                # replaybuf keeps rewards as floats (HDF5 converts them as it reads)
+                self._claim(entry.size * 8)
+                return _Source(self.f[key], entry, np.dtype(np.float64))
             return _Source(self.f[key], entry)
         if kind != "pickled_ndarray":
             return self._foreign(key, f"a pickled {kind}, not a column")
@@ -548,8 +556,14 @@ class _Reader:
 class _Source:
     """A numeric column of the file, read (stored rows only) into the buffer's array."""
 
-    def __init__(self, ds: h5py.Dataset, entry: Entry) -> None:
-        self.ds, self.shape, self.dtype = ds, entry.shape, np.dtype(entry.dtype)
+    def __init__(self, ds: h5py.Dataset, entry: Entry, dtype: np.dtype[Any] | None = None) -> None:
+        self.ds, self.shape = ds, entry.shape
+        self.dtype = np.dtype(entry.dtype) if dtype is None else dtype
+        self.path = entry.path.lstrip("/")
+
+    def check_rows(self, ranges: list[tuple[int, int]]) -> None:
+        """Refuse the column if the rows ``ranges`` were declared but never written."""
+        check_stored(self.ds, self.path, ranges)
 
     def read_into(self, out: np.ndarray, ranges: list[tuple[int, int]]) -> None:
         for lo, hi in ranges:
