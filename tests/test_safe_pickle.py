@@ -246,8 +246,8 @@ def test_zero_itemsize_arrays_take_memory_all_the_same(spec: str) -> None:
 
 def test_memory_is_bounded_before_values_are_made() -> None:
     many = pickle.dumps([[] for _ in range(100_000)])  # 56 bytes each from 2 of the pickle
-    value, nbytes = decode_sized(many)
-    assert len(value) == 100_000 and nbytes > 100_000 * 56
+    value, nbytes, inert = decode_sized(many)
+    assert len(value) == 100_000 and nbytes > 100_000 * 56 and inert
     with pytest.raises(PickleDataError, match="more than 1000000 bytes of memory"):
         decode(many, max_bytes=1_000_000)
     with pytest.raises(PickleDataError, match="bytes of memory"):
@@ -329,3 +329,22 @@ def test_foreign_calls_say_what_they_call() -> None:
     tensor = decode(pickle.dumps(torch.zeros(2, 3)))
     assert isinstance(tensor, Foreign) and tensor.call
     assert tensor.name == "torch._utils._rebuild_tensor_v2"
+
+
+def test_inert_means_no_foreign_part_anywhere() -> None:
+    # decode_sized says when a value cannot hold a Foreign part, so that callers need not
+    # walk it; allowed globals placed in a value as data count as Foreign parts
+    rs = np.random.RandomState(3)
+    inert = [*VALUES, *ARRAYS, rs, {"a": [rs, np.arange(3)]}, np.float32(1.5), (1, (2, ()))]
+    hostile = [
+        np.ndarray, [np.dtype], ((np.ndarray,),), {"a": (1, (np.ndarray,))}, [((np.dtype,),)],
+        _Reduce(os.getcwd), [1, {"x": _Reduce(os.getcwd)}], np.array([np.ndarray], dtype=object),
+        _Reduce(np.dtype, "M8[ns]"),
+    ]  # fmt: skip
+    for protocol in PROTOCOLS:
+        for value in inert:
+            got = decode_sized(pickle.dumps(value, protocol=protocol))
+            assert got.inert and first_foreign(got.value) is None, value
+        for value in hostile:
+            got = decode_sized(pickle.dumps(value, protocol=protocol))
+            assert not got.inert and first_foreign(got.value) is not None, value

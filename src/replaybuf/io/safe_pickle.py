@@ -42,10 +42,11 @@ Decoding takes time linear in the pickle's length.
 
 from __future__ import annotations
 
+import gc
 import pickletools
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -72,6 +73,7 @@ __all__ = [
     "MAX_DEPTH",
     "RANDOM_STATE",
     "RECORD_CLASSES",
+    "Decoded",
     "Foreign",
     "PickleDataError",
     "Record",
@@ -126,14 +128,25 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
     >>> decode(pickle.dumps(Evil()))
     Foreign(what="a call of posix.system with ('echo pwned',)")
     """
-    return decode_sized(data, max_bytes)[0]
+    return decode_sized(data, max_bytes).value
 
 
-def decode_sized(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> tuple[Any, int]:
-    """:func:`decode` and the bytes of memory the value was estimated to take."""
+class Decoded(NamedTuple):
+    """What :func:`decode_sized` returns."""
+
+    value: Any
+    nbytes: int  # the memory the value was estimated to take
+    inert: bool  # True: the value holds no Foreign part (first_foreign would find none)
+
+
+def decode_sized(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Decoded:
+    """:func:`decode`, with the memory the value takes and whether it may hold Foreign parts."""
+    collecting = gc.isenabled()
+    gc.disable()  # what the machine builds holds no cycles (refused): nothing to collect
     try:
         machine = _Machine(bytes(data), max_bytes)
-        return machine.run(), machine.spent
+        value = machine.run()
+        return Decoded(value, machine.spent, not machine.suspect)
     except PickleDataError:
         raise
     except (ValueError, TypeError, KeyError, IndexError, OverflowError) as exc:
@@ -142,6 +155,9 @@ def decode_sized(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> tuple[Any, 
         raise PickleDataError("the pickle's values do not fit in this process's memory") from None
     except RecursionError:  # not expected: depths are bounded well below the limit
         raise PickleDataError("malformed pickle (nested too deeply)") from None
+    finally:
+        if collecting:
+            gc.enable()
 
 
 def first_foreign(value: Any) -> tuple[str, Foreign] | None:
@@ -162,61 +178,63 @@ def first_foreign(value: Any) -> tuple[str, Foreign] | None:
 
 def foreign_parts(value: Any) -> Iterator[tuple[str, Foreign]]:
     """Every :class:`Foreign` inside ``value`` with its path, depth first (see
-    :func:`first_foreign`); a bare reference to an allowed global counts as one."""
-    for path, item in _walk(value):
+    :func:`first_foreign`); a bare reference to an allowed global counts as one.
+
+    Walked with a stack of iterators, one per open container, so memory grows
+    with the depth only; a shared container is entered once, and a path is
+    written out only for what is found (a path per part would take time
+    quadratic in the depth).
+    """
+    seen: set[int] = set()
+    labels: list[Any] = []  # the labels of the path to ``item``
+    open_parts: list[Iterator[tuple[Any, Any]]] = []
+    item = value
+    while True:
         if isinstance(item, Foreign):
-            yield path(), item
+            yield _path(labels), item
         elif isinstance(item, Name):  # a bare reference to an allowed global, as data
             what = f"{item.module}.{item.name}"
-            yield path(), Foreign(what, what)
+            yield _path(labels), Foreign(what, what)
+        elif id(item) not in seen:
+            children = _children(item)
+            if children is not None:
+                seen.add(id(item))
+                open_parts.append(children)
+                labels.append(None)
+        while open_parts:  # on to the next part: a child, or a sibling of an ancestor
+            step = next(open_parts[-1], None)
+            if step is None:
+                open_parts.pop()
+                labels.pop()
+                continue
+            labels[-1], item = step
+            break
+        else:
+            return
 
 
-def _children(item: Any) -> list[tuple[Any, Any]] | None:
+def _children(item: Any) -> Iterator[tuple[Any, Any]] | None:
     """``(label, child)`` of a container, None for anything else."""
     if isinstance(item, list | tuple | set | frozenset):
-        return list(enumerate(item))
+        return enumerate(item)
     if isinstance(item, dict):
-        return [(("key", k), v) for k, v in item.items()]
+        return ((("key", k), v) for k, v in item.items())
     if isinstance(item, Record):
-        return [(("key", k), v) for k, v in item.state.items()]
+        return ((("key", k), v) for k, v in item.state.items())
     if isinstance(item, np.ndarray) and item.dtype.hasobject:
-        return list(enumerate(item.reshape(-1)))
+        return enumerate(item.reshape(-1))
     return None
 
 
-def _walk(value: Any) -> Iterator[tuple[Any, Any]]:
-    """``(path, part)`` of every part of ``value``, depth first, shared parts entered once.
-
-    ``path`` is a function that builds the part's path (only when asked: paths of
-    every part would take time quadratic in the depth).
-    """
-    seen: set[int] = set()
-    links: list[tuple[int, Any]] = [(-1, None)]  # per node: (its parent's node, its label)
-    todo: list[tuple[int, Any]] = [(0, value)]
-    while todo:
-        node, item = todo.pop()
-        yield (lambda node=node: _path(links, node)), item
-        if id(item) in seen:
-            continue
-        children = _children(item)
-        if children is None:
-            continue
-        seen.add(id(item))
-        for label, child in reversed(children):
-            links.append((node, label))
-            todo.append((len(links) - 1, child))
-
-
-def _path(links: list[tuple[int, Any]], node: int) -> str:
+def _path(labels: list[Any]) -> str:
     parts = []
-    while node > 0:
-        node, label = links[node]
+    for label in labels:
         if isinstance(label, tuple):
             text = str(label[1]) if isinstance(label[1], str | int) else type(label[1]).__name__
             parts.append("." + (text if len(text) <= 40 else text[:37] + "..."))
         else:
             parts.append(f"[{label}]")
-    return "".join(reversed(parts))
+    return "".join(parts)
 
 
 def _describe(value: Any) -> str:
@@ -260,6 +278,11 @@ class _Machine:
         self.depths: dict[int, int] = {}
         self.sealed: set[int] = set()
         self.keep: list[Any] = []  # every registered container, so that ids stay theirs
+        # Whether the value may hold a Foreign part: set when one is made, or when an
+        # allowed global (a Name) is placed in a value as data (tuples holding one, as
+        # call arguments do, are in ``name_tuples`` until placed themselves).
+        self.suspect = False
+        self.name_tuples: set[int] = set()
 
     def run(self) -> Any:
         if not self.data:
@@ -284,6 +307,8 @@ class _Machine:
         value = self.stack[0]
         if isinstance(value, Pending):
             raise PickleDataError(f"pickle leaves an unfinished {value.kind}")
+        if isinstance(value, Name) or id(value) in self.name_tuples:
+            self.suspect = True
         return value
 
     # -- budgets, depths, seals ---------------------------------------------------------------
@@ -299,7 +324,12 @@ class _Machine:
     def made(self, obj: Any, items: Any, nbytes: int) -> Any:
         """Register the new container ``obj`` holding ``items`` (``nbytes`` of memory)."""
         self.charge(nbytes)
-        depth = 1 + self._take(items)
+        if isinstance(obj, tuple):  # maybe a call's arguments: Names in it are not data yet
+            depth = 1 + self._take(items, as_data=False)
+            if any(isinstance(item, Name) or id(item) in self.name_tuples for item in items):
+                self.name_tuples.add(id(obj))
+        else:
+            depth = 1 + self._take(items)
         if depth > MAX_DEPTH:
             raise PickleDataError(f"pickle nests values more than {MAX_DEPTH} levels deep")
         self.depths[id(obj)] = depth
@@ -321,9 +351,10 @@ class _Machine:
                 raise PickleDataError(f"pickle nests values more than {MAX_DEPTH} levels deep")
             self.depths[key] = depth
 
-    def _take(self, items: Any, into: int = 0) -> int:
+    def _take(self, items: Any, into: int = 0, as_data: bool = True) -> int:
         """Seal the containers among ``items`` (placed inside another, the container of id
-        ``into`` if given); their greatest depth.
+        ``into`` if given; ``as_data``: in a value, not a call's arguments); their
+        greatest depth.
 
         A container placed in itself is the one cycle a seal cannot see coming: any
         other needs a container that is already inside another to change.
@@ -332,6 +363,8 @@ class _Machine:
         for item in items:
             if isinstance(item, Pending):
                 raise PickleDataError(f"pickle uses an unfinished {item.kind} inside a value")
+            if as_data and (isinstance(item, Name) or id(item) in self.name_tuples):
+                self.suspect = True
             depth = self.depths.get(id(item))
             if depth is not None:
                 if id(item) == into:
@@ -395,6 +428,7 @@ class _Machine:
         if (module, name) in RECORD_CLASSES or (module, name) in ALLOWED:
             self.stack.append(Name(module, name))
         else:
+            self.suspect = True
             self.stack.append(Foreign(f"{module}.{name}", f"{module}.{name}"))
 
     def call(self, func: Any, args: Any) -> Any:
@@ -403,7 +437,7 @@ class _Machine:
             raise PickleDataError(f"call of {_describe(func)} with arguments that are not a tuple")
         if isinstance(func, Pending):
             raise PickleDataError(f"pickle calls an unfinished {func.kind}")
-        self._take(args)  # the arguments are placed inside the call: they cannot change
+        self._take(args, as_data=False)  # placed inside the call: they cannot change
         if not isinstance(func, Name):
             return self.foreign(f"a call of {_describe(func)} with {_describe(args)}", func)
         out = call_allowed(self, (func.module, func.name), args)
@@ -414,6 +448,7 @@ class _Machine:
     def foreign(self, what: str, func: Any) -> Foreign:
         """An inert record of a call of ``func`` (nothing of it is kept but ``what``)."""
         self.charge(RECORD_BYTES + len(what))
+        self.suspect = True
         if isinstance(func, Name):
             return Foreign(what, f"{func.module}.{func.name}", True)
         if isinstance(func, Foreign) and not func.call:
@@ -427,13 +462,13 @@ class _Machine:
             set_record_state(obj, state)
             self.stack.append(obj)
         elif isinstance(obj, Pending):
-            self._take((state,))
+            self._take((state,), as_data=False)  # what the array takes of it is taken again
             done = finish(self, obj, state)
             for key in self.pending_keys.pop(id(obj), []):
                 self.memo[key] = done
             self.stack.append(done)
         elif isinstance(obj, Foreign):
-            self._take((state,))
+            self._take((state,), as_data=False)
             self.stack.append(obj)  # stays inert: its state is never applied
         else:
             raise PickleDataError(f"BUILD on a {type(obj).__name__}, which takes no state")
@@ -616,7 +651,7 @@ def _new(m: _Machine, cls: Any, args: Any, kwargs: Any) -> Any:
         if args == () and kwargs == {}:
             return new_record(m, (cls.module, cls.name))
     if isinstance(args, tuple):
-        m._take(args)
+        m._take(args, as_data=False)
     return m.foreign(f"an object of {_describe(cls)} made with {_describe(args)}", cls)
 
 

@@ -130,6 +130,7 @@ class _Reader:
         self.attrs: dict[str, Any] = dict(self.entries["/"].attrs)
         self.spent = 0
         self.dropped: list[str] = []
+        self.inert: set[str] = set()  # pickles whose values hold no Foreign part
 
     # -- the whole file -----------------------------------------------------------------------
 
@@ -251,19 +252,24 @@ class _Reader:
                 f"'{key}': its pickle of {entry.size} bytes does not fit in memory"
             ) from None
         try:
-            value, nbytes = safe_pickle.decode_sized(raw, max(0, self.budget - self.spent))
+            decoded = safe_pickle.decode_sized(raw, max(0, self.budget - self.spent))
         except safe_pickle.PickleDataError as exc:
             raise BufferFileError(f"'{key}' holds a damaged or hostile pickle: {exc}") from None
-        self._claim(nbytes)
-        return value
+        self._claim(decoded.nbytes)
+        if decoded.inert:
+            self.inert.add(key)
+        return decoded.value
 
-    def _checked(self, key: str, value: Any, path: str = "") -> Any:
-        """``value`` (part of key ``key`` at ``path``), or _DROPPED/raise if it holds Foreign."""
+    def _checked(self, key: str, value: Any, source: str = "") -> Any:
+        """``value`` (key ``key``, from the pickle ``source``, default ``key``), or
+        _DROPPED/raise if it holds Foreign."""
+        if (source or key) in self.inert:
+            return value  # nothing to look for (walking a large value takes time)
         found = safe_pickle.first_foreign(value)
         if found is None:
             return value
         where, item = found
-        return self._foreign(key + path + where, f"{item.what} (outside replaybuf's allow-list)")
+        return self._foreign(key + where, f"{item.what} (outside replaybuf's allow-list)")
 
     # -- lanes --------------------------------------------------------------------------------
 
@@ -329,7 +335,8 @@ class _Reader:
             if "_meta" in fields:  # a copy of the data, never read
                 fields["_meta"] = self._data_copy(where + "_meta", fields["_meta"])
             if "_random_state" in fields:  # droppable: the lane's generator starts from a seed
-                if self._checked(where + "_random_state", fields["_random_state"]) is _DROPPED:
+                rng = self._checked(where + "_random_state", fields["_random_state"], "buffers")
+                if rng is _DROPPED:
                     fields["_random_state"] = _DROPPED
             self._checked_fatal(where, fields)
             capacity = self._count(fields, "maxsize", where + "maxsize")
@@ -355,12 +362,16 @@ class _Reader:
         policy's hidden states) come as calls of torch's rebuild functions: never
         rebuilt, and not needed, since the columns are read from ``_meta``.
         """
+        if "buffers" in self.inert:
+            return _DROPPED
         for path, item in safe_pickle.foreign_parts(value):
             if not (item.call and item.name in _TENSOR_REBUILDS):
                 return self._foreign(key + path, f"{item.what} (outside replaybuf's allow-list)")
         return _DROPPED
 
     def _checked_fatal(self, where: str, fields: Mapping[str, Any]) -> None:
+        if "buffers" in self.inert:
+            return
         found = safe_pickle.first_foreign({k: v for k, v in fields.items() if v is not _DROPPED})
         if found is not None:
             path, item = found
