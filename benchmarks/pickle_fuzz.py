@@ -605,6 +605,14 @@ def depth_timings() -> list[str]:
     return lines
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository where it is inside it."""
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "--child":
@@ -626,7 +634,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in bad:
             print(f"  {r['outcome'].upper()}: case {r['index']} ({r['category']}): {r['detail']}")
         lines = [
-            f"Pickle fuzz of {args.src}: {args.cases} cases, seed {args.seed}, "
+            f"Pickle fuzz of {_shown(Path(args.src))}: {args.cases} cases, seed {args.seed}, "
             f"{MEMORY_CAP >> 30} GiB cap, "
             f"{CASE_SECONDS:.0f} s a case ({time.time() - started:.0f} s in all).",
             "",
