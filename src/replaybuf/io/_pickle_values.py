@@ -37,6 +37,7 @@ RECORD_CLASSES: dict[tuple[str, str], str] = {
 }
 RANDOM_STATE = "RandomState"
 BIT_GENERATOR = "MT19937"
+MAX_DEPTH = 100  # levels of nesting a value may have (see replaybuf.io.safe_pickle)
 
 NUMPY_CORE = ("numpy.core.multiarray", "numpy._core.multiarray")
 NUMPY_NUMERIC = ("numpy.core.numeric", "numpy._core.numeric")
@@ -288,3 +289,26 @@ def _frombuffer(m: _Machine, args: tuple[Any, ...]) -> Any:
     if len(args) != 4 or args[3] not in ("C", "F"):
         return REFUSED
     return _from_bytes(m, args[0], _checked_dtype(args[1]), _shape(args[2]), args[3])
+
+
+def describe(value: Any) -> str:
+    """A short description for messages: one level of a tuple, never a repr of arbitrary data."""
+    if isinstance(value, tuple):
+        inner = ", ".join(describe_flat(v) for v in value[:4])
+        return f"({inner}{', ...' if len(value) > 4 else ''}{',' if len(value) == 1 else ''})"
+    return describe_flat(value)
+
+
+def describe_flat(value: Any) -> str:
+    if isinstance(value, Name):
+        return f"{value.module}.{value.name}"
+    what = getattr(value, "what", None)  # a Foreign (defined in safe_pickle)
+    if isinstance(what, str):
+        return what if len(what) <= 200 else what[:197] + "..."
+    if isinstance(value, str | float | bool) or value is None:
+        text = repr(value)
+    elif isinstance(value, int):
+        text = repr(value) if value.bit_length() < 200 else "a large int"
+    else:
+        return type(value).__name__
+    return text if len(text) <= 60 else text[:57] + "..."
