@@ -8,13 +8,10 @@ script committed under ``tests/data/tianshou_2.0.1`` with its ``expected.json``
 
 from __future__ import annotations
 
-import hashlib
-import importlib.util
 import json
 import os
 import pickle
 import shutil
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +19,8 @@ import h5py
 import numpy as np
 import pytest
 
+from _limited import run_limited
+from _tianshou_files import describe, maker
 from replaybuf import (
     Batch,
     BufferFileError,
@@ -38,64 +37,15 @@ FACES = {
     "vector": "VectorReplayBuffer",
     "prioritized": "PrioritizedReplayBuffer",
     "prioritized_vector": "PrioritizedVectorReplayBuffer",
+    "prioritized_f32": "PrioritizedReplayBuffer",
     "cached": "CachedReplayBuffer",
     "her": "HERReplayBuffer",
     "her_vector": "HERVectorReplayBuffer",
 }
 
 
-def _maker() -> Any:
-    name = "make_tianshou_fixtures"
-    if name not in sys.modules:  # registered, so that the reference can pickle her_reward
-        spec = importlib.util.spec_from_file_location(name, DATA / f"{name}.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-maker = _maker()
-
-
 def _load(path: Path, cls: Any = ComposedReplayBuffer, **kwargs: Any) -> Any:
     return cls.load_hdf5(str(path), compute_reward_fn=maker.her_reward, **kwargs)
-
-
-def describe(buf: Any) -> dict[str, Any]:
-    """What a replaybuf buffer holds, in the form of the fixture script's ``describe``."""
-    state = buf.state_dict()
-    lanes, rng = state["lanes"], state["rng"]
-    out: dict[str, Any] = {
-        "len": len(buf),
-        "lanes": [
-            {
-                **{
-                    k: int(lanes[k][j])
-                    for k in ("capacity", "cursor", "lengths", "last", "ep_len", "ep_start")
-                },
-                "ep_return": float(lanes["ep_return"][j]),
-            }
-            for j in range(len(lanes["capacity"]))
-        ],
-        "data": maker.flat(state["data"], maker.stored_rows(lanes["capacity"], lanes["lengths"])),
-        "rng": [
-            [
-                hashlib.sha256(rng["keys"][g].astype("<u4").tobytes()).hexdigest(),
-                int(rng["pos"][g]),
-                int(rng["gauss"][g, 0]),
-                float(rng["gauss"][g, 1]),
-            ]
-            for g in range(len(rng["pos"]))
-        ],
-    }
-    if "priorities" in state["sampler"]:
-        sampler = state["sampler"]
-        out["sampler"] = {
-            "priorities": sampler["priorities"].tolist(),
-            **{k: float(sampler[k]) for k in ("beta", "max_prio", "min_prio")},
-        }
-    return out
 
 
 # -- files the reference writes in this run -----------------------------------------------------
@@ -152,8 +102,18 @@ def test_loaded_priorities_update_as_the_reference_does(
     index, td = np.array([0, 2, 9, 16]), np.array([9.0, 0.01, 3.0, 0.5])
     buf.update_weight(index, td)
     ref.update_weight(index, td)
-    assert describe(buf)["sampler"] == maker.describe(ref)["sampler"]
-    np.testing.assert_array_equal(buf.weight[index], ref.weight[index])
+    got, want = describe(buf)["sampler"], maker.describe(ref)["sampler"]
+    # (|td| + eps) ** alpha: replaybuf's compiled pow and NumPy's may differ in the last bit
+    assert_ulp_close(got.pop("priorities"), want.pop("priorities"))
+    assert got == want  # beta, max_prio and min_prio: maxima and minima of the same inputs
+    assert_ulp_close(buf.weight[index], ref.weight[index])
+
+
+def assert_ulp_close(got: Any, want: Any, ulps: int = 4) -> None:
+    """Equal up to ``ulps`` units in the last place (powers computed by different libraries)."""
+    got, want = np.asarray(got, dtype=np.float64), np.asarray(want, dtype=np.float64)
+    assert got.shape == want.shape
+    np.testing.assert_array_max_ulp(got, want, maxulp=ulps)
 
 
 def test_loaded_her_buffer_relabels_with_the_reward_function(
@@ -330,6 +290,65 @@ def test_hostile_parts_of_a_sub_buffer(reference: dict[str, Any], tmp_path: Path
     with pytest.raises(BufferFileError, match=r"'buffers\[1\]._size'.*cannot be dropped"):
         _load(tmp_path / "size.h5", drop_unknown=True)
     assert not marker.exists()
+
+
+def test_tensor_columns_of_a_reference_file_load(tmp_path: Path) -> None:
+    # A recurrent policy's hidden states are torch tensors: _meta keeps them as "Tensor"
+    # datasets, the sub-buffers' pickled copies as calls of torch's rebuild functions
+    # (not rebuilt, not read, not refused)
+    torch = pytest.importorskip("torch")
+    ts = pytest.importorskip("tianshou.data", reason="needs the tianshou extra")
+    ref = ts.VectorReplayBuffer(20, 2)
+    rng = np.random.RandomState(0)
+    for t in range(13):
+        step = maker._step(t, 2, rng)
+        hidden = torch.from_numpy(rng.rand(2, 8).astype(np.float32))
+        step["policy"] = ts.Batch(hidden_state=ts.Batch(hidden=hidden, cell=hidden + 1))
+        ref.add(ts.Batch(step), buffer_ids=[0, 1])
+    ref.save_hdf5(str(tmp_path / "rnn.h5"))
+    buf = _load(tmp_path / "rnn.h5")
+    stored = ref.sample_indices(0)
+    assert len(buf) == len(ref) == 20
+    np.testing.assert_array_equal(np.sort(buf.sample_indices(0)), np.sort(stored))
+    for key in ("obs", "act", "rew", "done"):
+        np.testing.assert_array_equal(getattr(buf, key)[stored], getattr(ref, key)[stored])
+    for key in ("hidden", "cell"):
+        got = buf.policy.hidden_state[key][stored]
+        np.testing.assert_array_equal(got, ref.policy.hidden_state[key][stored].numpy())
+    # Other objects in those copies are still refused (test_hostile_parts_of_a_sub_buffer).
+
+
+SHARING_ROWS = """
+import json, sys
+from replaybuf import BufferFileError, ComposedReplayBuffer
+try:
+    ComposedReplayBuffer.load_hdf5(sys.argv[1])
+    print("RESULT", json.dumps("loaded"))
+except BufferFileError as exc:
+    print("RESULT", json.dumps(str(exc)))
+"""
+
+
+def test_object_column_that_expands_exponentially_is_refused(tmp_path: Path) -> None:
+    row: Any = [1]
+    for _ in range(60):
+        row = [row, row]  # 3 * 2 ** 60 parts when expanded (as JSON text, or compared)
+    column = np.empty(10, dtype=object)
+    column[:] = [row] * 10
+    path = _with_dataset(
+        FIXTURES / "plain.h5", tmp_path / "f.h5", "_meta/info/env",
+        pickle.dumps(column), "pickled_ndarray",
+    )  # fmt: skip
+    assert path.stat().st_size < 64 << 10
+    child = run_limited(SHARING_ROWS, str(path), timeout=120)  # a hang would end the test
+    assert child.returncode == 0, child.stderr[-2000:]
+    assert "'_meta/info/env' holds values that expand to more than" in child.results[0]
+    column[:] = [[1, [2, "x"]]] * 10  # shared by the rows, plain and small: loads
+    path = _with_dataset(
+        FIXTURES / "plain.h5", tmp_path / "g.h5", "_meta/info/env",
+        pickle.dumps(column), "pickled_ndarray",
+    )  # fmt: skip
+    assert _load(path).info.env.tolist() == [[1, [2, "x"]]] * 10
 
 
 def test_unknown_keys_are_refused_or_dropped(tmp_path: Path) -> None:

@@ -22,8 +22,9 @@ never read: pass ``compute_reward_fn`` to ``load_hdf5``.
 
 Checked as for replaybuf's own files (:func:`replaybuf.io.safety.inventory`):
 a regular file, hard links only, no external or virtual storage, plain dtypes
-and attributes, declared sizes within ``max_bytes``; then every part's shape,
-type and consistency. There is no checksum to verify.
+and attributes, declared sizes within ``max_bytes``, the rows and pickles to be
+read stored in the file (:func:`replaybuf.io.safety.check_stored`); then every
+part's shape, type and consistency. There is no checksum to verify.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import numpy as np
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.errors import BufferFileError
 from replaybuf.io import plain, safe_pickle
-from replaybuf.io.safety import Entry, inventory
+from replaybuf.io.safety import Entry, check_stored, inventory
 
 if TYPE_CHECKING:
     from replaybuf.buffer.composed import ComposedReplayBuffer
@@ -86,6 +87,16 @@ _KNOWN_ITEMS = {
     "_original_meta",
 }
 _SUB_CLASSES = ("ReplayBuffer", "PrioritizedReplayBuffer", "HERReplayBuffer")
+# How torch pickles a tensor (its storage inside): a call of one of these.
+_TENSOR_REBUILDS = frozenset(
+    {
+        "torch._utils._rebuild_tensor_v2",
+        "torch._utils._rebuild_tensor_v3",
+        "torch._utils._rebuild_parameter",
+        "torch._tensor._rebuild_from_type_v2",
+    }
+)
+_PART_BYTES = 16  # the least a plain part takes, in memory or as JSON text
 _DROPPED: Any = object()
 
 
@@ -119,6 +130,7 @@ class _Reader:
         self.attrs: dict[str, Any] = dict(self.entries["/"].attrs)
         self.spent = 0
         self.dropped: list[str] = []
+        self.inert: set[str] = set()  # pickles whose values hold no Foreign part
 
     # -- the whole file -----------------------------------------------------------------------
 
@@ -126,6 +138,7 @@ class _Reader:
         self, cls: type[ComposedReplayBuffer], compute_reward_fn: Any
     ) -> tuple[type[ComposedReplayBuffer], BufferConfig, dict[str, Any]]:
         self._check_keys()
+        self._scalar_items()
         self._claim(sum(e.size * _itemsize(e) for e in self.entries.values() if not e.is_group))
         maxsize = self._count(self.attrs, "maxsize", "maxsize")
         many = "buffers" in self.f
@@ -170,15 +183,44 @@ class _Reader:
 
     def _check_keys(self) -> None:
         unknown = [f"@{k}" for k in self.attrs if k not in _KNOWN_ATTRS]
-        unknown += [k for k in self.f if k not in _KNOWN_ITEMS]
+        unknown += [k for k in self.f if k not in _KNOWN_ITEMS | _KNOWN_ATTRS]
         for key in sorted(unknown):
             self._foreign(key, "a key Tianshou's buffers do not write")
+
+    def _scalar_items(self) -> None:
+        """Numbers that Tianshou wrote as datasets, moved to ``self.attrs``.
+
+        ``to_hdf5`` keeps Python ints and floats (``np.float64`` is one) as
+        attributes but pickles any other scalar: a DQN's float32 TD errors make
+        ``_max_prio``/``_min_prio`` ``np.float32``, float32 rewards make
+        ``_ep_return`` one. A 0-d array or tensor is a dataset of its own.
+        """
+        for key in sorted(_KNOWN_ATTRS.intersection(self.f)):
+            entry = self.entries.get("/" + key)
+            if entry is None or entry.is_group:
+                raise BufferFileError(f"'{key}' should be a number, not a group")
+            if key in self.attrs:
+                raise BufferFileError(f"'{key}' is both an attribute and a dataset")
+            kind = dict(entry.attrs).get(_DATA_TYPE)
+            if kind in _ARRAY_TYPES:
+                if key == "_ep_return" and entry.shape != ():
+                    continue  # vector rewards: an array of running returns (_root_lane)
+                value = self._array(key, "biuf", 1)
+                if value.shape != ():
+                    raise BufferFileError(f"'{key}' should be a number, not {value.shape} values")
+                value = value[()]
+            else:
+                value = self._unpickle(key)
+            if not isinstance(value, np.generic) or value.dtype.kind not in "biuf":
+                raise BufferFileError(f"'{key}' should be a number, not a {_kind_of(value)}")
+            self.attrs[key] = value.item()
 
     def _foreign(self, key: str, what: str) -> Any:
         if not self.drop:
             raise BufferFileError(
-                f"'{key}' holds {what}, which replaybuf does not read "
-                "(pass drop_unknown=True to load_hdf5 to load the file without it)"
+                f"'{key}' holds {what}, which replaybuf does not read (pass "
+                "drop_unknown=True to load_hdf5, or --drop-unknown to replaybuf inspect, "
+                "to load the file without it)"
             )
         self.dropped.append(key)
         return _DROPPED
@@ -202,26 +244,38 @@ class _Reader:
             raise BufferFileError(f"'{key}' should hold a pickle as bytes, not {entry.dtype}")
         if dict(entry.attrs).get(_DATA_TYPE) in _ARRAY_TYPES:
             raise BufferFileError(f"'{key}' should hold a pickle, but is marked as an array")
-        self._claim(8 * entry.size)  # what the decoded values may take, about
-        raw = np.asarray(self.f[key][()]).tobytes()
+        check_stored(self.f[key], key, [(0, entry.size)])
         try:
-            return safe_pickle.decode(raw)
+            raw = np.asarray(self.f[key][()]).tobytes()  # its bytes were claimed with the file's
+        except MemoryError:
+            raise BufferFileError(
+                f"'{key}': its pickle of {entry.size} bytes does not fit in memory"
+            ) from None
+        try:
+            decoded = safe_pickle.decode_sized(raw, max(0, self.budget - self.spent))
         except safe_pickle.PickleDataError as exc:
-            raise BufferFileError(f"'{key}' holds a damaged pickle: {exc}") from None
+            raise BufferFileError(f"'{key}' holds a damaged or hostile pickle: {exc}") from None
+        self._claim(decoded.nbytes)
+        if decoded.inert:
+            self.inert.add(key)
+        return decoded.value
 
-    def _checked(self, key: str, value: Any, path: str = "") -> Any:
-        """``value`` (part of key ``key`` at ``path``), or _DROPPED/raise if it holds Foreign."""
+    def _checked(self, key: str, value: Any, source: str = "") -> Any:
+        """``value`` (key ``key``, from the pickle ``source``, default ``key``), or
+        _DROPPED/raise if it holds Foreign."""
+        if (source or key) in self.inert:
+            return value  # nothing to look for (walking a large value takes time)
         found = safe_pickle.first_foreign(value)
         if found is None:
             return value
         where, item = found
-        return self._foreign(key + path + where, f"{item.what} (outside replaybuf's allow-list)")
+        return self._foreign(key + where, f"{item.what} (outside replaybuf's allow-list)")
 
     # -- lanes --------------------------------------------------------------------------------
 
     def _root_lane(self) -> dict[str, Any]:
         fields = {k: self.attrs[k] for k in _COMMON if k in self.attrs}
-        if "_ep_return" in self.f:
+        if "_ep_return" in self.f and "_ep_return" not in self.attrs:
             fields["_ep_return"] = self._array("_ep_return", "fiu", 1 << 20)
         fields["last_index"] = self._array("last_index", "iu", 1)
         return fields
@@ -278,9 +332,12 @@ class _Reader:
                 raise BufferFileError(f"'buffers[{j}]' is a {sub.cls}, expected a {expected}")
             fields = dict(sub.state)
             fields.pop("compute_reward_fn", None)  # code: load_hdf5 takes it instead
-            for name in ("_meta", "_random_state"):  # data copies / generators: droppable
-                if name in fields and self._checked(where + name, fields[name]) is _DROPPED:
-                    fields[name] = _DROPPED
+            if "_meta" in fields:  # a copy of the data, never read
+                fields["_meta"] = self._data_copy(where + "_meta", fields["_meta"])
+            if "_random_state" in fields:  # droppable: the lane's generator starts from a seed
+                rng = self._checked(where + "_random_state", fields["_random_state"], "buffers")
+                if rng is _DROPPED:
+                    fields["_random_state"] = _DROPPED
             self._checked_fatal(where, fields)
             capacity = self._count(fields, "maxsize", where + "maxsize")
             lanes.append(self._lane(fields, capacity, where))
@@ -297,7 +354,24 @@ class _Reader:
             raise BufferFileError(f"'@buffer_num' does not match the {len(caps)} sub-buffers")
         return lanes, states
 
+    def _data_copy(self, key: str, value: Any) -> Any:
+        """A sub-buffer's copy of the data (never read): _DROPPED, unless it holds values
+        outside the allow-list other than tensors (which refuses or drops as for any key).
+
+        Tianshou pickles a sub-buffer whole, so columns of torch tensors (an RNN
+        policy's hidden states) come as calls of torch's rebuild functions: never
+        rebuilt, and not needed, since the columns are read from ``_meta``.
+        """
+        if "buffers" in self.inert:
+            return _DROPPED
+        for path, item in safe_pickle.foreign_parts(value):
+            if not (item.call and item.name in _TENSOR_REBUILDS):
+                return self._foreign(key + path, f"{item.what} (outside replaybuf's allow-list)")
+        return _DROPPED
+
     def _checked_fatal(self, where: str, fields: Mapping[str, Any]) -> None:
+        if "buffers" in self.inert:
+            return
         found = safe_pickle.first_foreign({k: v for k, v in fields.items() if v is not _DROPPED})
         if found is not None:
             path, item = found
@@ -377,8 +451,9 @@ class _Reader:
             if len(entry.shape) == 0 or entry.shape[0] != rows:
                 raise BufferFileError(f"column '{key}' has {entry.shape[:1]} rows, not {rows}")
             if key == "_meta/rew" and np.dtype(entry.dtype).kind in "biu":
-                # replaybuf keeps rewards as floats
-                return np.asarray(self.f[key][()], dtype=np.float64)
+                # replaybuf keeps rewards as floats (HDF5 converts them as it reads)
+                self._claim(entry.size * 8)
+                return _Source(self.f[key], entry, np.dtype(np.float64))
             return _Source(self.f[key], entry)
         if kind != "pickled_ndarray":
             return self._foreign(key, f"a pickled {kind}, not a column")
@@ -388,10 +463,17 @@ class _Reader:
         if not isinstance(value, np.ndarray) or value.ndim == 0 or value.shape[0] != rows:
             raise BufferFileError(f"column '{key}' should be an array of {rows} rows")
         if value.dtype.hasobject:
+            check = plain.PlainCheck()  # parts shared by rows are checked once
+            limit = max(0, self.budget - self.spent) // _PART_BYTES
             for item in value.reshape(-1):
-                bad = plain.first_unplain(item)
+                bad = check.first_unplain(item)
                 if bad is not plain.PLAIN:
                     return self._foreign(key, f"an object of type {type(bad).__name__}")
+                if check.parts > limit:  # what copies, comparisons and saves go through
+                    raise BufferFileError(
+                        f"column '{key}' holds values that expand to more than {limit} parts "
+                        "(parts they share counted where they occur), more than memory allows"
+                    )
         elif value.dtype.kind not in "biufcSU":
             return self._foreign(key, f"a column of dtype {value.dtype}")
         return np.array(value)  # writable, native
@@ -461,8 +543,10 @@ class _Reader:
 
     def _number(self, name: str) -> float:
         value = self.attrs.get(name)
+        if isinstance(value, np.generic) and value.dtype.kind in "iuf":
+            value = value.item()  # a HER sub-buffer's own fields
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise BufferFileError(f"'@{name}' should be a number")
+            raise BufferFileError(f"'@{name}' should be a number, got {_kind_of(value)}")
         return float(value)
 
     def _flag(self, name: str, default: bool) -> bool:
@@ -483,13 +567,30 @@ class _Reader:
 class _Source:
     """A numeric column of the file, read (stored rows only) into the buffer's array."""
 
-    def __init__(self, ds: h5py.Dataset, entry: Entry) -> None:
-        self.ds, self.shape, self.dtype = ds, entry.shape, np.dtype(entry.dtype)
+    def __init__(self, ds: h5py.Dataset, entry: Entry, dtype: np.dtype[Any] | None = None) -> None:
+        self.ds, self.shape = ds, entry.shape
+        self.dtype = np.dtype(entry.dtype) if dtype is None else dtype
+        self.path = entry.path.lstrip("/")
+
+    def check_rows(self, ranges: list[tuple[int, int]]) -> None:
+        """Refuse the column if the rows ``ranges`` were declared but never written."""
+        check_stored(self.ds, self.path, ranges)
 
     def read_into(self, out: np.ndarray, ranges: list[tuple[int, int]]) -> None:
         for lo, hi in ranges:
             if hi > lo:
                 self.ds.read_direct(out, np.s_[lo:hi], np.s_[lo:hi])
+
+
+def _kind_of(value: Any) -> str:
+    """A short name of what ``value`` is, for messages."""
+    if isinstance(value, safe_pickle.Foreign):
+        return f"{value.what} (outside replaybuf's allow-list)"
+    if isinstance(value, safe_pickle.Record):
+        return value.cls
+    if isinstance(value, np.ndarray | np.generic):
+        return f"{type(value).__name__} of dtype {value.dtype}"
+    return type(value).__name__
 
 
 def _itemsize(entry: Entry) -> int:
