@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 import warnings
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -28,6 +29,18 @@ def _rows_are_whole(batch: Batch) -> None:
     np.testing.assert_array_equal(batch.terminated, k % EPISODE == EPISODE - 1)
 
 
+# A hang, not slowness, is what these bound: spawned writers import numpy and numba first.
+HANG = 300.0
+
+
+def _wait_for(what: str, predicate: Callable[[], bool], seconds: float = HANG) -> None:
+    """Poll ``predicate`` until it holds; fail naming ``what`` after ``seconds`` (a hang)."""
+    deadline = time.monotonic() + seconds
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.005)
+
+
 @pytest.mark.parametrize("method", ["fork", "spawn"])
 def test_writer_processes_and_a_learner_share_one_prioritized_buffer(method: str) -> None:
     count = 300
@@ -41,7 +54,7 @@ def test_writer_processes_and_a_learner_share_one_prioritized_buffer(method: str
             w.start()
         buf.add(Batch(**row(0, 0, 1)), buffer_ids=[0])  # the learner adds too
         updates = 0
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + HANG
         while any(w.is_alive() for w in writers) and time.monotonic() < deadline:
             if len(buf) > 8:
                 batch, idx = buf.sample(16)
@@ -50,23 +63,36 @@ def test_writer_processes_and_a_learner_share_one_prioritized_buffer(method: str
                 updates += 1
             time.sleep(0.001)
         for w in writers:
-            w.join(30)
+            w.join(max(0.0, deadline - time.monotonic()))
             assert w.exitcode == 0
-        assert len(buf) == 1 + 2 * 200  # each lane keeps its newest 200
+        # Every lane's writes reached the learner: each lane keeps its newest 200, whole.
+        assert buf._lanes.lengths.tolist() == [1, 200, 200] and len(buf) == 1 + 2 * 200
+        assert buf.act[buf.last_index].tolist() == [0, count - 1, count - 1]
         check_whole(buf)
         # New transitions entered at the maximum priority of the learner's updates.
         if updates:
             assert buf.sampler.max_prio >= 2.0
-        # One global sum tree: the learner's draws cover every lane.
-        _, idx = buf.sample(2000)
-        assert set(np.unique(buf._lanes.lane_of(idx))) == {0, 1, 2}
         total = buf.weight.reduce()
         stored = buf._lanes.stored_in_order()
         assert total == pytest.approx(buf.weight[stored].sum())
+        # One global sum tree over the rows other processes wrote: give each lane a third
+        # of the mass (lane 0's one row 200 times the priority of another row) and the
+        # learner's draws follow it. Each lane's share of 3000 draws lies within 0.1 of
+        # 1/3 but with probability <= 2 exp(-2 * 3000 * 0.1**2) = 1.8e-26 (Hoeffding), so
+        # this fails only for a broken tree (a lane whose rows are missing or misweighted).
+        lane = buf._lanes.lane_of(stored)
+        td = np.where(lane == 0, 200.0 ** (1 / 0.6), 1.0)
+        buf.update_weight(stored, td)
+        mass = np.array([buf.weight[stored[lane == j]].sum() for j in range(3)])
+        np.testing.assert_allclose(mass / mass.sum(), 1 / 3, rtol=1e-3)
+        _, idx = buf.sample(3000)
+        share = np.bincount(buf._lanes.lane_of(idx), minlength=3) / 3000
+        assert np.all(np.abs(share - 1 / 3) < 0.1), share
     finally:
         for w in writers:
             if w.is_alive():
                 w.kill()
+                w.join()
         buf.close()
     assert not os.path.exists(folder)
 
@@ -97,17 +123,16 @@ def test_a_writer_killed_mid_add_leaves_the_others_and_the_learner_working() -> 
     victim = ctx.Process(target=add_forever, args=(buf, 1, 0))
     try:
         victim.start()
-        time.sleep(0.3)
-        for _ in range(20):  # kill it at some moment, likely inside an add (holding the lock)
-            os.kill(victim.pid, signal.SIGKILL)  # type: ignore[arg-type]
-            break
-        victim.join(10)
+        # Kill it once it has written (at some moment, likely inside an add, holding the lock).
+        _wait_for("the victim's first rows", lambda: int(buf._lanes.lengths[1]) >= 20)
+        os.kill(victim.pid, signal.SIGKILL)  # type: ignore[arg-type]
+        victim.join(HANG)
         assert victim.exitcode == -signal.SIGKILL
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RecoveryWarning)
             other = ctx.Process(target=add_count, args=(buf, 0, 150))
             other.start()
-            other.join(30)
+            other.join(HANG)
             assert other.exitcode == 0
             batch, _ = buf.sample(64)
         _rows_are_whole(batch)
@@ -165,17 +190,26 @@ def test_save_hdf5_of_a_buffer_being_written_is_a_consistent_snapshot(tmp_path: 
         for k in range(40):
             buf.add(Batch(**row(k, 0, 1)), buffer_ids=[0])
         writer.start()
-        time.sleep(0.3)
-        seen = []
-        for i in range(3):
-            target = os.path.join(str(tmp_path), f"snap{i}.h5")
+        _wait_for("the writer's first rows", lambda: int(buf._lanes.lengths[1]) >= 50)
+        # Snapshots until three distinct states are seen: each whole, none earlier than the
+        # one before (how far the writer got in between is up to the scheduler).
+        seen: list[int] = []
+        deadline = time.monotonic() + HANG
+        for i in range(10_000):
+            target = os.path.join(str(tmp_path), f"snap{i % 2}.h5")
             buf.save_hdf5(target)
             snap = PrioritizedVectorReplayBuffer.load_hdf5(target)
             check_whole(snap)  # every row whole, pointers and statistics agree, priorities too
             assert int(snap._lanes.lengths[0]) == 40
-            seen.append(int(snap._lanes.lengths[1]) + int(snap.act[snap.last_index[1]]))
+            state = int(snap._lanes.lengths[1]) + int(snap.act[snap.last_index[1]])
+            assert not seen or state >= seen[-1], (seen, state)  # never an earlier state
+            if not seen or state > seen[-1]:
+                seen.append(state)
+            if len(seen) == 3 or time.monotonic() > deadline:
+                break
+            time.sleep(0.01)
         assert writer.is_alive()  # the writer was never stopped
-        assert seen == sorted(seen) and len(set(seen)) == 3  # each a later state
+        assert len(seen) == 3, seen  # the writer went on between snapshots
     finally:
         writer.kill()
         writer.join()
