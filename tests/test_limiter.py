@@ -393,12 +393,16 @@ def _in_thread(call: Any) -> tuple[threading.Thread, dict[str, Any]]:
     return thread, out
 
 
+# Bounds on what would otherwise be a hang; a loaded machine may take seconds for a step.
+HANG = 300.0
+
+
 def _wait_until_waiting(limiter: RateLimiter, thread: threading.Thread) -> None:
-    deadline = time.monotonic() + 5
-    while limiter._waiters == 0 and time.monotonic() < deadline:
+    """Return once ``thread``'s call waits in ``limiter`` (it counts itself in ``_waiters``)."""
+    deadline = time.monotonic() + HANG
+    while limiter._waiters == 0 and thread.is_alive() and time.monotonic() < deadline:
         time.sleep(0.001)
-    time.sleep(0.02)
-    assert thread.is_alive(), "the call did not wait"
+    assert limiter._waiters > 0, "the call did not wait"
 
 
 def test_lowering_min_size_unblocks_a_waiting_sample() -> None:
@@ -406,10 +410,10 @@ def test_lowering_min_size_unblocks_a_waiting_sample() -> None:
     buf = ReplayBuffer(20, rate_limiter=limiter)
     for t in range(2):
         buf.add(_row(t))
-    thread, out = _in_thread(lambda: buf.sample(3, timeout=10))
+    thread, out = _in_thread(lambda: buf.sample(3, timeout=HANG))
     _wait_until_waiting(limiter, thread)
     limiter.n = 2
-    thread.join(5)
+    thread.join(HANG)
     assert not thread.is_alive() and "error" not in out
     assert len(out["value"][1]) == 3 and limiter.sample_waits == 1
 
@@ -422,7 +426,7 @@ def test_widening_the_error_buffer_unblocks_a_waiting_add() -> None:
     thread, out = _in_thread(lambda: buf.add(_row(4)))
     _wait_until_waiting(limiter, thread)
     limiter.error_buffer = 3.0
-    thread.join(5)
+    thread.join(HANG)
     assert not thread.is_alive() and "error" not in out
     assert len(buf) == 5 and limiter.insert_waits == 1
 
@@ -430,15 +434,15 @@ def test_widening_the_error_buffer_unblocks_a_waiting_add() -> None:
 def test_a_waiting_sample_goes_when_another_thread_adds() -> None:
     limiter = SampleToInsertRatio(1.0, 2, 2.0)
     buf = ReplayBuffer(20, rate_limiter=limiter)
-    thread, out = _in_thread(lambda: buf.sample(1, timeout=10))
+    thread, out = _in_thread(lambda: buf.sample(1, timeout=HANG))
     _wait_until_waiting(limiter, thread)
     buf.add(_row(0))
     time.sleep(0.02)
     assert thread.is_alive()  # one row is not the minimum size
     buf.add(_row(1))
-    thread.join(5)
+    thread.join(HANG)
     assert "error" not in out and limiter.sample_waits == 1
-    assert 0 < limiter.sample_wait_seconds < 10
+    assert 0 < limiter.sample_wait_seconds < HANG
 
 
 def test_changing_the_ratio_applies_to_the_rows_added_after() -> None:
@@ -461,12 +465,17 @@ def test_a_writer_and_a_sampler_hold_the_ratio() -> None:
     buf = VectorReplayBuffer(2000, rows, rate_limiter=limiter)
     seen: list[dict[str, Any]] = []
     done = threading.Event()
+    errors: list[BaseException] = []
 
     def write() -> None:
-        for k in range(100):
-            buf.add(_rows(np.arange(k * rows, (k + 1) * rows)), timeout=10)
-            seen.append(limiter.stats())
-        done.set()
+        try:
+            for k in range(100):
+                buf.add(_rows(np.arange(k * rows, (k + 1) * rows)), timeout=HANG)
+                seen.append(limiter.stats())
+        except BaseException as exc:  # reported by the test
+            errors.append(exc)
+        finally:
+            done.set()  # the learner stops whatever happened here
 
     def learn() -> None:
         while True:
@@ -478,12 +487,17 @@ def test_a_writer_and_a_sampler_hold_the_ratio() -> None:
                 continue
             seen.append(limiter.stats())
 
-    threads = [threading.Thread(target=write), threading.Thread(target=learn)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join(30)
-    assert not any(thread.is_alive() for thread in threads)
+    writer = threading.Thread(target=write, daemon=True)
+    writer.start()
+    # The learner starts once the writer is held back, so the writer waited at least once
+    # whatever the scheduler does after.
+    _wait_until_waiting(limiter, writer)
+    learner = threading.Thread(target=learn, daemon=True)
+    learner.start()
+    for thread in (writer, learner):
+        thread.join(HANG)
+    assert not errors, errors
+    assert not any(thread.is_alive() for thread in (writer, learner))
     assert limiter.inserts == 400
     # Past the minimum size the diff never left the band by more than one call.
     for stats in seen:
@@ -582,7 +596,7 @@ def _writer_process(path: str, first: int, count: int) -> None:
     buf = ReplayBuffer.open(path)
     try:
         for t in range(first, first + count):
-            buf.add(_row(t), timeout=20)
+            buf.add(_row(t), timeout=HANG)
     finally:
         buf.close()
 
@@ -592,7 +606,7 @@ def _sampler_process(path: str, batch: int, total: int) -> None:
     buf = ReplayBuffer.open(path)
     limiter = buf.rate_limiter
     assert limiter is not None, "the reopened buffer lost its limiter"
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + HANG
     try:
         while time.monotonic() < deadline:
             try:
@@ -617,10 +631,18 @@ def test_two_writer_processes_and_a_sampler_process_hold_the_ratio() -> None:
         context.Process(target=_sampler_process, args=(path, batch, 300)),
     ]
     try:
-        for proc in procs:
+        deadline = time.monotonic() + HANG
+        for proc in procs[:2]:
             proc.start()
+        # The sampler starts once the writers are held back (past the minimum size, at
+        # the top of the band), so they waited at least once whatever the scheduler does.
+        while len(buf) < min_size or limiter.can_insert():
+            assert all(p.is_alive() for p in procs[:2]), [p.exitcode for p in procs[:2]]
+            assert time.monotonic() < deadline, "the writers did not fill the band"
+            time.sleep(0.005)
+        procs[2].start()
         for proc in procs:
-            proc.join(60)
+            proc.join(max(0.0, deadline - time.monotonic()))
         assert [proc.exitcode for proc in procs] == [0, 0, 0]
         stats = limiter.stats()
         assert stats["inserts"] == 300 and len(buf) == 300

@@ -28,6 +28,9 @@ from replaybuf import (  # noqa: E402
 )
 from replaybuf.ray import DistributedReplayBuffer  # noqa: E402
 
+# A bound on what would otherwise be a hang (Ray's calls take seconds on a loaded machine).
+HANG = 300.0
+
 
 @pytest.fixture(scope="module", autouse=True)
 def cluster() -> Iterator[None]:
@@ -100,10 +103,10 @@ def test_lanes_are_dealt_to_shards_in_contiguous_ranges() -> None:
     finally:
         buf.close()
     for shard in buf.shards:  # close() ended every shard actor (ray.kill lands soon after)
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + HANG
         with pytest.raises(ray.exceptions.RayActorError):
             while time.monotonic() < deadline:
-                ray.get(shard.status.remote(), timeout=30)
+                ray.get(shard.status.remote(), timeout=HANG)
                 time.sleep(0.05)
 
 
@@ -365,6 +368,13 @@ def test_rate_limiter_counts_inserts_and_samples_over_all_shards() -> None:
         assert buf.rate_limiter.stats()["samples"] == 0  # the refused sample counted nothing
         # two writers, one per shard, want 100 rows each; the learner holds them back
         jobs = [write_lanes.remote(buf, [0, 1], 50), write_lanes.remote(buf, [2, 3], 50)]
+        # The learner starts once the writers are held back (past the minimum size, at the
+        # top of the band), so they waited at least once whatever the scheduler does.
+        deadline = time.monotonic() + HANG
+        while buf.rate_limiter.stats()["size"] < 16 or buf.rate_limiter.can_insert():
+            assert not ray.wait(jobs, num_returns=1, timeout=0)[0], ray.get(jobs)
+            assert time.monotonic() < deadline, "the writers did not fill the band"
+            time.sleep(0.01)
         while len(ray.wait(jobs, num_returns=2, timeout=0)[0]) < 2:
             with contextlib.suppress(TimeoutError):
                 buf.sample(8, timeout=1.0)
