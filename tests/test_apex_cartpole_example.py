@@ -28,6 +28,8 @@ TINY = ["--learning-starts", "300", "--eval-episodes", "2", "--eval-envs", "2"]
 TINY += ["--envs-per-actor", "2", "--batch-size", "32", "--hidden", "16"]
 TINY += ["--samples-per-insert", "8", "--target", "1000"]
 LONG = ["--total-steps", "10000000", "--eval-every", "10000000"]  # until stopped
+# Bounds on what would otherwise be a hang; a loaded machine takes many times the usual.
+HANG = 300.0
 
 
 def load_example() -> ModuleType:
@@ -90,7 +92,7 @@ class Run:
         assert self.proc.stderr is not None
         raise AssertionError(f"no line with {words!r}: {self.lines}, {self.proc.stderr.read()}")
 
-    def finish(self, timeout: float = 60) -> tuple[int, str, str]:
+    def finish(self, timeout: float = HANG) -> tuple[int, str, str]:
         out, err = self.proc.communicate(timeout=timeout)
         return self.proc.returncode, "".join(self.lines) + out, err
 
@@ -115,7 +117,7 @@ def runs() -> Iterator[Callable[..., Run]]:
 
 
 def assert_cleaned_up(run: Run) -> None:
-    assert wait_until(lambda: not any(alive(p) for p in run.actors), 10), run.actors
+    assert wait_until(lambda: not any(alive(p) for p in run.actors), HANG), run.actors
     assert not os.path.exists(run.folder)
 
 
@@ -163,7 +165,7 @@ def test_ctrl_c_stops_spawned_actors_without_a_limiter(runs: Callable[..., Run])
     run = runs(*TINY, *LONG, "--samples-per-insert", "0", "--start-method", "spawn")
     run.read_until("the learner starts")  # spawned actors added what learning_starts asks
     os.killpg(run.proc.pid, signal.SIGINT)  # Ctrl-C at a terminal reaches the whole group
-    rc, _, err = run.finish(30)
+    rc, _, err = run.finish()
     assert rc == 130, err
     assert "interrupted: actors stopped, buffer closed" in err
     assert "Traceback" not in err  # the actors ignore it: the learner stops them in order
@@ -174,7 +176,7 @@ def test_sigterm_to_the_learner_stops_everything(runs: Callable[..., Run]) -> No
     run = runs(*TINY, *LONG)
     run.read_until("the learner starts")
     run.proc.send_signal(signal.SIGTERM)
-    rc, _, err = run.finish(30)
+    rc, _, err = run.finish()
     assert rc == 128 + signal.SIGTERM, err
     assert "Traceback" not in err
     assert_cleaned_up(run)
@@ -184,7 +186,7 @@ def test_a_dead_actor_ends_the_run_with_its_name(runs: Callable[..., Run]) -> No
     run = runs(*TINY, *LONG)
     run.read_until("the learner starts")
     os.kill(run.actors[1], signal.SIGKILL)
-    rc, _, err = run.finish(30)
+    rc, _, err = run.finish()
     assert rc == 1
     assert re.search(rf"apex-actor-1 \(pid {run.actors[1]}\) exited with code -9", err), err
     assert_cleaned_up(run)

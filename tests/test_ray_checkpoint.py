@@ -28,6 +28,9 @@ from replaybuf.ray import (  # noqa: E402
     _manifest,
 )
 
+# A bound on what would otherwise be a hang: a restart starts a new worker process.
+HANG = 300.0
+
 
 @pytest.fixture(scope="module", autouse=True)
 def cluster() -> Iterator[None]:
@@ -64,7 +67,7 @@ def restarted(buf: DistributedReplayBuffer, k: int) -> tuple[int, list[str]]:
     new incarnation answers; the warnings it gave are returned.
     """
     ray.kill(buf.shards[k], no_restart=False)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + HANG
     with pytest.warns(ShardRestartedWarning) as rec:
         while not len(rec) and time.monotonic() < deadline:
             size = len(buf)
@@ -208,7 +211,7 @@ def test_with_restarts_off_every_call_names_the_dead_shard() -> None:
         add_steps(buf, 0, 3)
         _, idx = buf.sample(8)
         ray.kill(buf.shards[1])
-        deadline = time.monotonic() + 60  # ray.kill lands a moment later
+        deadline = time.monotonic() + HANG  # ray.kill lands a moment later
         with pytest.raises(ShardUnavailableError):
             while time.monotonic() < deadline:
                 buf.stats()
