@@ -77,6 +77,24 @@ def _refused(path: Path, needle: str, **kwargs: Any) -> None:
     assert needle in str(info.value), str(info.value)
 
 
+def _datasets_read(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The names of the datasets whose data h5py reads from now on (the loader's two ways)."""
+    names: list[str] = []
+    getitem, read_direct = h5py.Dataset.__getitem__, h5py.Dataset.read_direct
+
+    def spy_getitem(self: h5py.Dataset, *args: Any, **kwargs: Any) -> Any:
+        names.append(self.name)
+        return getitem(self, *args, **kwargs)
+
+    def spy_read_direct(self: h5py.Dataset, *args: Any, **kwargs: Any) -> Any:
+        names.append(self.name)
+        return read_direct(self, *args, **kwargs)
+
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", spy_getitem)
+    monkeypatch.setattr(h5py.Dataset, "read_direct", spy_read_direct)
+    return names
+
+
 # -- files that reach outside themselves ---------------------------------------------------
 
 
@@ -139,16 +157,18 @@ def test_links_anywhere_are_refused(tmp_path: Path, where: str, link: str) -> No
 # -- sizes are checked before anything is read ------------------------------------------------
 
 
-def test_a_huge_declared_column_is_refused_before_reading(tmp_path: Path) -> None:
+def test_a_huge_declared_column_is_refused_before_reading(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     path = _saved(tmp_path)
 
     def huge(f: h5py.File, p: str) -> None:
         f.create_dataset(p, shape=(12, 10**9), dtype=np.float64, chunks=(1, 1024))
 
     _edit(path, lambda f: _replace(f, "data/obs", huge))
-    started = time.perf_counter()
+    reads = _datasets_read(monkeypatch)
     _refused(path, "GiB of memory")
-    assert time.perf_counter() - started < 5
+    assert reads and "/data/obs" not in reads  # other datasets were read, not this one
 
 
 def test_huge_capacities_are_refused_before_allocating(tmp_path: Path) -> None:
@@ -181,7 +201,9 @@ def test_max_bytes_bounds_the_columns(tmp_path: Path) -> None:
     assert len(ReplayBuffer.load_hdf5(str(path), max_bytes=10**6)) == 12
 
 
-def test_a_compressed_bomb_is_refused_before_decompressing(tmp_path: Path) -> None:
+def test_a_compressed_bomb_is_refused_before_decompressing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """1 GB of zeros in a file of a few hundred kB: more than the allowed memory."""
     buf = ReplayBuffer(10)
     path = tmp_path / "bomb.h5"
@@ -198,9 +220,9 @@ def test_a_compressed_bomb_is_refused_before_decompressing(tmp_path: Path) -> No
 
     _edit(path, lambda f: _replace(f, "data/obs", bomb))
     assert path.stat().st_size < 5_000_000
-    started = time.perf_counter()
+    reads = _datasets_read(monkeypatch)
     _refused(path, "max_bytes", max_bytes=10**8)
-    assert time.perf_counter() - started < 5
+    assert reads and "/data/obs" not in reads  # nothing of it decompressed
 
 
 # -- structure ----------------------------------------------------------------------------------
@@ -483,19 +505,30 @@ def test_a_save_killed_half_way_leaves_the_old_file_and_its_debris_goes_next_tim
     before = target.read_bytes()
     code = textwrap.dedent(
         f"""
-        import numpy as np, os
+        import numpy as np, os, signal, types
         from replaybuf import ReplayBuffer
+        from replaybuf.io import atomic
         n = 3_000_000
         b = ReplayBuffer.from_data(obs=np.random.rand(n, 8), act=np.zeros(n, int),
             rew=np.zeros(n), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))
+
+        class NoRename(types.ModuleType):
+            # However slowly the parent sees the temporary file, this save never gets as
+            # far as its rename: it is killed while writing, or at the latest waiting here.
+            replace = staticmethod(lambda *args: signal.pause())
+            def __getattr__(self, name):
+                return getattr(os, name)
+
+        atomic.os = NoRename("os")
         print("ready", flush=True)
         b.save_hdf5({str(target)!r})
         """
     )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
-    deadline = time.time() + 60
-    while time.time() < deadline and not any(p.name.endswith(".tmp") for p in tmp_path.iterdir()):
+    deadline = time.monotonic() + 300  # a hang, not slowness, is what this bounds
+    while not any(p.name.endswith(".tmp") for p in tmp_path.iterdir()):
+        assert time.monotonic() < deadline and proc.poll() is None, "no save under way"
         time.sleep(0.005)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
