@@ -125,10 +125,11 @@ def test_update_weight_never_leaves_a_priority_that_breaks_sampling(
             assert buf.sampler.max_prio == max_prio
             continue
         buf.update_weight(idx, td)
-        # The last write of a slot wins.
+        # The last write of a slot wins. The kernel's pow and NumPy's may differ in the last
+        # bits (NumPy's SIMD pow on some machines): a few ULPs apart at most.
         last = {int(i): k for k, i in enumerate(idx)}
         for i, k in last.items():
-            assert buf.weight[i] == expected[k]
+            np.testing.assert_array_max_ulp(buf.weight[i], expected[k], maxulp=4)
         # Every stored slot stays sampleable, the total and new transitions' priority finite.
         prio = buf.weight[np.arange(n)]
         assert (prio > 0).all() and np.isfinite(prio).all()
