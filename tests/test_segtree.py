@@ -364,8 +364,9 @@ def test_docstring_examples() -> None:
 
 
 def test_import_does_not_import_numba() -> None:
-    # The directory holding the package under test (not resolved: it may be a link farm).
-    src = str(Path(segtree_module.__file__).parent.parent)
+    # The directory holding the package under test (not resolved: it may be a link farm),
+    # not the package's own: there its subpackage io would shadow the standard library's.
+    src = str(Path(segtree_module.__file__).parents[2])
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([src, os.environ.get("PYTHONPATH", "")]))
     code = "import replaybuf.core.segtree, sys; assert 'numba' not in sys.modules, 'numba imported'"
     proc = subprocess.run(
