@@ -38,6 +38,16 @@ def cluster() -> Iterator[None]:
         yield
 
 
+@pytest.fixture(autouse=True)
+def patient_restarts(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Calls wait for a restarting shard up to HANG, not the library's 60 s: a restart
+    starts a worker process that loads a checkpoint, and at load 15 on 2 cores the test of
+    one took 91 s in all, too close to 60 s for a bound that only stands for a hang."""
+    from replaybuf.ray import _buffer
+
+    monkeypatch.setattr(_buffer, "_RESTART_TIMEOUT", HANG)
+
+
 LANES = np.arange(4)
 
 
