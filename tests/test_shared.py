@@ -78,8 +78,9 @@ def test_writer_processes_and_a_learner_share_one_prioritized_buffer(method: str
         # One global sum tree over the rows other processes wrote: give each lane a third
         # of the mass (lane 0's one row 200 times the priority of another row) and the
         # learner's draws follow it. Each lane's share of 3000 draws lies within 0.1 of
-        # 1/3 but with probability <= 2 exp(-2 * 3000 * 0.1**2) = 1.8e-26 (Hoeffding), so
-        # this fails only for a broken tree (a lane whose rows are missing or misweighted).
+        # 1/3 but with probability <= 2 exp(-2 * 3000 * 0.1**2) = 1.8e-26 (Hoeffding; 5.3e-26
+        # for any of the three), so this fails only for a broken tree (a lane whose rows are
+        # missing or misweighted).
         lane = buf._lanes.lane_of(stored)
         td = np.where(lane == 0, 200.0 ** (1 / 0.6), 1.0)
         buf.update_weight(stored, td)
