@@ -246,6 +246,8 @@ class ComposedReplayBuffer:
             _api=api_of(sampler, transforms),
             _settable={n: t for t in transforms for n in t.settable},
             _limiter=RateLimiter.reopened(ctx),
+            # File-backed buffers' adds through a commit that takes the lock itself.
+            _fast_add=None,
             # Lane views made from this buffer, kept in step when stack_num changes.
             _views=weakref.WeakSet(),
         )
@@ -421,6 +423,11 @@ class ComposedReplayBuffer:
             raise TypeError(f"add() takes a Batch or a dict, got {type(batch).__name__}")
         limiter = self._limiter
         if limiter is None and timeout is None:
+            fast = self._fast_add  # file-backed buffers: a commit that locks by itself
+            if fast is not None:
+                result = fast(data, buffer_ids)
+                if result is not None:
+                    return result
             with self._lock:
                 return self._writer.add(data, buffer_ids)
         return self._limited(limiter, "insert", self._writer.add, (data, buffer_ids), timeout)

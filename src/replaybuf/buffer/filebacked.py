@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
+from replaybuf.core.commit import LockFields
 from replaybuf.core.dirfiles import pid_alive
 from replaybuf.core.filebacking import FileBacking, ProcessLock
 from replaybuf.core.journal import OTHER, OTHER_OPS, RESET, Journal, Recovery, SlotHooks
@@ -47,10 +48,33 @@ class RecoveryWarning(RuntimeWarning):
 class JournaledWriter:
     """A writer whose every add is one journaled operation (rolled back if it stops half-way)."""
 
-    def __init__(self, writer: LaneWriter, journal: Journal) -> None:
+    def __init__(
+        self, writer: LaneWriter, journal: Journal, lock: ProcessLock, backing: FileBacking
+    ) -> None:
         self.inner = writer
         self.journal = journal
         writer.journal = journal
+        self.lock = lock
+        self.backing = backing
+        self._fields: LockFields | None = None
+
+    def try_add(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult | None:
+        """An add through a compiled commit that takes the process lock itself (no Python
+        lock and sync around it: ``flock``, a check that nothing needs syncing, the
+        commit, its journal idle, ``flock`` again, in one call); None when it cannot,
+        and the caller then adds holding the lock."""
+        lock = self.lock
+        fd = lock.hold_threads()
+        if fd < 0:
+            return None
+        try:
+            fields = self._fields
+            backing = self.backing
+            if fields is None or fields.fd != fd or fields.epoch != backing.epoch:
+                fields = self._fields = LockFields(fd, backing.header, backing.epoch)
+            return self.inner.add_locking(data, buffer_ids, fields)
+        finally:
+            lock.release_threads()
 
     def add(self, data: Mapping[str, Any], buffer_ids: Any) -> AddResult:
         journal = self.journal
@@ -103,7 +127,9 @@ def finish(buf: ComposedReplayBuffer, backing: FileBacking, face: str) -> None:
     ctx.journal = journal
     state["_journal"] = journal
     state["_backing"] = backing
-    state["_writer"] = JournaledWriter(state["_writer"], journal)
+    writer = JournaledWriter(state["_writer"], journal, state["_lock"], backing)
+    state["_writer"] = writer
+    state["_fast_add"] = writer.try_add
     state.setdefault("_recoveries", [])
     config = buf.config
     with backing.changes():  # a directory holds a buffer once all three are there

@@ -116,7 +116,17 @@ class Layout:
         The compiled entry its adds call (:func:`replaybuf.core.commit.entry`).
     """
 
-    __slots__ = ("columns", "desc", "entry", "extract", "hits", "kinds", "ready", "signatures")
+    __slots__ = (
+        "columns",
+        "desc",
+        "desc_locking",
+        "entry",
+        "extract",
+        "hits",
+        "kinds",
+        "ready",
+        "signatures",
+    )
 
     def __init__(self, extract: Any, columns: list[np.ndarray], kinds: tuple[str, ...]) -> None:
         self.extract = extract
@@ -126,6 +136,8 @@ class Layout:
         self.hits = 0
         self.signatures: set[Any] = set()
         self.desc: commit.Descriptor | None = None
+        # The descriptor of commits that take the cross-process lock themselves.
+        self.desc_locking: commit.Descriptor | None = None
         self.entry: Any = None
 
 

@@ -35,7 +35,7 @@ from replaybuf.batch import Batch
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.buffer.layouts import Layout, learn
 from replaybuf.core import commit
-from replaybuf.core.commit import Descriptor, TreeHook, describe
+from replaybuf.core.commit import Descriptor, LockFields, TreeHook, describe
 from replaybuf.core.journal import Journal
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.lazy import kernels
@@ -357,12 +357,68 @@ class LaneWriter:
         data = {k: steps[k] if k in steps else next(values) for k in keys}
         return self.add(data, lanes)[0]
 
-    def _describe(self, layout: Layout) -> Descriptor:
+    def _describe(self, layout: Layout, lock: LockFields | None = None) -> Descriptor:
         step = [self.storage.tree[k] for k in _STEP_COLUMNS]
         journal = None if self.journal is None else self.journal.arrays()
         epoch = self.backing.array_epoch  # after the journal made what it needed
-        desc = layout.desc = describe(self.lanes, step, layout.columns, journal, self.tree, epoch)  # type: ignore[arg-type]
+        desc = describe(self.lanes, step, layout.columns, journal, self.tree, epoch, lock)  # type: ignore[arg-type]
+        if lock is None:
+            layout.desc = desc
+        else:
+            layout.desc_locking = desc
         return desc
+
+    def add_locking(self, data: Mapping[str, Any], buffer_ids: Any, lock: LockFields) -> Any:
+        """The compiled path of :meth:`add`, the commit taking the cross-process lock itself
+        (``lock``; the caller holds the buffer's thread lock only); None when it cannot
+        (a layout not compiled, a value it refuses, another process's changes to sync):
+        the caller then takes the lock and :meth:`add`."""
+        if self.checks or self.notify is not None or self._version != self.storage.version:
+            return None
+        if buffer_ids is None and not self.rows_per_lane:
+            layout = self._one.get(tuple(data))
+            one = True
+        else:
+            layout = self._rows.get(tuple(data))
+            one = False
+        if layout is None or not layout.ready:
+            return None
+        args = layout.extract(data)
+        if args is None:
+            return None
+        desc = layout.desc_locking
+        if desc is None or desc.epoch != self.backing.array_epoch or desc.lock_fd != lock.fd:
+            desc = self._describe(layout, lock)
+            desc.lock_fd = lock.fd
+        if one:
+            out = _empty(_ONE, _INT64)
+            try:
+                ret = layout.entry(desc.array, out, *args)
+            except (TypeError, OverflowError):
+                return None
+            if out.item(0) < 0:
+                return None
+            if ret != 0.0 or out.item(1):
+                return out[0], np.array([ret]), out[1], out[2]
+            return out[0], _ZERO_F, _ZERO_I, out[2]
+        if buffer_ids is None:
+            lanes = self.all_lanes
+        elif type(buffer_ids) is np.ndarray and buffer_ids.dtype is _INT64:
+            lanes = buffer_ids
+        else:
+            lanes = np.asarray(buffer_ids)
+            if lanes.dtype is not _INT64 or lanes.ndim != 1:
+                return None
+        rows = lanes.shape[0]
+        out = _empty((3, rows), _INT64)
+        ret_rows = _empty(rows, _F64)
+        try:
+            status = layout.entry(desc.array, out, ret_rows, lanes, *args)
+        except (TypeError, OverflowError):
+            return None
+        if status != 0:
+            return None
+        return out[0], ret_rows, out[1], out[2]
 
     def _forget_layouts(self) -> None:
         self._one.clear()

@@ -28,7 +28,15 @@ import numpy as np
 
 from replaybuf.core.lazy import imported
 
-__all__ = ["Descriptor", "JournalArrays", "TreeHook", "compile_layout", "describe", "kernels"]
+__all__ = [
+    "Descriptor",
+    "JournalArrays",
+    "LockFields",
+    "TreeHook",
+    "compile_layout",
+    "describe",
+    "kernels",
+]
 
 _loaded: list[ModuleType] = []
 
@@ -60,6 +68,33 @@ class TreeHook:
 
 
 @dataclass(frozen=True)
+class LockFields:
+    """What a commit needs to take a file-backed buffer's cross-process lock itself.
+
+    ``fd`` is the lock file's descriptor (the caller holds the buffer's thread
+    lock, so no other thread of the process uses it meanwhile); ``sync`` the
+    directory's epoch array and ``epoch`` the epoch the caller's arrays are of.
+    """
+
+    fd: int
+    sync: np.ndarray
+    epoch: int
+
+
+def flock_address() -> int:
+    """The address of libc's ``flock`` (what a commit calls to take the lock)."""
+    global _flock
+    if _flock is None:
+        import ctypes
+
+        _flock = int(ctypes.cast(ctypes.CDLL(None).flock, ctypes.c_void_p).value or 0)
+    return _flock
+
+
+_flock: int | None = None
+
+
+@dataclass(frozen=True)
 class JournalArrays:
     """The undo journal's arrays a commit writes (see :mod:`replaybuf.core.journal`).
 
@@ -79,12 +114,13 @@ class JournalArrays:
 class Descriptor:
     """An int64 descriptor (:attr:`array`) and the arrays it points into (kept alive)."""
 
-    __slots__ = ("array", "arrays", "epoch")
+    __slots__ = ("array", "arrays", "epoch", "lock_fd")
 
     def __init__(self, array: np.ndarray, arrays: list[np.ndarray], epoch: int) -> None:
         self.array = array
         self.arrays = arrays
         self.epoch = epoch
+        self.lock_fd = -1  # the lock file descriptor a locking descriptor names
 
 
 def _addr(arr: np.ndarray) -> int:
@@ -100,13 +136,15 @@ def describe(
     journal: JournalArrays | None,
     tree: TreeHook | None,
     epoch: int,
+    lock: LockFields | None = None,
 ) -> Descriptor:
     """The descriptor of one writer's arrays (see :mod:`replaybuf.core.commit_kernels`).
 
     ``lanes`` is a :class:`~replaybuf.core.lanes.LaneState`; ``steps`` the
     ``terminated``, ``truncated``, ``done`` and ``rew`` columns (None: the
     kernels do not write them); ``values`` the column of each input value,
-    in the order the values are passed.
+    in the order the values are passed; ``lock`` what the commit needs to
+    take the cross-process lock itself (None: its caller holds it).
     """
     k = kernels()
     keep: list[np.ndarray] = []
@@ -149,6 +187,11 @@ def describe(
             d[at_ + 2] = at(rows)
     if _crash is not None:
         d[k.D_CRASH] = at(_crash)
+    if lock is not None:
+        d[k.D_LOCK] = lock.fd + 1
+        d[k.D_FLOCK] = flock_address()
+        d[k.D_SYNC] = at(lock.sync)
+        d[k.D_SYNC_EPOCH] = lock.epoch
     if tree is not None:
         d[k.D_TREE_SUM] = at(tree.sums)
         d[k.D_TREE_MIN] = 0 if tree.mins is None else at(tree.mins)

@@ -50,7 +50,12 @@ D_SNAP, D_DIRTY = 24, 25
 D_NVAL, D_VAL = 26, 27
 # A test hook (0 in use): the address of [countdown, address of libc's _exit].
 D_CRASH = 28
-HEADER = 29
+# A commit that takes the buffer's cross-process lock itself (0: the caller holds it):
+# the lock file's descriptor + 1, the address of libc's flock, the address of the
+# directory's epoch array and the epoch this descriptor was made at.
+D_LOCK, D_FLOCK, D_SYNC, D_SYNC_EPOCH = 29, 30, 31, 32
+HEADER = 33
+_LOCK_EX, _LOCK_UN = 2, 8
 # The exit status of a commit the crash countdown stopped (the kill tests' "died").
 CRASH_EXIT = 77
 # Per kept (journaled) array: address, bytes per slot, address of its journal rows.
@@ -133,8 +138,23 @@ def _exit_typing(typingctx, fn, code):
     return sig, codegen
 
 
+def _call2_typing(typingctx, fn, a, b):
+    """Call the C function ``int f(int, int)`` at address ``fn`` (libc's ``flock``)."""
+    sig = types.int64(types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(i32, [i32, i32])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        r = builder.call(f, [builder.trunc(args[1], i32), builder.trunc(args[2], i32)])
+        return builder.sext(r, ir.IntType(64))
+
+    return sig, codegen
+
+
 _ptr: Any = intrinsic(_ptr_typing)
 _exit: Any = intrinsic(_exit_typing)
+_call2: Any = intrinsic(_call2_typing)
 _fence: Any = intrinsic(_fence_typing)
 # Options of the overloads' compiled implementations (a plain dict: numba's stubs type
 # jit_options without "cache").
@@ -536,6 +556,41 @@ def put_values(desc, slots, rows, *values):
 
 
 @njit(cache=True, nogil=True)
+def lock(desc: np.ndarray) -> int:
+    """Take the cross-process lock when the descriptor says so; OK when the commit may go on.
+
+    SLOW (the lock not held) if ``flock`` fails, or if, once held, the
+    directory moved on since the descriptor was made (another process made
+    arrays) or a dead process left an operation half-way: the caller's
+    planning path syncs and rolls back under its own lock.
+    """
+    if desc[D_LOCK] == 0:
+        return OK
+    fd = desc[D_LOCK] - 1
+    if _call2(desc[D_FLOCK], fd, _LOCK_EX) != 0:
+        return SLOW
+    current = _i64(desc[D_SYNC], 4)[0] == desc[D_SYNC_EPOCH]
+    if not current or (desc[D_JHEAD] != 0 and _i64(desc[D_JHEAD], 4)[J_STATE] != J_IDLE):
+        _call2(desc[D_FLOCK], fd, _LOCK_UN)
+        return SLOW
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def unlock(desc: np.ndarray, done: bool) -> None:
+    """Let go of a lock :func:`lock` took; a commit that was ``done`` is whole first
+    (its journal idle: nothing to roll back)."""
+    if desc[D_LOCK] == 0:
+        return
+    if done and desc[D_JHEAD] != 0:
+        _fence()
+        step(desc)
+        _i64(desc[D_JHEAD], 4)[J_STATE] = J_IDLE
+        _fence()
+    _call2(desc[D_FLOCK], desc[D_LOCK] - 1, _LOCK_UN)
+
+
+@njit(cache=True, nogil=True)
 def add_one(desc, out, term, trunc, rew, *values):
     """One transition into lane 0: ``term``/``trunc`` bools, ``rew`` a float (scalar reward).
 
@@ -545,6 +600,16 @@ def add_one(desc, out, term, trunc, rew, *values):
     """
     if desc[D_VAL] == 0:  # the dry run that compiles this specialisation
         return 0.0
+    if lock(desc) != OK:
+        out[0, 0] = -SLOW
+        return 0.0
+    ret = _add_one(desc, out, term, trunc, rew, *values)
+    unlock(desc, out[0, 0] >= 0)
+    return ret
+
+
+@njit(cache=True, nogil=True)
+def _add_one(desc, out, term, trunc, rew, *values):
     if check_values(desc, -1, *values) != OK or not leaf_ok(desc):
         out[0, 0] = -SLOW
         return 0.0
@@ -580,6 +645,15 @@ def add_rows(desc, out, ret, lanes, term, trunc, rew, *values):
     """
     if desc[D_VAL] == 0:  # the dry run that compiles this specialisation
         return OK
+    if lock(desc) != OK:
+        return SLOW
+    status = _add_rows(desc, out, ret, lanes, term, trunc, rew, *values)
+    unlock(desc, status == OK)
+    return status
+
+
+@njit(cache=True, nogil=True)
+def _add_rows(desc, out, ret, lanes, term, trunc, rew, *values):
     rows = lanes.shape[0]
     if rows == 0 or term.shape[0] != rows or trunc.shape[0] != rows or rew.shape[0] != rows:
         return SLOW

@@ -79,6 +79,21 @@ class ProcessLock:
             self._depth += 1
         return True
 
+    def hold_threads(self) -> int:
+        """Take the thread lock only: for a compiled commit that takes the process lock
+        itself (``flock`` on the descriptor returned). -1, with the thread lock let go
+        again, when it cannot: this thread holds the lock already (the commit would
+        wait for itself), the lock is closed, or the process forked since."""
+        self._rlock.acquire()
+        if self._depth or self._fd < 0 or self._pid != os.getpid():
+            self._rlock.release()
+            return -1
+        return self._fd
+
+    def release_threads(self) -> None:
+        """Let go of the thread lock :meth:`hold_threads` took."""
+        self._rlock.release()
+
     def release(self) -> None:
         self._depth -= 1
         if self._depth == 0:
