@@ -28,6 +28,9 @@ no row is lost or torn, no tree is seen half-updated, and a sample sees the
 buffer as it was between two writes. Column attributes (``buf.obs``) and
 ``buf.weight`` are the live arrays and tree: reading them while another
 thread writes is not synchronised. Lane views share their owner's lock.
+A memory-mapped or shared buffer's lock also holds across processes; an add
+that takes the compiled commit holds the thread part of it in Python and the
+process part inside the commit (the same lock, for less time).
 """
 
 from __future__ import annotations
