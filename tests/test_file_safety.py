@@ -507,7 +507,7 @@ def test_a_save_killed_half_way_leaves_the_old_file_and_its_debris_goes_next_tim
         f"""
         import numpy as np, os, signal, types
         from replaybuf import ReplayBuffer
-        from replaybuf.io import atomic
+        from replaybuf.core import atomic
         n = 3_000_000
         b = ReplayBuffer.from_data(obs=np.random.rand(n, 8), act=np.zeros(n, int),
             rew=np.zeros(n), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))

@@ -214,9 +214,9 @@ class LaneWriter:
         self._skip = frozenset() if self.save_obs_next else frozenset({"obs_next"})
         self.all_lanes = np.arange(lanes.num, dtype=np.int64)
         self.all_lanes.flags.writeable = False
-        # The compiled path; the property tests switch it off to compare against the
-        # planning path.
-        self.fast = True
+        # The compiled path; the property tests switch it off (the fast property) to
+        # compare against the planning path.
+        self._fast = True
         # Layouts by input keys, one table per lane mode (one transition / rows), as of
         # the storage version _version.
         self._one: dict[Any, Any] = {}
@@ -227,6 +227,17 @@ class LaneWriter:
         self._scratch: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # The undo journal of a buffer whose arrays outlive its process (None in RAM).
         self.journal: Journal | None = None
+
+    @property
+    def fast(self) -> bool:
+        """Whether adds may take the compiled path (False: the planning path only)."""
+        return self._fast
+
+    @fast.setter
+    def fast(self, value: bool) -> None:
+        self._fast = bool(value)
+        if not value:
+            self._forget_layouts()  # layouts learned so far would still be taken
 
     # -- entry --------------------------------------------------------------------------------
 
@@ -427,7 +438,7 @@ class LaneWriter:
 
     def _learn(self, table: dict[Any, Any], data: Mapping[str, Any], head: tuple[Any, ...]) -> None:
         """A planning-path add of ``data`` went in: count its layout, compile when due."""
-        if not self.fast or self.save_only_last_obs:
+        if not self._fast or self.save_only_last_obs:
             return
         if self._version != self.storage.version:
             self._forget_layouts()
