@@ -192,11 +192,11 @@ _USUAL_ONE = {
     "obs_next": np.ones(2, np.float32),
     "info": {"t": 1},
 }
-# Narrow columns (int8 actions, float32 rewards), which later Python ints and floats
+# Narrow columns (int32 actions, float32 rewards), which later Python ints and floats
 # may not fit.
 _USUAL_NARROW = {
     "obs": np.zeros(2, np.float32),
-    "act": np.int8(0),
+    "act": np.int32(0),
     "rew": np.float32(0.0),
     "terminated": False,
     "truncated": False,
@@ -265,24 +265,23 @@ def test_compiled_path_matches_the_planning_path() -> None:
 @pytest.mark.parametrize(
     ("key", "value"),
     [
-        ("act", 300),  # int8 column
-        ("act", -129),
+        ("act", 2**31),  # int32 column
+        ("act", -(2**31) - 1),
         ("rew", 1e300),  # float32 column: overflows
         ("rew", -3.5e38),
         ("obs_f32", 1e39),
-        ("count", np.uint32(70000)),  # uint16 column (NumPy casts no signed int into it)
-        ("small", 2**31),  # int32 column
+        ("small", 2**31),  # int32 column, nested
     ],
 )
 def test_the_compiled_commit_refuses_what_the_planning_path_refuses(key: str, value: Any) -> None:
     """Values of the compiled types that do not fit a narrower column: refused as by the
     planning path (same error), nothing written; fitting neighbours are compiled adds."""
     def row(**changes: Any) -> dict[str, Any]:
-        base = {"obs": np.zeros(2, np.float32), "act": np.int8(1), "rew": np.float32(0.5),
+        base = {"obs": np.zeros(2, np.float32), "act": np.int32(1), "rew": np.float32(0.5),
                 "terminated": False, "truncated": False,
-                "info": {"obs_f32": np.float32(1), "count": np.uint16(3), "small": np.int32(4)}}
+                "info": {"obs_f32": np.float32(1), "small": np.int32(4)}}
         data = {**base, **changes}
-        if key in ("obs_f32", "count", "small"):
+        if key in ("obs_f32", "small"):
             data["info"] = {**base["info"], key: changes.get("value", base["info"][key])}
         return data  # fmt: skip
 
@@ -293,7 +292,7 @@ def test_the_compiled_commit_refuses_what_the_planning_path_refuses(key: str, va
         usual: dict[str, Any] = (
             {"act": 2, "rew": 0.25}
             if key in ("act", "rew")
-            else {"value": {"obs_f32": 7.5, "count": np.uint32(7)}.get(key, 7)}
+            else {"value": {"obs_f32": 7.5}.get(key, 7)}
         )
         for buf in (fast, general):
             buf.add(row())  # the columns' dtypes come from this first add

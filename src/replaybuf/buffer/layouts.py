@@ -89,10 +89,8 @@ def scalar_types(column: np.ndarray) -> frozenset[type]:
     kind, size = column.dtype.kind, column.dtype.itemsize
     if kind == "b":
         return frozenset(_BOOL_SCALARS)
-    if kind == "i":
+    if kind == "i" and size in (4, 8):  # the integer columns the commit writes scalars into
         return frozenset(_BOOL_SCALARS + _INT_SCALARS)
-    if kind == "u":  # NumPy casts no signed integer into an unsigned column
-        return frozenset((*_BOOL_SCALARS, np.uint8, np.uint16, np.uint32))
     if kind == "f" and size in (4, 8):
         return frozenset(_BOOL_SCALARS + _INT_SCALARS + _FLOAT_SCALARS)
     return frozenset()

@@ -156,6 +156,9 @@ def describe(
         keep.append(arr)
         return _addr(arr)
 
+    d[k.D_SIZE] = size
+    for field, address in k.shared_parts().items():
+        d[field] = address
     d[k.D_TABLE] = at(lanes.table)
     d[k.D_LANES] = lanes.num
     d[k.D_EDGES] = at(lanes.edges)

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 from llvmlite import ir
-from numba import carray, literal_unroll, njit, types
+from numba import carray, cfunc, literal_unroll, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic, overload
 
@@ -54,7 +54,10 @@ D_CRASH = 28
 # the lock file's descriptor + 1, the address of libc's flock, the address of the
 # directory's epoch array and the epoch this descriptor was made at.
 D_LOCK, D_FLOCK, D_SYNC, D_SYNC_EPOCH = 29, 30, 31, 32
-HEADER = 33
+# The descriptor's length, and the addresses of the compiled parts every layout's
+# entries share (called through these, they are not compiled again for each layout).
+D_SIZE, D_FN_LOCK, D_FN_UNLOCK, D_FN_PREPARE, D_FN_COMMIT = 33, 34, 35, 36, 37
+HEADER = 38
 _LOCK_EX, _LOCK_UN = 2, 8
 # The exit status of a commit the crash countdown stopped (the kill tests' "died").
 CRASH_EXIT = 77
@@ -80,7 +83,11 @@ DTYPE_CODES = {
     "float32": 9,
     "float64": 10,
 }
-C_BOOL, C_I64, C_U64, C_F32, C_F64 = 0, 4, 8, 9, 10
+C_BOOL, C_I32, C_I64, C_U64, C_F32, C_F64 = 0, 3, 4, 8, 9, 10
+# The columns one scalar value (a Python or NumPy number) is written into by the
+# commit; scalars for other columns take the planning path.
+_SCALAR_COLUMN = np.zeros(11, dtype=np.bool_)
+_SCALAR_COLUMN[[C_BOOL, C_I32, C_I64, C_F32, C_F64]] = True
 # Journal head words and states (replaybuf.core.journal).
 J_STATE, J_COUNT, J_ADDED = 0, 1, 2
 J_IDLE, J_ADD = 0, 1
@@ -90,18 +97,6 @@ J_IDLE, J_ADD = 0, 1
 OK, SLOW, GROW, BAD_LEAF = 0, 1, 2, 3
 # A float64 from this magnitude on rounds to inf in float32 (the planning path refuses it).
 F32_OVERFLOW = float((2 - 2.0**-24) * 2.0**127)
-_INT_BOUNDS = (
-    (0, 1),
-    (-(2**7), 2**7 - 1),
-    (-(2**15), 2**15 - 1),
-    (-(2**31), 2**31 - 1),
-    (-(2**63), 2**63 - 1),
-    (0, 2**8 - 1),
-    (0, 2**16 - 1),
-    (0, 2**32 - 1),
-)
-_LO = np.array([lo for lo, _ in _INT_BOUNDS], dtype=np.int64)
-_HI = np.array([hi for _, hi in _INT_BOUNDS], dtype=np.int64)
 
 
 def _ptr_typing(typingctx, addr):
@@ -152,8 +147,53 @@ def _call2_typing(typingctx, fn, a, b):
     return sig, codegen
 
 
+def _call_typing(typingctx, fn, args):
+    """Call ``int64 f(int64, ...)`` at address ``fn`` with the int64s of tuple ``args``
+    (the shared parts, as C functions: their code is not compiled into the caller)."""
+    n = len(args)
+    sig = types.int64(types.int64, types.UniTuple(types.int64, n))
+
+    def codegen(context, builder, signature, cargs):
+        i64 = ir.IntType(64)
+        fnty = ir.FunctionType(i64, [i64] * n)
+        f = builder.inttoptr(cargs[0], fnty.as_pointer())
+        values = [builder.extract_value(cargs[1], i) for i in range(n)]
+        return builder.call(f, values)
+
+    return sig, codegen
+
+
+def _memcpy_typing(typingctx, dst, src, n):
+    """``memcpy(dst, src, n)`` on addresses (an LLVM memcpy: little code to compile)."""
+    sig = types.void(types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        u8p = ir.IntType(8).as_pointer()
+        d = builder.inttoptr(args[0], u8p)
+        s_ = builder.inttoptr(args[1], u8p)
+        cgutils.raw_memcpy(builder, d, s_, args[2], 1)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+def _store_typing(typingctx, addr, value):
+    """Store ``value`` (an int or float of the column's width) at address ``addr``."""
+    sig = types.void(types.int64, value)
+
+    def codegen(context, builder, signature, args):
+        ty = context.get_data_type(signature.args[1])
+        builder.store(args[1], builder.inttoptr(args[0], ty.as_pointer()))
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 _ptr: Any = intrinsic(_ptr_typing)
+_memcpy: Any = intrinsic(_memcpy_typing)
+_store: Any = intrinsic(_store_typing)
 _exit: Any = intrinsic(_exit_typing)
+_call: Any = intrinsic(_call_typing)
 _call2: Any = intrinsic(_call2_typing)
 _fence: Any = intrinsic(_fence_typing)
 # Options of the overloads' compiled implementations (a plain dict: numba's stubs type
@@ -191,7 +231,7 @@ def step(desc):
 def _bytes_copy(dst, src, n):
     """Copy ``n`` bytes from address ``src`` to address ``dst``."""
     if n > 0:
-        _u8(dst, n)[:] = _u8(src, n)
+        _memcpy(dst, src, n)
 
 
 # -- values ----------------------------------------------------------------------------------
@@ -247,7 +287,7 @@ def _check_value(desc, base, v, rows):
         def check_bool(desc, base, v, rows):
             if rows >= 0 or desc[base + V_NDIM] != 0:
                 return SLOW
-            return OK if 0 <= desc[base + V_CODE] <= C_F64 else SLOW
+            return OK if _SCALAR_COLUMN[desc[base + V_CODE]] else SLOW
 
         return check_bool
     if isinstance(v, types.Integer):
@@ -255,21 +295,17 @@ def _check_value(desc, base, v, rows):
         wide_unsigned = not signed and getattr(v, "bitwidth", 64) == 64
 
         def check_int(desc, base, v, rows):
-            # NumPy's same-kind casts: signed ints into signed ints and floats, unsigned
-            # ones into any ints and floats; integers must fit a narrower column.
+            # NumPy's same-kind casts: integers into int32, int64 and float columns,
+            # fitting the int32 ones (a bool column takes no integer).
             code = desc[base + V_CODE]
-            if rows >= 0 or desc[base + V_NDIM] != 0 or code <= C_BOOL or code > C_F64:
+            if rows >= 0 or desc[base + V_NDIM] != 0 or code == C_BOOL:
                 return SLOW
-            if code == C_F32 or code == C_F64:
-                return OK
-            if signed and code >= 5:  # an unsigned column
+            if not _SCALAR_COLUMN[code] or wide_unsigned:
                 return SLOW
-            if wide_unsigned:  # uint64 values: only into a uint64 column here
-                return OK if code == C_U64 else SLOW
-            x = np.int64(v)
-            if code == C_U64:
-                return OK
-            return OK if _LO[code] <= x <= _HI[code] else SLOW
+            if code == C_I32:
+                x = np.int64(v)
+                return OK if -(2**31) <= x <= 2**31 - 1 else SLOW
+            return OK
 
         return check_int
     if isinstance(v, types.Float):
@@ -293,46 +329,46 @@ def _check_value(desc, base, v, rows):
 
 @overload(put_value, jit_options=_JIT)
 def _put_value(desc, base, v, slots, rows):
-    if isinstance(v, types.Array):
+    if isinstance(v, types.Array) and v.layout == "C":
 
         def put_array(desc, base, v, slots, rows):
+            # Bytes from the array's own memory: no NumPy routine is compiled per dtype.
             width = desc[base + V_ROW]
             addr = desc[base + V_ADDR]
-            src = np.ascontiguousarray(v)
-            flat = src.reshape(-1).view(np.uint8)
+            src = v.ctypes.data
             count = 1 if rows < 0 else rows
             for r in range(count):
-                dst = _u8(addr + slots[r] * width, width)
-                dst[:] = flat[r * width : (r + 1) * width]
+                _bytes_copy(addr + slots[r] * width, src + r * width, width)
 
         return put_array
+    if isinstance(v, types.Array):
+
+        def put_strided(desc, base, v, slots, rows):
+            width = desc[base + V_ROW]
+            addr = desc[base + V_ADDR]
+            src = np.ascontiguousarray(v)  # a copy of a strided input, then its bytes
+            at = src.ctypes.data
+            count = 1 if rows < 0 else rows
+            for r in range(count):
+                _bytes_copy(addr + slots[r] * width, at + r * width, width)
+
+        return put_strided
 
     def put_scalar(desc, base, v, slots, rows):
+        # Checked: the column is one of _SCALAR_COLUMN's, and the value fits it.
         code = desc[base + V_CODE]
-        addr = desc[base + V_ADDR]
+        at = desc[base + V_ADDR]
         slot = slots[0]
         if code == C_F64:
-            carray(_ptr(addr + slot * 8), (1,), np.float64)[0] = v
+            _store(at + slot * 8, np.float64(v))
         elif code == C_F32:
-            carray(_ptr(addr + slot * 4), (1,), np.float32)[0] = v
+            _store(at + slot * 4, np.float32(v))
         elif code == C_I64:
-            carray(_ptr(addr + slot * 8), (1,), np.int64)[0] = v
-        elif code == C_U64:
-            carray(_ptr(addr + slot * 8), (1,), np.uint64)[0] = v
-        elif code == C_BOOL:
-            carray(_ptr(addr + slot), (1,), np.bool_)[0] = v
-        elif code == 1:
-            carray(_ptr(addr + slot), (1,), np.int8)[0] = v
-        elif code == 2:
-            carray(_ptr(addr + slot * 2), (1,), np.int16)[0] = v
-        elif code == 3:
-            carray(_ptr(addr + slot * 4), (1,), np.int32)[0] = v
-        elif code == 5:
-            carray(_ptr(addr + slot), (1,), np.uint8)[0] = v
-        elif code == 6:
-            carray(_ptr(addr + slot * 2), (1,), np.uint16)[0] = v
-        elif code == 7:
-            carray(_ptr(addr + slot * 4), (1,), np.uint32)[0] = v
+            _store(at + slot * 8, np.int64(v))
+        elif code == C_I32:
+            _store(at + slot * 4, np.int32(v))
+        else:  # C_BOOL
+            _store(at + slot, np.uint8(1 if v else 0))
 
     return put_scalar
 
@@ -590,6 +626,70 @@ def unlock(desc: np.ndarray, done: bool) -> None:
     _call2(desc[D_FLOCK], desc[D_LOCK] - 1, _LOCK_UN)
 
 
+# -- the shared parts, as C functions ---------------------------------------------------------
+
+_I64 = types.int64
+
+
+@njit(inline="always")
+def _desc(addr):
+    """The descriptor at ``addr`` (its length is in it)."""
+    return _i64(addr, _i64(addr, HEADER)[D_SIZE])
+
+
+@cfunc(_I64(_I64), cache=True)
+def c_lock(d):
+    return lock(_desc(d))
+
+
+@cfunc(_I64(_I64, _I64), cache=True)
+def c_unlock(d, done):
+    unlock(_desc(d), done != 0)
+    return 0
+
+
+@cfunc(_I64(_I64, _I64, _I64, _I64), cache=True)
+def c_prepare(d, lanes_at, rows, added):
+    """Before any write: the lanes, the tree's new-leaf priority, the journal's copies."""
+    desc = _desc(d)
+    lanes = _i64(lanes_at, rows)
+    if check_lanes(desc, lanes) != OK or not leaf_ok(desc):
+        return SLOW
+    if desc[D_JHEAD] == 0:
+        return OK
+    slots = np.empty(rows, dtype=np.int64)
+    next_slots(desc, lanes, slots)
+    return journal_keep(desc, slots, added)
+
+
+@cfunc(_I64(_I64, _I64, _I64, _I64, _I64, _I64, _I64, _I64), cache=True)
+def c_commit(d, lanes_at, rows, term_at, trunc_at, steps_at, out_at, ret_at):
+    """Claim, book, stamp, write the step columns, enter the tree (rows checked)."""
+    desc = _desc(d)
+    lanes = _i64(lanes_at, rows)
+    term = carray(_ptr(term_at), (rows,), np.bool_)
+    trunc = carray(_ptr(trunc_at), (rows,), np.bool_)
+    steps = _f64(steps_at, rows)
+    out = carray(_ptr(out_at), (3, rows), np.int64)
+    ret = _f64(ret_at, rows)
+    commit_steps(desc, lanes, term, trunc, steps, True, True, out, ret)
+    return 0
+
+
+def shared_parts() -> dict[int, int]:
+    """The descriptor fields of the shared parts: their addresses."""
+    parts: dict[int, Any] = {
+        D_FN_LOCK: c_lock,
+        D_FN_UNLOCK: c_unlock,
+        D_FN_PREPARE: c_prepare,
+        D_FN_COMMIT: c_commit,
+    }
+    return {field: int(fn.address) for field, fn in parts.items()}
+
+
+# -- the per-add entries (compiled per layout: only the values' checks and writes) ------------
+
+
 @njit(cache=True, nogil=True)
 def add_one(desc, out, term, trunc, rew, *values):
     """One transition into lane 0: ``term``/``trunc`` bools, ``rew`` a float (scalar reward).
@@ -600,40 +700,31 @@ def add_one(desc, out, term, trunc, rew, *values):
     """
     if desc[D_VAL] == 0:  # the dry run that compiles this specialisation
         return 0.0
-    if lock(desc) != OK:
-        out[0, 0] = -SLOW
-        return 0.0
-    ret = _add_one(desc, out, term, trunc, rew, *values)
-    unlock(desc, out[0, 0] >= 0)
-    return ret
-
-
-@njit(cache=True, nogil=True)
-def _add_one(desc, out, term, trunc, rew, *values):
-    if check_values(desc, -1, *values) != OK or not leaf_ok(desc):
+    d = desc.ctypes.data
+    if _call(desc[D_FN_LOCK], (d,)) != OK:
         out[0, 0] = -SLOW
         return 0.0
     r = np.float64(item(rew))
+    status = check_values(desc, -1, *values)
     if desc[D_REW_KIND] == REW_F32 and abs(r) >= F32_OVERFLOW and abs(r) < np.inf:
-        out[0, 0] = -SLOW
-        return 0.0
+        status = SLOW
     lanes = np.zeros(1, dtype=np.int64)
-    if desc[D_JHEAD] != 0:
-        slots = np.empty(1, dtype=np.int64)
-        next_slots(desc, lanes, slots)
-        if journal_keep(desc, slots, 1) != OK:
-            out[0, 0] = -GROW
-            return 0.0
-    t = np.empty(1, dtype=np.bool_)
-    t[0] = item(term)
-    u = np.empty(1, dtype=np.bool_)
-    u[0] = item(trunc)
-    steps = np.empty(1, dtype=np.float64)
+    if status == OK:
+        status = _call(desc[D_FN_PREPARE], (d, lanes.ctypes.data, 1, 1))
+    if status != OK:
+        out[0, 0] = -status
+        _call(desc[D_FN_UNLOCK], (d, 0))
+        return 0.0
+    flags = np.empty(2, dtype=np.bool_)
+    flags[0] = item(term)
+    flags[1] = item(trunc)
+    steps = np.empty(2, dtype=np.float64)  # [reward, return]
     steps[0] = r
-    ret = np.empty(1, dtype=np.float64)
-    commit_steps(desc, lanes, t, u, steps, True, True, out, ret)
+    f, at = flags.ctypes.data, steps.ctypes.data
+    _call(desc[D_FN_COMMIT], (d, lanes.ctypes.data, 1, f, f + 1, at, out.ctypes.data, at + 8))
     put_values(desc, out[0], -1, *values)
-    return ret[0]
+    _call(desc[D_FN_UNLOCK], (d, 1))
+    return steps[1]
 
 
 @njit(cache=True, nogil=True)
@@ -645,37 +736,42 @@ def add_rows(desc, out, ret, lanes, term, trunc, rew, *values):
     """
     if desc[D_VAL] == 0:  # the dry run that compiles this specialisation
         return OK
-    if lock(desc) != OK:
-        return SLOW
-    status = _add_rows(desc, out, ret, lanes, term, trunc, rew, *values)
-    unlock(desc, status == OK)
-    return status
-
-
-@njit(cache=True, nogil=True)
-def _add_rows(desc, out, ret, lanes, term, trunc, rew, *values):
+    d = desc.ctypes.data
     rows = lanes.shape[0]
     if rows == 0 or term.shape[0] != rows or trunc.shape[0] != rows or rew.shape[0] != rows:
         return SLOW
-    if check_lanes(desc, lanes) != OK:
+    if _call(desc[D_FN_LOCK], (d,)) != OK:
         return SLOW
-    if desc[D_REW_KIND] == REW_F32:
-        for r in range(rows):
-            x = np.float64(rew[r])
-            if abs(x) >= F32_OVERFLOW and abs(x) < np.inf:
-                return SLOW
-    if check_values(desc, rows, *values) != OK or not leaf_ok(desc):
-        return SLOW
-    if desc[D_JHEAD] != 0:
-        slots = np.empty(rows, dtype=np.int64)
-        next_slots(desc, lanes, slots)
-        if journal_keep(desc, slots, rows) != OK:
-            return GROW
+    status = check_values(desc, rows, *values)
     steps = np.empty(rows, dtype=np.float64)
     for r in range(rows):
-        steps[r] = rew[r]
-    commit_steps(desc, lanes, term, trunc, steps, True, True, out, ret)
+        x = np.float64(rew[r])
+        steps[r] = x
+        if desc[D_REW_KIND] == REW_F32 and abs(x) >= F32_OVERFLOW and abs(x) < np.inf:
+            status = SLOW
+    lanes_c = np.ascontiguousarray(lanes)
+    if status == OK:
+        status = _call(desc[D_FN_PREPARE], (d, lanes_c.ctypes.data, rows, rows))
+    if status != OK:
+        _call(desc[D_FN_UNLOCK], (d, 0))
+        return status
+    term_c = np.ascontiguousarray(term)
+    trunc_c = np.ascontiguousarray(trunc)
+    _call(
+        desc[D_FN_COMMIT],
+        (
+            d,
+            lanes_c.ctypes.data,
+            rows,
+            term_c.ctypes.data,
+            trunc_c.ctypes.data,
+            steps.ctypes.data,
+            out.ctypes.data,
+            ret.ctypes.data,
+        ),
+    )
     put_values(desc, out[0], rows, *values)
+    _call(desc[D_FN_UNLOCK], (d, 1))
     return OK
 
 
