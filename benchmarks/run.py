@@ -38,8 +38,11 @@ if str(BENCH_DIR) not in sys.path:
 WORKLOAD_NAMES = (
     "batch",
     "add",
+    "add_call",
     "vec_add",
     "vec_add_spec",
+    "vec_add_call",
+    "sb3_add",
     "sample",
     "vec_sample",
     "prio",
@@ -204,6 +207,28 @@ def git_describe() -> str:
     return head + (" (with uncommitted changes)" if dirty else "")
 
 
+def _write_path_text(
+    sections: dict[str, Any],
+    targets: Any,
+    table: Any,
+) -> str:
+    """The add path's two tables (the issue's targets, the call against end to end), if run."""
+    parts = []
+    got = targets(sections)
+    if got:
+        parts.append(
+            "Add-path targets (issue 21), ratios of this run (speed: above 1× replaybuf is "
+            "faster; the SB3 adapter rows are time ratios):\n\n" + got
+        )
+    if any(k in sections for k in ("add_call", "vec_add_call")):
+        parts.append(
+            "The add call alone (input built beforehand) beside the end-to-end add (input "
+            "built in the loop), µs per call; building the input is their difference (sb3's and "
+            "cpprb's inputs need nothing built, so theirs shows the noise):\n\n" + table(sections)
+        )
+    return "\n".join(parts).rstrip()
+
+
 # Suites that start processes, Ray clusters or files larger than RAM: one script each.
 SUITES = {"memmap": "memmap_bench.py", "shared": "shared_bench.py", "ray": "ray_bench.py"}
 
@@ -230,7 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     from rbbench import report
     from rbbench.harness import TimingConfig
     from rbbench.libs import all_libraries
-    from rbbench.workloads import PRESENTATION, QUICK, WORKLOADS, Context, Params
+    from rbbench.suite import PRESENTATION, WORKLOADS
+    from rbbench.workloads import QUICK, Context, Params
+    from rbbench.write_path import targets_markdown, write_path_markdown
 
     threads = single_threaded_torch()
     params = QUICK if args.quick else Params()
@@ -280,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
         "params": {k: v for k, v in params.__dict__.items()},
         "elapsed_s": round(elapsed, 1),
     }
-    md = report.results_markdown(info, ordered_secs, list(libs), settings)
+    write_path = _write_path_text(sections, targets_markdown, write_path_markdown)
+    md = report.results_markdown(info, ordered_secs, list(libs), settings, write_path)
     partial = args.quick or bool(args.only)
     prefix = (
         Path(args.out) if args.out else BENCH_DIR / ("results-partial" if partial else "results")
@@ -303,6 +331,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{info['python']}, load average {info['load']}; full tables in "
         "`benchmarks/results.md`.\n\n" + report.summary_markdown(ordered_secs, list(libs))
     )
+    if write_path:
+        summary += "\n\n" + write_path
     for target in targets:
         if os.path.exists(target) and report.inject(target, summary, README_START, README_END):
             log(f"updated the results table in {target}")

@@ -86,6 +86,9 @@ class Case:
     transitions one call handles (for transitions/s). ``number`` fixes the
     iterations per round; ``None`` calibrates it to the round target.
     ``keep`` holds whatever must stay alive (the buffer) while ``op`` runs.
+    ``warmup_calls`` calls of ``op`` run before anything is calibrated or timed
+    (the add workloads: replaybuf compiles a layout's commit after its first
+    64 adds, so a timed add must come after more than that).
     """
 
     op: Op
@@ -94,6 +97,7 @@ class Case:
     note: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
     keep: Any = None
+    warmup_calls: int = 0
 
 
 def _time_loop(op: Op, number: int) -> float:
@@ -173,6 +177,8 @@ def _run_rounds(
             cells[lib] = error_cell(lib, case)
             continue
         try:
+            for _ in range(case.warmup_calls):
+                case.op()
             if case.number:
                 case.op()  # one warm-up call for fixed-count (slow) operations
                 numbers[lib] = case.number

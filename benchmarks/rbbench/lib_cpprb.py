@@ -17,7 +17,7 @@ import numpy as np
 
 from rbbench.data import Frames, Transitions
 from rbbench.harness import Case, NotAvailable, Op
-from rbbench.libs import Built, Library, cycle, import_module
+from rbbench.libs import ADD_WARMUP, Built, Library, cycle, import_module
 
 CHUNK = 100_000
 
@@ -156,7 +156,43 @@ class Cpprb(Library):
             o, on, a, r, d = next(rows)
             return add(obs=o, act=a, rew=r, next_obs=on, done=d)
 
-        return Case(op)
+        return Case(op, warmup_calls=ADD_WARMUP)
+
+    def case_add_call(self, buf: Built, pool: Transitions) -> Case:
+        # cpprb's natural input is keywords: the same call as case_add, the dict of
+        # keywords built beforehand
+        kws = cycle(
+            [
+                {"obs": o, "act": a, "rew": r, "next_obs": on, "done": d}
+                for o, on, a, r, d in zip(
+                    list(pool.obs),
+                    list(pool.obs_next),
+                    pool.act.tolist(),
+                    pool.rew.tolist(),
+                    pool.done.tolist(),
+                    strict=True,
+                )
+            ]
+        )
+        add = buf.obj.add
+        return Case(lambda: add(**next(kws)), note="add(**keywords)", warmup_calls=ADD_WARMUP)
+
+    def case_vec_add_call(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        kws = cycle(
+            [
+                {"obs": c.obs, "act": c.act, "rew": c.rew, "next_obs": c.obs_next, "done": c.done}
+                for c in (
+                    pool.slice(s, s + n_envs) for s in range(0, len(pool) - n_envs + 1, n_envs)
+                )
+            ]
+        )
+        add = buf.obj.add
+        return Case(
+            lambda: add(**next(kws)),
+            items_per_op=n_envs,
+            note="one add(**keywords) of n_envs rows (no lanes)",
+            warmup_calls=ADD_WARMUP,
+        )
 
     def case_vec_add(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
         chunks = cycle(
@@ -168,7 +204,12 @@ class Cpprb(Library):
             c = next(chunks)
             return add(obs=c.obs, act=c.act, rew=c.rew, next_obs=c.obs_next, done=c.done)
 
-        return Case(op, items_per_op=n_envs, note="one add() of n_envs rows (no lanes)")
+        return Case(
+            op,
+            items_per_op=n_envs,
+            note="one add() of n_envs rows (no lanes)",
+            warmup_calls=ADD_WARMUP,
+        )
 
     def case_sample(self, buf: Built, batch_size: int) -> Case:
         sample = buf.obj.sample

@@ -19,7 +19,7 @@ import numpy as np
 
 from rbbench.data import Frames, Transitions
 from rbbench.harness import Case
-from rbbench.libs import Built, Library, cycle, import_module
+from rbbench.libs import ADD_WARMUP, Built, Library, cycle, import_module
 
 
 class SB3(Library):
@@ -126,7 +126,11 @@ class SB3(Library):
             o, on, a, r, d = next(rows)
             return add(o, on, a, r, d, [{}])
 
-        return Case(op, note="arrays with a leading n_envs=1 axis")
+        return Case(op, note="arrays with a leading n_envs=1 axis", warmup_calls=ADD_WARMUP)
+
+    def case_add_call(self, buf: Built, pool: Transitions) -> Case:
+        # SB3's input is its arrays, with nothing to build: the call is the whole add
+        return self.case_add(buf, pool)
 
     def case_vec_add(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
         chunks = cycle(
@@ -139,7 +143,10 @@ class SB3(Library):
             c = next(chunks)
             return add(c.obs, c.obs_next, c.act, c.rew, c.done, infos)
 
-        return Case(op, items_per_op=n_envs, note=f"n_envs={n_envs}")
+        return Case(op, items_per_op=n_envs, note=f"n_envs={n_envs}", warmup_calls=ADD_WARMUP)
+
+    def case_vec_add_call(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        return self.case_vec_add(buf, pool, n_envs)
 
     def case_sample(self, buf: Built, batch_size: int) -> Case:
         sample = buf.obj.sample

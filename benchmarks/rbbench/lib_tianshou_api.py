@@ -19,7 +19,7 @@ import numpy as np
 
 from rbbench.data import Frames, Transitions
 from rbbench.harness import Case, Op
-from rbbench.libs import Built, Library, cycle, import_module
+from rbbench.libs import ADD_WARMUP, Built, Library, cycle, import_module
 
 #: seconds a round of a fixed-count case aims at (the harness's default round)
 ROUND_S = 0.2
@@ -39,15 +39,37 @@ def _rows(pool: Transitions) -> list[tuple[Any, ...]]:
     )
 
 
+def _chunks(pool: Transitions, n_envs: int) -> list[Transitions]:
+    """The pool as consecutive steps of ``n_envs`` rows (views)."""
+    return [pool.slice(s, s + n_envs) for s in range(0, len(pool) - n_envs + 1, n_envs)]
+
+
+def _row_dict(c: Transitions) -> dict[str, np.ndarray]:
+    """One vector step's columns as the keyword arguments of ``Batch`` (or a plain dict)."""
+    return {
+        "obs": c.obs,
+        "act": c.act,
+        "rew": c.rew,
+        "terminated": c.terminated,
+        "truncated": c.truncated,
+        "obs_next": c.obs_next,
+    }
+
+
 class TianshouAPI(Library):
     """Adapter over a module exposing ``Batch``, ``ReplayBuffer``, ``VectorReplayBuffer``..."""
 
     save_suffix = ".hdf5"
 
-    def __init__(self, name: str, module: str, distributions: tuple[str, ...]) -> None:
+    def __init__(
+        self, name: str, module: str, distributions: tuple[str, ...], dict_rows: bool = False
+    ) -> None:
         self.name = name
         self.module = module
         self.distributions = distributions
+        # Whether the add workloads get a row with a plain dict as the input (replaybuf
+        # takes one; Tianshou's add reads Batch attributes, so a dict is not its input).
+        self.dict_rows = dict_rows
         self._mod: Any = None
 
     def versions(self) -> dict[str, str]:
@@ -203,7 +225,59 @@ class TianshouAPI(Library):
                 batch_cls(obs=o, act=a, rew=r, terminated=t, truncated=False, obs_next=on, info={})
             )
 
-        return Case(op, note=buf.note)
+        return Case(op, note=buf.note, warmup_calls=ADD_WARMUP)
+
+    def extra_add(self, buf: Built, pool: Transitions) -> dict[str, Case]:
+        if not self.dict_rows:
+            return {}
+        rows = cycle(_rows(pool))
+        add = buf.obj.add
+
+        def op() -> Any:
+            o, on, a, r, t = next(rows)
+            return add(
+                {"obs": o, "act": a, "rew": r, "terminated": t, "truncated": False, "obs_next": on}
+            )
+
+        return {
+            f"{self.name} (dict)": Case(
+                op, note="a plain dict built in the loop", warmup_calls=ADD_WARMUP
+            )
+        }
+
+    def case_add_call(self, buf: Built, pool: Transitions) -> Case:
+        # The spec's Batch of one transition, built beforehand: only add() is timed.
+        batch_cls = self.mod.Batch
+        batches = cycle(
+            [
+                batch_cls(obs=o, act=a, rew=r, terminated=t, truncated=False, obs_next=on, info={})
+                for o, on, a, r, t in _rows(pool)
+            ]
+        )
+        add = buf.obj.add
+        return Case(
+            lambda: add(next(batches)),
+            note="Batch(..., info={}) built beforehand",
+            warmup_calls=ADD_WARMUP,
+        )
+
+    def extra_add_call(self, buf: Built, pool: Transitions) -> dict[str, Case]:
+        if not self.dict_rows:
+            return {}
+        dicts = cycle(
+            [
+                {"obs": o, "act": a, "rew": r, "terminated": t, "truncated": False, "obs_next": on}
+                for o, on, a, r, t in _rows(pool)
+            ]
+        )
+        add = buf.obj.add
+        return {
+            f"{self.name} (dict)": Case(
+                lambda: add(next(dicts)),
+                note="a plain dict built beforehand",
+                warmup_calls=ADD_WARMUP,
+            )
+        }
 
     def case_vec_add(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
         return self._vec_add(buf, pool, n_envs, lambda: {})
@@ -214,9 +288,7 @@ class TianshouAPI(Library):
 
     def _vec_add(self, buf: Built, pool: Transitions, n_envs: int, info: Callable[[], Any]) -> Case:
         batch_cls = self.mod.Batch
-        chunks = cycle(
-            [pool.slice(s, s + n_envs) for s in range(0, len(pool) - n_envs + 1, n_envs)]
-        )
+        chunks = cycle(_chunks(pool, n_envs))
         ids = np.arange(n_envs)
         add = buf.obj.add
 
@@ -235,7 +307,60 @@ class TianshouAPI(Library):
                 buffer_ids=ids,
             )
 
-        return Case(op, items_per_op=n_envs, note=buf.note)
+        return Case(op, items_per_op=n_envs, note=buf.note, warmup_calls=ADD_WARMUP)
+
+    def extra_vec_add(self, buf: Built, pool: Transitions, n_envs: int) -> dict[str, Case]:
+        if not self.dict_rows:
+            return {}
+        chunks = cycle(_chunks(pool, n_envs))
+        ids = np.arange(n_envs)
+        add = buf.obj.add
+
+        def op() -> Any:
+            c = next(chunks)
+            return add(_row_dict(c), buffer_ids=ids)
+
+        return {
+            f"{self.name} (dict)": Case(
+                op,
+                items_per_op=n_envs,
+                note="a plain dict of the step's arrays built in the loop",
+                warmup_calls=ADD_WARMUP,
+            )
+        }
+
+    def case_vec_add_call(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        # The spec's form, built beforehand: info an object array of one empty dict per row.
+        batch_cls = self.mod.Batch
+        batches = cycle(
+            [
+                batch_cls(**_row_dict(c), info=np.array([{}] * n_envs, dtype=object))
+                for c in _chunks(pool, n_envs)
+            ]
+        )
+        ids = np.arange(n_envs)
+        add = buf.obj.add
+        return Case(
+            lambda: add(next(batches), buffer_ids=ids),
+            items_per_op=n_envs,
+            note=f"Batch(..., info=np.array([{{}}] * {n_envs}, dtype=object)) built beforehand",
+            warmup_calls=ADD_WARMUP,
+        )
+
+    def extra_vec_add_call(self, buf: Built, pool: Transitions, n_envs: int) -> dict[str, Case]:
+        if not self.dict_rows:
+            return {}
+        dicts = cycle([_row_dict(c) for c in _chunks(pool, n_envs)])
+        ids = np.arange(n_envs)
+        add = buf.obj.add
+        return {
+            f"{self.name} (dict)": Case(
+                lambda: add(next(dicts), buffer_ids=ids),
+                items_per_op=n_envs,
+                note="a plain dict of the step's arrays built beforehand",
+                warmup_calls=ADD_WARMUP,
+            )
+        }
 
     def case_sample(self, buf: Built, batch_size: int) -> Case:
         sample = buf.obj.sample

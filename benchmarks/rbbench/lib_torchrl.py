@@ -22,7 +22,7 @@ import numpy as np
 
 from rbbench.data import Transitions
 from rbbench.harness import Case
-from rbbench.libs import Built, Library, cycle, import_module
+from rbbench.libs import ADD_WARMUP, Built, Library, cycle, import_module
 
 #: SliceSampler settings by row label: the sequence workload's main row, then its extra rows
 SEQUENCE_SETTINGS: dict[str, dict[str, bool]] = {
@@ -245,7 +245,41 @@ class TorchRL(Library):
                 tensordict({"obs": o, "act": a, "rew": r, "done": d, "next_obs": on}, batch_size=[])
             )
 
-        return Case(op, note="ReplayBuffer(LazyTensorStorage).add(TensorDict)")
+        return Case(
+            op, note="ReplayBuffer(LazyTensorStorage).add(TensorDict)", warmup_calls=ADD_WARMUP
+        )
+
+    def case_add_call(self, buf: Built, pool: Transitions) -> Case:
+        _, _, td = self._load()
+        tds = cycle(
+            [
+                td.TensorDict(
+                    {"obs": o, "act": a, "rew": r, "done": d, "next_obs": on}, batch_size=[]
+                )
+                for o, a, r, d, on in self._rows(pool)
+            ]
+        )
+        add = buf.obj.add
+        return Case(
+            lambda: add(next(tds)),
+            note="add(TensorDict) built beforehand",
+            warmup_calls=ADD_WARMUP,
+        )
+
+    def case_vec_add_call(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        tds = cycle(
+            [
+                self._tensordict(pool.slice(s, s + n_envs))
+                for s in range(0, len(pool) - n_envs + 1, n_envs)
+            ]
+        )
+        extend = buf.obj.extend
+        return Case(
+            lambda: extend(next(tds)),
+            items_per_op=n_envs,
+            note="extend(TensorDict of n_envs rows) built beforehand, no lanes",
+            warmup_calls=ADD_WARMUP,
+        )
 
     def case_vec_add(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
         chunks = cycle(
@@ -263,7 +297,12 @@ class TorchRL(Library):
             # rebuild the TensorDict from its tensors, as a step's output would be built
             return extend(tensordict(dict(c.items()), batch_size=[n_envs]))
 
-        return Case(op, items_per_op=n_envs, note="extend(TensorDict of n_envs rows), no lanes")
+        return Case(
+            op,
+            items_per_op=n_envs,
+            note="extend(TensorDict of n_envs rows), no lanes",
+            warmup_calls=ADD_WARMUP,
+        )
 
     def case_sample(self, buf: Built, batch_size: int) -> Case:
         sample = buf.obj.sample

@@ -20,6 +20,11 @@ import numpy as np
 from rbbench.data import Frames, Transitions
 from rbbench.harness import Case, NotAvailable, Op
 
+#: calls of every add case before any timing: more than replaybuf's COMPILE_AFTER (64)
+#: planning-path adds of a layout, after which its commit is compiled (or loaded from
+#: numba's cache), so that what is timed is the compiled path every later add takes
+ADD_WARMUP = 200
+
 
 def cycle(items: list[Any]) -> Iterator[Any]:
     """An endless iterator over ``items`` (used to feed pre-made inputs to ops)."""
@@ -112,6 +117,30 @@ class Library:
         """The vector add with ``info`` as the spec writes it: one empty dict per row."""
         raise self._na("no Batch input (no info)")
 
+    def case_add_call(self, buf: Built, pool: Transitions) -> Case:
+        """Add one transition whose input was built beforehand: only the call is timed."""
+        raise self._na("no single add")
+
+    def case_vec_add_call(self, buf: Built, pool: Transitions, n_envs: int) -> Case:
+        """One call adding one transition per environment, its input built beforehand."""
+        raise self._na("no vector add")
+
+    def extra_add(self, buf: Built, pool: Transitions) -> dict[str, Case]:
+        """Other input forms of the end-to-end single add, by row label."""
+        return {}
+
+    def extra_vec_add(self, buf: Built, pool: Transitions, n_envs: int) -> dict[str, Case]:
+        """Other input forms of the end-to-end vector add, by row label."""
+        return {}
+
+    def extra_add_call(self, buf: Built, pool: Transitions) -> dict[str, Case]:
+        """Other input forms of the single add call, by row label."""
+        return {}
+
+    def extra_vec_add_call(self, buf: Built, pool: Transitions, n_envs: int) -> dict[str, Case]:
+        """Other input forms of the vector add call, by row label."""
+        return {}
+
     def case_sample(self, buf: Built, batch_size: int) -> Case:
         """Sample ``batch_size`` transitions uniformly."""
         raise self._na("no uniform sampling")
@@ -161,7 +190,7 @@ def all_libraries() -> dict[str, Library]:
     from rbbench.lib_torchrl import TorchRL
 
     libs: list[Library] = [
-        TianshouAPI("replaybuf", "replaybuf", ("replaybuf", "numba", "h5py")),
+        TianshouAPI("replaybuf", "replaybuf", ("replaybuf", "numba", "h5py"), dict_rows=True),
         TianshouAPI("tianshou", "tianshou.data", ("tianshou",)),
         Cpprb(),
         SB3(),

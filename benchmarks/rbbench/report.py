@@ -262,8 +262,9 @@ def results_markdown(
     sections: Sequence[Section | ScalingSection],
     libraries: Sequence[str],
     settings: dict[str, Any],
+    after_summary: str = "",
 ) -> str:
-    """The whole results.md."""
+    """The whole results.md (``after_summary``: more markdown under the summary table)."""
     parts = [
         "# replaybuf benchmarks: results",
         "",
@@ -285,6 +286,7 @@ def results_markdown(
         "",
         summary_markdown(sections, libraries),
         "",
+        *([after_summary, ""] if after_summary else []),
         "## Results",
         "",
     ]

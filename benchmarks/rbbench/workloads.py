@@ -1,7 +1,8 @@
 """The workloads: what each library is asked to do, at which sizes.
 
 Each workload builds (untimed) one buffer per library from the same random
-data, asks each adapter for the operation to time, and runs all libraries'
+data (the add workloads are in :mod:`rbbench.write_path`, the registry in
+:mod:`rbbench.suite`), asks each adapter for the operation to time, and runs all libraries'
 operations in alternating rounds (see :mod:`rbbench.harness`). Workloads that
 need the same buffers (add and sample; vector add and vector sample;
 frame-stack sample and memory) share them through the run's cache.
@@ -47,6 +48,7 @@ class Params:
     seq_len: int = 80
     epoch_batch: int = 256
     epoch_rounds: int = 5
+    sb3_capacity: int = 100_000
 
 
 QUICK = Params(
@@ -56,6 +58,7 @@ QUICK = Params(
     hdf5_rounds=2,
     scaling_sizes=(10_000, 100_000),
     epoch_rounds=2,
+    sb3_capacity=10_000,
 )
 
 
@@ -184,23 +187,6 @@ def _plain(ctx: Context) -> dict[str, Built | BaseException]:
     )
 
 
-def wl_add(ctx: Context) -> list[Section]:
-    """2. Single add into a full 1e6 buffer (input construction included)."""
-    p = pool()
-    cells = run_rounds(
-        _cases(ctx, _plain(ctx), lambda lib, b: lib.case_add(b, p)), ctx.timing, ctx.log
-    )
-    return [
-        Section(
-            "add",
-            "2. Single add",
-            f"One transition (obs (4,) float32) added to a full buffer of {ctx.params.capacity:,} "
-            "(it overwrites the oldest); building the Batch / dict / TensorDict / arrays is timed.",
-            cells,
-        )
-    ]
-
-
 def _vector(ctx: Context) -> dict[str, Built | BaseException]:
     n, k = ctx.params.capacity, ctx.params.n_envs
     return ctx.buffers(
@@ -208,44 +194,6 @@ def _vector(ctx: Context) -> dict[str, Built | BaseException]:
         lambda lib: lib.build_vector(_data(ctx, n), k),
         f"vector buffer ({n:,}, {k} lanes)",
     )
-
-
-def wl_vec_add(ctx: Context) -> list[Section]:
-    """3. Vector add: one call adds one transition for each of 8 environments."""
-    p, k = pool(), ctx.params.n_envs
-    cells = run_rounds(
-        _cases(ctx, _vector(ctx), lambda lib, b: lib.case_vec_add(b, p, k)), ctx.timing, ctx.log
-    )
-    return [
-        Section(
-            "vec_add",
-            f"3. Vector add ({k} environments)",
-            f"One call adds {k} transitions, one per environment, to a full buffer of "
-            f"{ctx.params.capacity:,} (`VectorReplayBuffer(total_size, buffer_num={k})"
-            f".add(batch, buffer_ids=range({k}))`; cpprb/torchrl: one add/extend of {k} rows; "
-            f"sb3: n_envs={k}).",
-            cells,
-        )
-    ]
-
-
-def wl_vec_add_spec(ctx: Context) -> list[Section]:
-    """3b. Vector add with the spec's info: ``np.array([{}] * n, dtype=object)`` per step."""
-    p, k = pool(), ctx.params.n_envs
-    cells = run_rounds(
-        _cases(ctx, _vector(ctx), lambda lib, b: lib.case_vec_add_spec(b, p, k)),
-        ctx.timing,
-        ctx.log,
-    )
-    return [
-        Section(
-            "vec_add_spec",
-            f"3b. Vector add ({k} environments), info as the spec writes it",
-            f"As 3, with `info=np.array([{{}}] * {k}, dtype=object)` built every step, as the "
-            "spec's examples pass it (Batch-based libraries only).",
-            cells,
-        )
-    ]
 
 
 def wl_sample(ctx: Context) -> list[Section]:
@@ -649,52 +597,3 @@ def wl_epoch(ctx: Context) -> list[Section]:
             metric="seconds",
         )
     ]
-
-
-@dataclass(frozen=True)
-class Workload:
-    """A named workload, the buffer families it uses, and its function."""
-
-    name: str
-    families: frozenset[str]
-    fn: Callable[[Context], list[Any]]
-
-
-#: execution order (grouped so that shared buffers are built once)
-WORKLOADS: tuple[Workload, ...] = (
-    Workload("batch", frozenset(), wl_batch),
-    Workload("add", frozenset({"plain", "data"}), wl_add),
-    Workload("sample", frozenset({"plain", "data"}), wl_sample),
-    Workload("hdf5", frozenset({"plain", "hdf5", "data"}), wl_hdf5),
-    Workload("vec_add", frozenset({"vector", "data"}), wl_vec_add),
-    Workload("vec_add_spec", frozenset({"vector", "data"}), wl_vec_add_spec),
-    Workload("vec_sample", frozenset({"vector", "data"}), wl_vec_sample),
-    Workload("prio", frozenset({"data"}), wl_prio),
-    Workload("nstep", frozenset({"data"}), wl_nstep),
-    Workload("sequences", frozenset({"data"}), wl_sequences),
-    Workload("epoch", frozenset({"data"}), wl_epoch),
-    Workload("framestack", frozenset({"frames", "frames_bytes"}), wl_framestack),
-    Workload("framestack_small", frozenset({"frames", "frames_bytes"}), wl_framestack_small),
-    Workload("memory", frozenset({"frames", "frames_bytes"}), wl_memory),
-    Workload("scaling", frozenset(), wl_scaling),
-)
-
-#: presentation order (the issue's numbering)
-PRESENTATION = (
-    "batch",
-    "add",
-    "vec_add",
-    "vec_add_spec",
-    "sample",
-    "vec_sample",
-    "prio",
-    "framestack",
-    "framestack_small",
-    "hdf5_save",
-    "hdf5_load",
-    "memory",
-    "scaling",
-    "nstep",
-    "sequences",
-    "epoch",
-)
