@@ -23,12 +23,23 @@ observation kinds: ``small`` (obs and obs_next of 4 float32, CartPole-like) and
 data (obs, act, rew, done flags, obs_next; nothing is zeros) and start from the
 same prefilled buffer; every process's input rows are built before the timing.
 
-All processes are forked after a warm-up in the parent (replaybuf's compiled
-kernels are loaded there), wait at a barrier, then run for ``--seconds``. Each
+``--learner with,without``: each writer count runs with the learner beside the
+writers and without it (the writers only).
+
+All processes are forked after a warm-up in the parent: the learner's sample and
+update, then ``WARM_ADDS`` (128) adds of the writers' exact layout on the same
+buffer, past replaybuf's compile of that layout's commit (after its first 64
+adds), so that every writer starts on the compiled path. They wait at a barrier,
+then run for ``--seconds``. Each
 reports its operations, its wall time and its CPU time; ``cores busy`` is the
 sum of the CPU times over the wall time (at most 2 on a 2-core machine).
 Configurations alternate between the libraries; with ``--rounds`` > 1 each
 keeps its best round (the most adds; without writers, the most learner iterations).
+
+Last, the cost of one add call in one process, shared memory against RAM
+(``--cost-rounds``): replaybuf's buffer with ``storage="shared"`` and ``"ram"``,
+cpprb's ``MPPrioritizedReplayBuffer`` and ``PrioritizedReplayBuffer``, one writer's
+layout, warmed up the same way, alternating rounds of 2,000 calls, best of each.
 
 Processes are always stopped and joined, every replaybuf handle is closed,
 and the run checks that ``/dev/shm`` holds nothing it made.
@@ -43,6 +54,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import multiprocessing as mp
 import os
@@ -67,6 +79,8 @@ from run import _loadavg, ensure_replaybuf_importable, git_describe  # noqa: E40
 ALPHA, BETA = 0.6, 0.4
 BATCH = 256
 POOL = 256  # distinct input rows per writer, cycled
+WARM_ADDS = 128  # adds of the writers' layout in the parent before the fork (> 64)
+COST_CALLS = 2000  # add calls per round of the shared-against-RAM cost
 SHM = "/dev/shm"
 
 
@@ -78,6 +92,7 @@ class Setup:
     mode: str  # "single" or "batched"
     writers: int
     k: int  # transitions per add call
+    learner: bool = True  # False: the writers only, no sampling process beside them
 
     @property
     def lanes_per_writer(self) -> int:
@@ -92,6 +107,7 @@ class Result:
     learner_it_per_s: float = 0.0
     cores_busy: float = 0.0
     per_writer: list[float] = field(default_factory=list)
+    parent_add_us: float = 0.0  # µs per add call in the parent after the warm-up
     error: str = ""
 
 
@@ -126,15 +142,15 @@ def random_rows(kind: str, n: int, seed: int) -> dict[str, np.ndarray]:
 class ReplaybufShared:
     name = "replaybuf"
 
-    def __init__(self, setup: Setup, capacity: int) -> None:
+    def __init__(self, setup: Setup, capacity: int, storage: str = "shared") -> None:
         from replaybuf import PrioritizedVectorReplayBuffer
 
         self.lanes = max(1, setup.writers * setup.lanes_per_writer)
         per_lane = capacity // self.lanes
         self.buf = PrioritizedVectorReplayBuffer(
-            per_lane * self.lanes, self.lanes, alpha=ALPHA, beta=BETA, storage="shared"
+            per_lane * self.lanes, self.lanes, alpha=ALPHA, beta=BETA, storage=storage
         )
-        self.path = self.buf.path
+        self.path = self.buf.path if storage == "shared" else None
 
     def prefill(self, rows: dict[str, np.ndarray]) -> None:
         n = len(rows["act"])
@@ -162,16 +178,18 @@ class ReplaybufShared:
         return step
 
     def child_close(self) -> None:
-        self.buf.close()
+        if self.path is not None:
+            self.buf.close()
 
     def close(self) -> None:
-        self.buf.close()
+        if self.path is not None:
+            self.buf.close()
 
 
 class CpprbShared:
     name = "cpprb"
 
-    def __init__(self, setup: Setup, capacity: int) -> None:
+    def __init__(self, setup: Setup, capacity: int, storage: str = "shared") -> None:
         import cpprb
 
         shape, dtype = obs_shape(setup.obs)
@@ -182,9 +200,12 @@ class CpprbShared:
             "rew": {"dtype": np.float32},
             "done": {"dtype": np.float32},
         }
-        self.buf = cpprb.MPPrioritizedReplayBuffer(
-            capacity, env, alpha=ALPHA, ctx=mp.get_context("fork")
-        )
+        if storage == "shared":
+            self.buf = cpprb.MPPrioritizedReplayBuffer(
+                capacity, env, alpha=ALPHA, ctx=mp.get_context("fork")
+            )
+        else:
+            self.buf = cpprb.PrioritizedReplayBuffer(capacity, env, alpha=ALPHA)
         self.path = None
 
     @staticmethod
@@ -287,10 +308,19 @@ def run_setup(name: str, setup: Setup, args: argparse.Namespace) -> Result:
         writer_rows = [
             random_rows(setup.obs, POOL * setup.k, seed=100 + w) for w in range(setup.writers)
         ]
-        warm = lib.writer_calls(setup, 0, writer_rows[0])[0] if setup.writers else None
-        if warm is not None:
-            warm()
-        barrier = ctx.Barrier(setup.writers + 2)
+        if setup.writers:
+            # The writers' exact layout (keys, dtypes, shapes, lane count), WARM_ADDS times on
+            # this buffer before the fork: replaybuf compiles a layout's commit after its
+            # first 64 adds, so every forked writer starts on the compiled path.
+            calls = lib.writer_calls(setup, 0, writer_rows[0])
+            for i in range(WARM_ADDS):
+                calls[i % len(calls)]()
+            start = time.perf_counter()
+            for i in range(WARM_ADDS):
+                calls[i % len(calls)]()
+            res.parent_add_us = 1e6 * (time.perf_counter() - start) / WARM_ADDS
+        roles = setup.writers + (1 if setup.learner else 0)
+        barrier = ctx.Barrier(roles + 1)
         results = ctx.Queue()
 
         def writer_factory(w: int) -> Callable[[], Callable[[int], None]]:
@@ -301,13 +331,14 @@ def run_setup(name: str, setup: Setup, args: argparse.Namespace) -> Result:
 
             return make
 
-        procs.append(
-            ctx.Process(
-                target=child,
-                args=("learner", lib, lambda: learner, barrier, args.seconds, results),
-                daemon=True,
+        if setup.learner:
+            procs.append(
+                ctx.Process(
+                    target=child,
+                    args=("learner", lib, lambda: learner, barrier, args.seconds, results),
+                    daemon=True,
+                )
             )
-        )
         for w in range(setup.writers):
             procs.append(
                 ctx.Process(
@@ -369,14 +400,14 @@ def _rate(x: float) -> str:
     return f"{x / 1e3:,.1f} k" if x >= 1e3 else f"{x:,.0f}"
 
 
-def markdown(results: list[Result], info: dict[str, Any]) -> str:
+def markdown(results: list[Result], costs: list[dict[str, Any]], info: dict[str, Any]) -> str:
     out = [
         f"Measured {info['date']} on {info['machine']}, load average {info['load']}; "
         f"`{info['command']}`.",
         "",
-        "| obs | adds per call | writers | library | adds/s (all writers) | learner it/s | "
-        "cores busy | vs cpprb: adds | vs cpprb: learner |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| obs | adds per call | learner | writers | library | transitions added/s (all writers) | "
+        "learner it/s | cores busy | vs cpprb: adds | vs cpprb: learner |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     by = {(r.setup, r.library): r for r in results}
     setups = list(dict.fromkeys(r.setup for r in results))
@@ -385,7 +416,7 @@ def markdown(results: list[Result], info: dict[str, Any]) -> str:
             r = by.get((s, lib))
             if r is None:
                 continue
-            head = f"| {s.obs} | {s.k} | {s.writers} | {lib} |"
+            head = f"| {s.obs} | {s.k} | {'yes' if s.learner else 'no'} | {s.writers} | {lib} |"
             if r.error:
                 out.append(f"{head} error: {r.error} | | | | |")
                 continue
@@ -394,13 +425,118 @@ def markdown(results: list[Result], info: dict[str, Any]) -> str:
             if lib == "replaybuf" and other is not None and not other.error:
                 if other.adds_per_s and r.adds_per_s:
                     ra = f"{r.adds_per_s / other.adds_per_s:.2f}×"
-                if other.learner_it_per_s:
+                if other.learner_it_per_s and s.learner:
                     rl = f"{r.learner_it_per_s / other.learner_it_per_s:.2f}×"
             adds = _rate(r.adds_per_s) if s.writers else "-"
+            it = _rate(r.learner_it_per_s) if s.learner else "-"
+            out.append(f"{head} {adds} | {it} | {r.cores_busy:.2f} | {ra} | {rl} |")
+    scaling = _scaling_lines(results)
+    if scaling:
+        out += ["", "More writers, more adds? (adds/s at 1, 2, 4 writers)", "", *scaling]
+    if costs:
+        out += [
+            "",
+            "One add call in one process (no other process), µs (best of the rounds): shared "
+            "memory against the same buffer in RAM",
+            "",
+            "| obs | adds per call | library | shared µs | RAM µs | shared / RAM |",
+            "|---|---|---|---|---|---|",
+        ]
+        for c in costs:
+            if c.get("error"):
+                out.append(f"| {c['obs']} | {c['k']} | {c['library']} | error: {c['error']} | | |")
+                continue
             out.append(
-                f"{head} {adds} | {_rate(r.learner_it_per_s)} | {r.cores_busy:.2f} | {ra} | {rl} |"
+                f"| {c['obs']} | {c['k']} | {c['library']} | {c['shared_us']:.1f} | "
+                f"{c['ram_us']:.1f} | {c['shared_us'] / c['ram_us']:.2f}× |"
             )
     return "\n".join(out) + "\n"
+
+
+def _scaling_lines(results: list[Result]) -> list[str]:
+    """Per library and configuration: the adds/s by writer count, and whether they never fall."""
+    groups: dict[tuple[str, str, int, bool, str], list[Result]] = {}
+    for r in results:
+        if r.setup.writers and not r.error:
+            s = r.setup
+            groups.setdefault((s.obs, s.mode, s.k, s.learner, r.library), []).append(r)
+    lines = []
+    for (obs, _, k, learner, lib), rs in groups.items():
+        rs.sort(key=lambda r: r.setup.writers)
+        rates = [r.adds_per_s for r in rs]
+        rising = all(b >= a for a, b in itertools.pairwise(rates))
+        lines.append(
+            f"- {lib}, {obs}, {k} per call, {'with' if learner else 'without'} learner: "
+            + " / ".join(_rate(x) for x in rates)
+            + (" (never fewer)" if rising else " (**fewer with more writers**)")
+        )
+    return lines
+
+
+def _repeat(calls: list[Callable[[], Any]], n: int) -> Callable[[], None]:
+    """One op: ``n`` calls, cycling through ``calls``."""
+    cycle = [calls[i % len(calls)] for i in range(n)]
+
+    def op() -> None:
+        for call in cycle:
+            call()
+
+    return op
+
+
+def add_costs(kind: str, k: int, capacity: int, prefill: int, rounds: int) -> list[dict[str, Any]]:
+    """µs per add call of one writer's layout, shared memory against RAM, in this process.
+
+    replaybuf: ``PrioritizedVectorReplayBuffer(storage="shared")`` against the same buffer
+    with ``storage="ram"``; cpprb: ``MPPrioritizedReplayBuffer`` against
+    ``PrioritizedReplayBuffer``. Each buffer is prefilled, warmed up with ``WARM_ADDS`` adds
+    of the layout (past replaybuf's compile), then the four alternate in ``rounds`` rounds
+    of ``COST_CALLS`` calls; each keeps its best round.
+    """
+    mode = "batched" if k > 1 else "single"
+    setup = Setup(kind, mode, 1, k)
+    rows = random_rows(kind, POOL * k, seed=100)
+    pre = random_rows(kind, prefill, seed=1)
+    out: list[dict[str, Any]] = []
+    made: list[Any] = []
+    try:
+        ops: dict[tuple[str, str], Callable[[], None]] = {}
+        for lib in ("replaybuf", "cpprb"):
+            for storage in ("shared", "ram"):
+                obj = (ReplaybufShared if lib == "replaybuf" else CpprbShared)(
+                    setup, capacity, storage=storage
+                )
+                made.append(obj)
+                obj.prefill(pre)
+                calls = obj.writer_calls(setup, 0, rows)
+                for i in range(WARM_ADDS):
+                    calls[i % len(calls)]()
+                ops[(lib, storage)] = _repeat(calls, COST_CALLS)
+        best = {key: float("inf") for key in ops}
+        for r in range(rounds):
+            keys = list(ops)
+            keys = keys[r % len(keys) :] + keys[: r % len(keys)]
+            for key in keys:
+                start = time.perf_counter()
+                ops[key]()
+                best[key] = min(best[key], (time.perf_counter() - start) / COST_CALLS)
+        for lib in ("replaybuf", "cpprb"):
+            out.append(
+                {
+                    "obs": kind,
+                    "k": k,
+                    "library": lib,
+                    "shared_us": 1e6 * best[(lib, "shared")],
+                    "ram_us": 1e6 * best[(lib, "ram")],
+                }
+            )
+    except Exception as exc:
+        out.append({"obs": kind, "k": k, "library": "?", "error": f"{type(exc).__name__}: {exc}"})
+    finally:
+        for obj in made:
+            with contextlib.suppress(Exception):
+                obj.close()
+    return out
 
 
 def _score(r: Result) -> float:
@@ -423,6 +559,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--obs", default="small,frame", help="small (4 float32) and/or frame (84x84)")
     ap.add_argument("--modes", default="single,batched", help="single and/or batched adds")
     ap.add_argument("--k", type=int, default=8, help="transitions per call in batched mode")
+    ap.add_argument(
+        "--learner",
+        default="with,without",
+        help="with and/or without a sampling learner beside the writers",
+    )
+    ap.add_argument(
+        "--cost-rounds", type=int, default=7, help="rounds of the shared-vs-RAM add cost (0: skip)"
+    )
     ap.add_argument("--capacity", type=int, default=1_000_000, help="capacity, small obs")
     ap.add_argument("--frame-capacity", type=int, default=100_000, help="capacity, frames")
     ap.add_argument("--prefill", type=int, default=20_000, help="prefilled transitions, small")
@@ -434,8 +578,11 @@ def main(argv: list[str] | None = None) -> int:
     kinds = [x for x in args.obs.split(",") if x]
     modes = [x for x in args.modes.split(",") if x]
     libs = [x for x in args.libs.split(",") if x]
+    learners = [x for x in args.learner.split(",") if x]
     if set(kinds) - {"small", "frame"} or set(modes) - {"single", "batched"}:
         ap.error("--obs takes small,frame and --modes single,batched")
+    if not learners or set(learners) - {"with", "without"}:
+        ap.error("--learner takes with,without")
     if set(libs) - set(LIBS) or any(w < 0 for w in writers) or args.k < 1:
         ap.error(f"--libs takes {','.join(LIBS)}; --writers >= 0; --k >= 1")
 
@@ -446,12 +593,14 @@ def main(argv: list[str] | None = None) -> int:
     setups = []
     for kind in kinds:
         for mode in modes:
-            for w in writers:
-                if mode == "batched" and w == 0:
-                    continue  # the learner alone is the same in both modes
-                if mode == "batched" and kind == "frame":
-                    continue  # frames: the single-add case only (RAM and time)
-                setups.append(Setup(kind, mode, w, args.k if mode == "batched" else 1))
+            for learner in learners:
+                for w in writers:
+                    if w == 0 and (mode == "batched" or learner == "without"):
+                        continue  # the learner alone: once (and never nobody at all)
+                    if mode == "batched" and kind == "frame":
+                        continue  # frames: the single-add case only (RAM and time)
+                    k = args.k if mode == "batched" else 1
+                    setups.append(Setup(kind, mode, w, k, learner == "with"))
     print(
         f"replaybuf from {origin}; {len(setups)} configurations x {len(libs)} libraries", flush=True
     )
@@ -468,7 +617,8 @@ def main(argv: list[str] | None = None) -> int:
                 if old is None or old.error or (not r.error and _score(r) > _score(old)):
                     best[key] = r
                 print(
-                    f"round {rnd + 1} {s.obs:5} k={s.k} W={s.writers} {name:9}: "
+                    f"round {rnd + 1} {s.obs:5} k={s.k} W={s.writers} "
+                    f"{'L' if s.learner else '-'} {name:9}: "
                     + (
                         f"error {r.error}"
                         if r.error
@@ -477,6 +627,19 @@ def main(argv: list[str] | None = None) -> int:
                     ),
                     flush=True,
                 )
+    costs: list[dict[str, Any]] = []
+    if args.cost_rounds > 0:
+        for kind in kinds:
+            for mode in modes:
+                if mode == "batched" and kind == "frame":
+                    continue
+                cap = args.capacity if kind == "small" else args.frame_capacity
+                pre = min(cap, args.prefill if kind == "small" else args.frame_prefill)
+                k = args.k if mode == "batched" else 1
+                got = add_costs(kind, k, cap, pre, args.cost_rounds)
+                for c in got:
+                    print(f"add cost {kind} k={k}: {c}", flush=True)
+                costs += got
     elapsed = time.perf_counter() - started
     # Only what this process made (the name holds its pid): others' buffers are not ours to touch.
     mine = f"replaybuf-{os.getpid()}-"
@@ -500,13 +663,14 @@ def main(argv: list[str] | None = None) -> int:
         "shm_left_behind": leaked,
     }
     results = [best[(s, n)] for s in setups for n in libs if (s, n) in best]
-    md = markdown(results, info)
+    md = markdown(results, costs, info)
     print("\n" + md)
     Path(args.out + ".md").write_text(md, encoding="utf-8")
     doc = {
         "info": info,
         "args": vars(args),
         "results": [{**r.__dict__, "setup": r.setup.__dict__} for r in results],
+        "add_costs": costs,
     }
     Path(args.out + ".json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
     print(f"wrote {args.out}.md and .json ({elapsed:.0f} s)", flush=True)
