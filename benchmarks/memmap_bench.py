@@ -16,10 +16,11 @@ For each, in this order:
 
 1. **fill**: ``n`` frames added episode by episode (episodes of 50-1000
    frames), each library through its bulk path: replaybuf
-   ``update(ReplayBuffer.from_data(episode))`` (a one-lane buffer has no other
-   many-row add; building the episode's RAM buffer is timed), cpprb
-   ``add(**episode)`` + ``on_episode_end()``, torchrl ``extend(TensorDict)``
-   (the TensorDict construction is timed);
+   ``extend(episode)`` (a dict of the episode's columns, built beforehand like
+   cpprb's keywords; it copies each column once), cpprb ``add(**episode)`` +
+   ``on_episode_end()``, torchrl ``extend(TensorDict)`` (the TensorDict
+   construction is timed); replaybuf first warms its kernels up on a scratch
+   buffer of the same kind (extends, and more than 64 single adds);
 2. **flush**: ``fsync`` of every file of the directory (what was still dirty
    in the page cache when the fill returned);
 3. **single add**: ``--adds`` frames, one call each, into the full buffer
@@ -254,6 +255,9 @@ class Adapter:
     close: Callable[[Any], None]
     stack: Callable[[Any], Any] | None = None
     note: str = ""
+    # Run before anything is timed, on a scratch buffer of the same kind (folder: a
+    # scratch directory or None): replaybuf compiles or loads its commit kernels there.
+    warm: Callable[[str | None, list[Episode]], None] | None = None
 
 
 def replaybuf_adapter(storage: str) -> Adapter:
@@ -266,21 +270,33 @@ def replaybuf_adapter(storage: str) -> Adapter:
         return replaybuf.ReplayBuffer(n, ignore_obs_next=True, **kw)
 
     def prepare(ep: Episode) -> Any:
-        return ep
+        # the episode's columns as extend takes them (built beforehand, as cpprb's keywords)
+        return {
+            "obs": ep.obs,
+            "act": ep.act,
+            "rew": ep.rew,
+            "terminated": ep.done,
+            "truncated": np.zeros(len(ep.done), dtype=bool),
+        }
 
-    def add_episode(buf: Any, ep: Episode) -> None:
-        chunk = replaybuf.ReplayBuffer.from_data(
-            obs=ep.obs,
-            act=ep.act,
-            rew=ep.rew,
-            terminated=ep.done,
-            truncated=np.zeros(len(ep.done), dtype=bool),
-        )
-        buf.update(chunk)
+    def add_episode(buf: Any, steps: Any) -> None:
+        buf.extend(steps)
 
     def add_one(buf: Any, ep: Episode, i: int) -> None:
         a, r, d = ep.scalars[i]
         buf.add({"obs": ep.obs[i], "act": a, "rew": r, "terminated": d, "truncated": False})
+
+    def warm(folder: str | None, episodes: list[Episode]) -> None:
+        # More than COMPILE_AFTER (64) single adds of the layout and a few extends, so
+        # that the kernels are compiled (or loaded from numba's cache) before the timing.
+        scratch = build(4_096, folder)
+        try:
+            for ep in episodes[:8]:
+                add_episode(scratch, prepare(ep))
+            for i in range(200):
+                add_one(scratch, episodes[0], i % len(episodes[0].act))
+        finally:
+            close(scratch)
 
     def sample(buf: Any) -> Any:
         batch, _ = buf.sample(BATCH)
@@ -302,7 +318,8 @@ def replaybuf_adapter(storage: str) -> Adapter:
         sample,
         close,
         stack,
-        "update(ReplayBuffer.from_data(episode)); sample(32) gives obs and obs_next",
+        "extend(episode) of a dict of the episode's columns; sample(32) gives obs and obs_next",
+        warm,
     )
 
 
@@ -450,6 +467,13 @@ def measure(
             free = shutil.disk_usage(os.path.dirname(folder)).free
             if free < need:
                 raise RuntimeError(f"{free / 1e9:.1f} GB free, {need / 1e9:.1f} GB needed")
+        if adapter.warm is not None:
+            scratch = None if folder is None else folder + "-warm"
+            try:
+                adapter.warm(scratch, episodes)
+            finally:
+                if scratch is not None:
+                    shutil.rmtree(scratch, ignore_errors=True)
         buf = adapter.build(frames, folder)
         gc.collect()
         gc.disable()
