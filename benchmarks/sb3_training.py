@@ -102,8 +102,9 @@ def configs() -> list[tuple[str, dict[str, Any], dict[str, Any]]]:
 
 
 # Run in a fresh interpreter: the first 200 adds of a replaybuf.sb3.ReplayBuffer, each
-# timed. The layout's commit is compiled after its 64th add, or loaded from numba's disk
-# cache when an earlier process compiled it: the slowest add shows which.
+# timed. The layout's commit is compiled after its 64th add (add 65 pays it), or loaded
+# from numba's disk cache when an earlier process compiled it; add 1 pays numba's own
+# start in the process (its first dispatch loads numba's typing and lowering registries).
 FRESH = """
 import json, time
 import numpy as np
@@ -121,7 +122,9 @@ for t in range(200):
     times.append(time.perf_counter() - start)
     obs = nxt
 print(json.dumps({"total_ms": 1e3 * sum(times), "slowest_ms": 1e3 * max(times),
-                  "slowest_at": int(np.argmax(times)), "last_100_us": 1e4 * sum(times[100:])}))
+                  "slowest_at": int(np.argmax(times)), "first_ms": 1e3 * times[0],
+                  "adds_2_64_ms": 1e3 * sum(times[1:64]), "add_65_ms": 1e3 * times[64],
+                  "last_100_us": 1e4 * sum(times[100:])}))
 """
 
 
@@ -245,8 +248,9 @@ def main() -> None:
     for i, got in enumerate(fresh_process_adds()):
         print(
             f"fresh process {i + 1}: first 200 adds of replaybuf.sb3.ReplayBuffer "
-            f"{got['total_ms']:.1f} ms, the slowest {got['slowest_ms']:.1f} ms (add "
-            f"#{got['slowest_at'] + 1}), adds 101-200 {got['last_100_us']:.1f} µs each"
+            f"{got['total_ms']:.1f} ms: add 1 {got['first_ms']:.1f} ms, adds 2-64 "
+            f"{got['adds_2_64_ms']:.1f} ms, add 65 (the layout's commit) "
+            f"{got['add_65_ms']:.2f} ms, adds 101-200 {got['last_100_us']:.1f} µs each"
         )
     print()
     ratios = []
