@@ -276,10 +276,16 @@ def test_compiled_path_matches_the_planning_path() -> None:
 def test_the_compiled_commit_refuses_what_the_planning_path_refuses(key: str, value: Any) -> None:
     """Values of the compiled types that do not fit a narrower column: refused as by the
     planning path (same error), nothing written; fitting neighbours are compiled adds."""
+
     def row(**changes: Any) -> dict[str, Any]:
-        base = {"obs": np.zeros(2, np.float32), "act": np.int32(1), "rew": np.float32(0.5),
-                "terminated": False, "truncated": False,
-                "info": {"obs_f32": np.float32(1), "small": np.int32(4)}}
+        base = {
+            "obs": np.zeros(2, np.float32),
+            "act": np.int32(1),
+            "rew": np.float32(0.5),
+            "terminated": False,
+            "truncated": False,
+            "info": {"obs_f32": np.float32(1), "small": np.int32(4)},
+        }
         data = {**base, **changes}
         if key in ("obs_f32", "small"):
             data["info"] = {**base["info"], key: changes.get("value", base["info"][key])}

@@ -221,6 +221,51 @@ def test_kill_9_during_adds_leaves_a_consistent_buffer(kind: str, tmp_path: obje
     print(f"{rolled_back} of 4 kills landed inside an add")
 
 
+def test_a_death_half_way_through_a_fill_clears_the_slots_that_held_nothing(
+    tmp_path: object,
+) -> None:
+    """A fill journals no rows of slots that held nothing; their rollback clears them."""
+    folder = os.path.join(str(tmp_path), "buf")
+    buf = ReplayBuffer(10, storage="memmap", path=folder)
+    for k in range(7):
+        buf.add(row(k, 0))
+    before = buf.state_dict()
+    episode = {key: np.stack([row(k, 0)[key] for k in range(7, 12)]) for key in row(0, 0)}
+    pid = os.fork()
+    if pid == 0:  # the child: extend over 3 empty slots and 2 full ones, die half-way
+        try:
+            from replaybuf.core.storage import ColumnStorage
+
+            def half(self, plan, runs):  # type: ignore[no-untyped-def]
+                for target, value in plan.assign[: len(plan.assign) // 2]:
+                    column = getattr(target, "array", target)
+                    for start, stop, at in runs:
+                        column[start:stop] = value[at : at + stop - start]
+                os._exit(9)
+
+            ColumnStorage.write_runs = half  # type: ignore[method-assign]
+            buf.extend(episode)
+        finally:
+            os._exit(3)
+    _, status = os.waitpid(pid, 0)
+    assert os.WEXITSTATUS(status) == 9
+    journal = buf._writer.inner.journal
+    # Slots 7, 8, 9 held nothing (marked, no rows copied); 0 and 1 were kept.
+    assert journal.slots[:5].tolist() == [-8, -9, -10, 0, 1]
+    with pytest.warns(RecoveryWarning, match="5 trailing transition"):
+        assert len(buf) == 7
+    after = buf.state_dict()
+    for key in ("obs", "obs_next", "act", "rew", "done"):
+        np.testing.assert_array_equal(after["data"][key], before["data"][key])
+    for key in ("cursor", "lengths", "last", "ep_len", "ep_start"):
+        np.testing.assert_array_equal(after["lanes"][key], before["lanes"][key])
+    check_whole(buf)
+    buf.extend(episode)
+    assert len(buf) == 10
+    check_whole(buf)
+    buf.close()
+
+
 def test_a_death_half_way_through_a_row_is_rolled_back(tmp_path: object) -> None:
     """Deterministic: the child dies after writing some columns of a row that overwrites one."""
     folder = os.path.join(str(tmp_path), "buf")

@@ -656,7 +656,9 @@ class LaneWriter:
     def keep(self, slots: np.ndarray, added: int) -> None:
         """Journal the rows at ``slots`` before they are written (file backings only)."""
         slots = np.ascontiguousarray(slots, dtype=np.int64)
-        while commit_kernels().journal_keep(self._base_desc().array, slots, added) == GROW:
+        lanes = np.searchsorted(self.lanes.edges, slots, side="right") - 1
+        kernels = commit_kernels()
+        while kernels.journal_keep(self._base_desc().array, lanes, slots, added) == GROW:
             self._grow(slots.shape[0])
 
     def commit(
@@ -760,8 +762,10 @@ def _rows_of(data: Mapping[str, Any], start: int, stop: int) -> dict[str, Any]:
         elif _dict_rows(value):
             out[key] = list(value)[start:stop]
         else:
-            out[key] = np.asarray(value)[start:stop] if not isinstance(value, np.ndarray) else (
-                value[start:stop]
+            out[key] = (
+                np.asarray(value)[start:stop]
+                if not isinstance(value, np.ndarray)
+                else (value[start:stop])
             )
     return out
 

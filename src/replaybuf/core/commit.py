@@ -98,8 +98,8 @@ _flock: int | None = None
 class JournalArrays:
     """The undo journal's arrays a commit writes (see :mod:`replaybuf.core.journal`).
 
-    ``kept`` pairs each per-slot array (a column, the tree's leaves) with the
-    journal's rows for it.
+    ``kept`` pairs each per-slot array (the columns, then the tree's leaves)
+    with the journal's rows for it; the first ``columns`` of them are columns.
     """
 
     head: np.ndarray
@@ -109,6 +109,7 @@ class JournalArrays:
     kept: list[tuple[np.ndarray, np.ndarray]]
     snapshot: np.ndarray
     dirty: np.ndarray | None
+    columns: int
 
 
 class Descriptor:
@@ -181,6 +182,7 @@ def describe(
         if journal.dirty is not None:
             d[k.D_DIRTY] = at(journal.dirty)
     d[k.D_NKEEP] = nkeep
+    d[k.D_KEEP_COLUMNS] = journal.columns if journal is not None else 0
     d[k.D_KEEP] = base = k.HEADER
     if journal is not None:
         for i, (source, rows) in enumerate(journal.kept):

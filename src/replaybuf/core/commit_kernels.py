@@ -57,7 +57,10 @@ D_LOCK, D_FLOCK, D_SYNC, D_SYNC_EPOCH = 29, 30, 31, 32
 # The descriptor's length, and the addresses of the compiled parts every layout's
 # entries share (called through these, they are not compiled again for each layout).
 D_SIZE, D_FN_LOCK, D_FN_UNLOCK, D_FN_PREPARE, D_FN_COMMIT = 33, 34, 35, 36, 37
-HEADER = 38
+# How many of the kept arrays (the first ones) are columns, whose rows the journal does not
+# copy for a slot that held nothing when the operation began (a fill copies each row once).
+D_KEEP_COLUMNS = 38
+HEADER = 39
 _LOCK_EX, _LOCK_UN = 2, 8
 # The exit status of a commit the crash countdown stopped (the kill tests' "died").
 CRASH_EXIT = 77
@@ -391,10 +394,13 @@ def next_slots(desc: np.ndarray, lanes: np.ndarray, out: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
-def journal_keep(desc: np.ndarray, slots: np.ndarray, added: int) -> int:
+def journal_keep(desc: np.ndarray, lanes: np.ndarray, slots: np.ndarray, added: int) -> int:
     """Step 2 of a commit (file backings): keep what the write of ``slots`` overwrites.
 
-    Returns GROW, having changed nothing, when the journal has no room for them.
+    A slot that held nothing when the operation began (past its lane's
+    length then) is kept as ``-1 - slot`` without its column rows: rolling
+    back clears it. Returns GROW, having changed nothing, when the journal
+    has no room for them.
     """
     head = _i64(desc[D_JHEAD], 4)
     k = slots.shape[0]
@@ -404,26 +410,34 @@ def journal_keep(desc: np.ndarray, slots: np.ndarray, added: int) -> int:
         n = head[J_COUNT]
     if n + k > desc[D_JCAP]:
         return GROW
+    nlanes = desc[D_LANES]
     if head[J_STATE] == J_IDLE:
-        nlanes = desc[D_LANES]
         step(desc)
         _bytes_copy(desc[D_JTABLE], desc[D_TABLE], nlanes * 5 * 8)
         step(desc)
         _bytes_copy(desc[D_JRETURNS], desc[D_RETURNS], nlanes * desc[D_K] * 8)
         step(desc)
         head[J_ADDED] = 0
+    began = _i64(desc[D_JTABLE], nlanes * 5)  # the lane table when the operation began
+    edges = _i64(desc[D_EDGES], nlanes + 1)
+    held = np.empty(k, dtype=np.bool_)
+    for r in range(k):
+        j = lanes[r]
+        held[r] = slots[r] - edges[j] < began[j * 5 + LENGTH]
     kept = _i64(desc[D_JSLOTS], desc[D_JCAP])
     base = desc[D_KEEP]
+    columns = desc[D_KEEP_COLUMNS]
     for a in range(desc[D_NKEEP]):
         src = desc[base + a * KEEP_WIDTH]
         width = desc[base + a * KEEP_WIDTH + 1]
         dst = desc[base + a * KEEP_WIDTH + 2]
         for r in range(k):
-            step(desc)
-            _bytes_copy(dst + (n + r) * width, src + slots[r] * width, width)
+            if held[r] or a >= columns:
+                step(desc)
+                _bytes_copy(dst + (n + r) * width, src + slots[r] * width, width)
     for r in range(k):
         step(desc)
-        kept[n + r] = slots[r]
+        kept[n + r] = slots[r] if held[r] else -1 - slots[r]
     snap = _i64(desc[D_SNAP], 2)
     if snap[0] != 0:
         dirty = _u8(desc[D_DIRTY], desc[D_TOTAL])
@@ -659,7 +673,7 @@ def c_prepare(d, lanes_at, rows, added):
         return OK
     slots = np.empty(rows, dtype=np.int64)
     next_slots(desc, lanes, slots)
-    return journal_keep(desc, slots, added)
+    return journal_keep(desc, lanes, slots, added)
 
 
 @cfunc(_I64(_I64, _I64, _I64, _I64, _I64, _I64, _I64, _I64), cache=True)
@@ -798,7 +812,7 @@ def claim_rows(
     if desc[D_JHEAD] != 0:
         slots = np.empty(lanes.shape[0], dtype=np.int64)
         next_slots(desc, lanes, slots)
-        if journal_keep(desc, slots, added) != OK:
+        if journal_keep(desc, lanes, slots, added) != OK:
             return GROW
     commit_steps(desc, lanes, term, trunc, rew, book, False, out, out_ret)
     return OK

@@ -9,7 +9,10 @@ overwrite, in arrays of the same backing (``journal/...``):
 - before slots are written: their rows of every column and of the per-slot
   arrays registered with it (:class:`SlotHooks`: a sampler's priorities),
   then their count; only then is the state set to "add in flight". The
-  compiled commit makes these copies in the same call as the write.
+  compiled commit makes these copies in the same call as the write. A slot
+  that held nothing when the operation began (a fill) is kept as
+  ``-1 - slot`` without its column rows, and rolling back clears it: a
+  fill copies each row once.
 
 When the operation has finished, the state goes back to idle (one store).
 Whoever next takes the buffer's lock (another process of a shared buffer,
@@ -169,11 +172,12 @@ class Journal:
         if self.dirty is None and "snapshot/dirty" in self.backing:
             self.dirty = self.backing["snapshot/dirty"]
         kept = [(column, rows) for _, column, rows in self._column_pairs()]
+        columns = len(kept)
         state = self.hooks.array()
         if state is not None:
             kept.append((state, self.prio))
         return JournalArrays(
-            self._head, self.slots, self.table, self.returns, kept, self._snap, self.dirty
+            self._head, self.slots, self.table, self.returns, kept, self._snap, self.dirty, columns
         )
 
     def grow(self, need: int) -> None:
@@ -308,16 +312,20 @@ class Journal:
         n = int(head[_COUNT])
         if not 0 <= n <= self.capacity:
             raise ValueError(f"the buffer's journal holds {n} rows, more than it keeps")
-        slots = self.slots[:n].copy()
+        marked = self.slots[:n].copy()
+        # ``-1 - slot``: the slot held nothing when the operation began (no rows kept).
+        slots = np.where(marked < 0, -1 - marked, marked)
         if n and (slots.min() < 0 or slots.max() >= self.lanes.total):
             raise ValueError("the buffer's journal names slots outside the buffer")
         # The first kept copy of a slot is what it held before the operation.
         uniq, first = np.unique(slots, return_index=True)
+        empty = uniq[marked[first] < 0]
         kept = {id(column): rows for _, column, rows in self._column_pairs()}
         for _, column in self.storage.leaves():
             rows = kept.get(id(column))
             if rows is not None and rows.shape[1:] == column.shape[1:]:
                 column[uniq] = rows[first]
+                column[empty] = 0
             else:  # a column the operation itself added: those rows held nothing
                 column[uniq] = 0
         self.lanes.table[...] = self.table
