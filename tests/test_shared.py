@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import pickle
 import signal
 import subprocess
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -326,3 +328,96 @@ def test_a_process_that_drops_a_buffer_in_a_reference_cycle_leaves_nothing() -> 
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     folder = out.stdout.strip()
     assert "replaybuf-" in folder and not os.path.exists(folder)
+
+
+def test_a_shared_buffer_locks_with_a_robust_mutex_in_its_memory() -> None:
+    """No system call per add: the cross-process lock is a mutex in the buffer's memory."""
+    from replaybuf.core import robustmutex
+    from replaybuf.core.processlock import MutexLock
+
+    if not robustmutex.available():
+        pytest.skip("this C library has no robust process-shared mutexes")
+    buf = ReplayBuffer(50, storage="shared")
+    try:
+        assert isinstance(buf._lock, MutexLock)
+        assert "sync/mutex" in buf._backing
+        other = pickle.loads(pickle.dumps(buf))  # a second handle, as a spawned process gets
+        try:
+            assert isinstance(other._lock, MutexLock)
+            # The same mutex: while one handle holds it, the other waits.
+            other._lock.acquire()
+            taken = threading.Event()
+
+            def take() -> None:
+                with buf._lock:
+                    taken.set()
+
+            waiter = threading.Thread(target=take)
+            waiter.start()
+            time.sleep(0.2)
+            assert not taken.is_set()
+            other._lock.release()
+            waiter.join(HANG)
+            assert taken.is_set()
+            other.add(row(0, 0))
+            assert len(buf) == 1
+        finally:
+            other.close()
+    finally:
+        buf.close()
+
+
+def _die_holding_the_lock(buf: ReplayBuffer) -> None:
+    buf._lock.acquire()
+    os._exit(5)  # as kill -9 would: the lock is never let go
+
+
+def _die_inside_a_commit(buf: ReplayBuffer) -> None:
+    from replaybuf.core import commit
+
+    cell = np.array([10**9, 0], dtype=np.int64)
+    commit.crash_countdown(cell)
+    writer = buf._writer.inner
+    for layout in (*writer._one.values(), *writer._rows.values()):
+        layout.desc = layout.desc_locking = None  # descriptors made from now on count down
+    k = int(buf.act[buf._lanes.lane_order(0)][-1]) + 1
+    buf.add(row(k, 0))
+    steps = 10**9 - int(cell[0])  # the points of one compiled add where a process may die
+    assert steps > 10
+    cell[0] = steps - 2  # in the next add, after the journal says "add in flight"
+    buf.add(row(k + 1, 0))
+    os._exit(3)
+
+
+@pytest.mark.parametrize("where", ["holding the lock", "inside a commit"])
+def test_a_process_that_dies_holding_the_lock_is_taken_over(where: str) -> None:
+    """Dead holders never wedge the buffer: the next taker gets the lock and rolls back."""
+    from replaybuf.core.commit_kernels import CRASH_EXIT
+
+    buf = ReplayBuffer(40, storage="shared")
+    try:
+        for k in range(100):  # past the layout's compile: the commit takes the lock itself
+            buf.add(row(k, 0))
+        ctx = mp.get_context("fork")
+        if where == "holding the lock":
+            child = ctx.Process(target=_die_holding_the_lock, args=(buf,))
+            status = 5
+        else:
+            child = ctx.Process(target=_die_inside_a_commit, args=(buf,))
+            status = CRASH_EXIT
+        child.start()
+        child.join(HANG)
+        assert child.exitcode == status
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RecoveryWarning)
+            # The first taker is a compiled add (the commit finds the mutex's holder dead);
+            # the child's last add is rolled back, its one before stays.
+            start = 100 if where == "holding the lock" else 101
+            for k in range(start, start + 30):
+                buf.add(row(k, 0))
+        check_whole(buf)
+        assert len(buf) == 40
+        if where == "inside a commit":
+            assert [r.operation for r in buf.recoveries] == ["add"]
+    finally:
+        buf.close()

@@ -24,10 +24,12 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
+from replaybuf.core import robustmutex
 from replaybuf.core.commit import LockFields
 from replaybuf.core.dirfiles import pid_alive
 from replaybuf.core.filebacking import FileBacking, ProcessLock
 from replaybuf.core.journal import OTHER, OTHER_OPS, RESET, Journal, Recovery, SlotHooks
+from replaybuf.core.processlock import MutexLock
 from replaybuf.core.segtree import tree_problem
 from replaybuf.errors import BufferFileError
 
@@ -71,7 +73,7 @@ class JournaledWriter:
             fields = self._fields
             backing = self.backing
             if fields is None or fields.fd != fd or fields.epoch != backing.epoch:
-                fields = self._fields = LockFields(fd, backing.header, backing.epoch)
+                fields = self._fields = LockFields(fd, backing.header, backing.epoch, lock.kind)
             return self.inner.add_locking(data, buffer_ids, fields)
         finally:
             lock.release_threads()
@@ -112,9 +114,30 @@ class JournaledWriter:
         return getattr(self.inner, name)
 
 
-def make_lock(buf: ComposedReplayBuffer, backing: FileBacking) -> ProcessLock:
-    """The cross-process lock of ``buf``, which syncs it on every outermost acquisition."""
+def make_lock(buf: ComposedReplayBuffer, backing: FileBacking) -> ProcessLock | MutexLock:
+    """The cross-process lock of ``buf``, which syncs it on every outermost acquisition.
+
+    A shared-memory buffer made where robust mutexes exist has one in its
+    memory (``sync/mutex``, made with the buffer); every other buffer, and
+    one whose maker had none, takes an ``flock`` on the directory's ``lock``.
+    """
+    if backing.kind == "shared":
+        if MUTEX in backing:
+            memory = backing[MUTEX]
+            if memory.dtype != np.uint8 or memory.shape != (robustmutex.MUTEX_BYTES,):
+                raise BufferFileError(
+                    f"{backing.root}: '{MUTEX}' should be {robustmutex.MUTEX_BYTES} bytes of "
+                    f"uint8, it is {memory.dtype} of shape {memory.shape}"
+                )
+            return MutexLock(memory, lambda: sync(buf))
+        if not backing.attaching and robustmutex.available():
+            memory = backing.allocate(MUTEX, (robustmutex.MUTEX_BYTES,), np.uint8)
+            robustmutex.init(memory)
+            return MutexLock(memory, lambda: sync(buf))
     return ProcessLock(os.path.join(backing.root, "lock"), lambda: sync(buf))
+
+
+MUTEX = "sync/mutex"
 
 
 def finish(buf: ComposedReplayBuffer, backing: FileBacking, face: str) -> None:

@@ -71,14 +71,17 @@ class TreeHook:
 class LockFields:
     """What a commit needs to take a file-backed buffer's cross-process lock itself.
 
-    ``fd`` is the lock file's descriptor (the caller holds the buffer's thread
-    lock, so no other thread of the process uses it meanwhile); ``sync`` the
-    directory's epoch array and ``epoch`` the epoch the caller's arrays are of.
+    ``fd`` is the lock file's descriptor (``kind`` 0: the commit ``flock``s it)
+    or the address of a robust mutex (``kind`` 1: a shared-memory buffer's);
+    the caller holds the buffer's thread lock, so no other thread of the
+    process uses it meanwhile. ``sync`` is the directory's epoch array and
+    ``epoch`` the epoch the caller's arrays are of.
     """
 
     fd: int
     sync: np.ndarray
     epoch: int
+    kind: int = 0
 
 
 def flock_address() -> int:
@@ -92,6 +95,13 @@ def flock_address() -> int:
 
 
 _flock: int | None = None
+
+
+def mutex_functions() -> tuple[int, int, int, int]:
+    """The addresses of ``pthread_mutex_lock``, ``_unlock``, ``_consistent``; EOWNERDEAD."""
+    from replaybuf.core import robustmutex
+
+    return robustmutex.functions()
 
 
 @dataclass(frozen=True)
@@ -192,9 +202,14 @@ def describe(
             d[at_ + 2] = at(rows)
     if _crash is not None:
         d[k.D_CRASH] = at(_crash)
-    if lock is not None:
+    if lock is not None and lock.kind == k.LOCK_MUTEX:
+        d[k.D_LOCK] = lock.fd
+        d[k.D_LOCK_KIND] = k.LOCK_MUTEX
+        d[k.D_FLOCK], d[k.D_UNLOCK], d[k.D_CONSISTENT], d[k.D_OWNERDEAD] = mutex_functions()
+    elif lock is not None:
         d[k.D_LOCK] = lock.fd + 1
         d[k.D_FLOCK] = flock_address()
+    if lock is not None:
         d[k.D_SYNC] = at(lock.sync)
         d[k.D_SYNC_EPOCH] = lock.epoch
     if tree is not None:

@@ -51,7 +51,8 @@ D_NVAL, D_VAL = 26, 27
 # A test hook (0 in use): the address of [countdown, address of libc's _exit].
 D_CRASH = 28
 # A commit that takes the buffer's cross-process lock itself (0: the caller holds it):
-# the lock file's descriptor + 1, the address of libc's flock, the address of the
+# the lock file's descriptor + 1 and the address of libc's flock (or, LOCK_MUTEX, a
+# robust mutex's address and pthread_mutex_lock's), the address of the
 # directory's epoch array and the epoch this descriptor was made at.
 D_LOCK, D_FLOCK, D_SYNC, D_SYNC_EPOCH = 29, 30, 31, 32
 # The descriptor's length, and the addresses of the compiled parts every layout's
@@ -60,7 +61,12 @@ D_SIZE, D_FN_LOCK, D_FN_UNLOCK, D_FN_PREPARE, D_FN_COMMIT = 33, 34, 35, 36, 37
 # How many of the kept arrays (the first ones) are columns, whose rows the journal does not
 # copy for a slot that held nothing when the operation began (a fill copies each row once).
 D_KEEP_COLUMNS = 38
-HEADER = 39
+# A lock that is a robust mutex (LOCK_MUTEX; D_LOCK is then its address and D_FLOCK the
+# address of pthread_mutex_lock): the addresses of pthread_mutex_unlock and
+# pthread_mutex_consistent, and EOWNERDEAD.
+D_LOCK_KIND, D_UNLOCK, D_CONSISTENT, D_OWNERDEAD = 39, 40, 41, 42
+LOCK_FLOCK, LOCK_MUTEX = 0, 1
+HEADER = 43
 _LOCK_EX, _LOCK_UN = 2, 8
 # The exit status of a commit the crash countdown stopped (the kill tests' "died").
 CRASH_EXIT = 77
@@ -150,6 +156,20 @@ def _call2_typing(typingctx, fn, a, b):
     return sig, codegen
 
 
+def _callp_typing(typingctx, fn, p):
+    """Call the C function ``int f(void *)`` at address ``fn`` (the pthread mutex calls)."""
+    sig = types.int64(types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        i8p = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.IntType(32), [i8p])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        r = builder.call(f, [builder.inttoptr(args[1], i8p)])
+        return builder.sext(r, ir.IntType(64))
+
+    return sig, codegen
+
+
 def _call_typing(typingctx, fn, args):
     """Call ``int64 f(int64, ...)`` at address ``fn`` with the int64s of tuple ``args``
     (the shared parts, as C functions: their code is not compiled into the caller)."""
@@ -198,6 +218,7 @@ _store: Any = intrinsic(_store_typing)
 _exit: Any = intrinsic(_exit_typing)
 _call: Any = intrinsic(_call_typing)
 _call2: Any = intrinsic(_call2_typing)
+_callp: Any = intrinsic(_callp_typing)
 _fence: Any = intrinsic(_fence_typing)
 # Options of the overloads' compiled implementations (a plain dict: numba's stubs type
 # jit_options without "cache").
@@ -609,21 +630,37 @@ def put_values(desc, slots, rows, *values):
 def lock(desc: np.ndarray) -> int:
     """Take the cross-process lock when the descriptor says so; OK when the commit may go on.
 
-    SLOW (the lock not held) if ``flock`` fails, or if, once held, the
+    SLOW (the lock not held) if taking it fails, or if, once held, the
     directory moved on since the descriptor was made (another process made
-    arrays) or a dead process left an operation half-way: the caller's
-    planning path syncs and rolls back under its own lock.
+    arrays) or a dead process left an operation half-way (a robust mutex
+    whose holder died, or a journal not idle): the caller's planning path
+    syncs and rolls back under its own lock.
     """
     if desc[D_LOCK] == 0:
         return OK
-    fd = desc[D_LOCK] - 1
-    if _call2(desc[D_FLOCK], fd, _LOCK_EX) != 0:
+    if desc[D_LOCK_KIND] == LOCK_MUTEX:
+        status = _callp(desc[D_FLOCK], desc[D_LOCK])
+        if status == desc[D_OWNERDEAD]:
+            _callp(desc[D_CONSISTENT], desc[D_LOCK])
+            _callp(desc[D_UNLOCK], desc[D_LOCK])
+            return SLOW
+        if status != 0:
+            return SLOW
+    elif _call2(desc[D_FLOCK], desc[D_LOCK] - 1, _LOCK_EX) != 0:
         return SLOW
     current = _i64(desc[D_SYNC], 4)[0] == desc[D_SYNC_EPOCH]
     if not current or (desc[D_JHEAD] != 0 and _i64(desc[D_JHEAD], 4)[J_STATE] != J_IDLE):
-        _call2(desc[D_FLOCK], fd, _LOCK_UN)
+        _let_go(desc)
         return SLOW
     return OK
+
+
+@njit(cache=True, nogil=True)
+def _let_go(desc: np.ndarray) -> None:
+    if desc[D_LOCK_KIND] == LOCK_MUTEX:
+        _callp(desc[D_UNLOCK], desc[D_LOCK])
+    else:
+        _call2(desc[D_FLOCK], desc[D_LOCK] - 1, _LOCK_UN)
 
 
 @njit(cache=True, nogil=True)
@@ -637,7 +674,7 @@ def unlock(desc: np.ndarray, done: bool) -> None:
         step(desc)
         _i64(desc[D_JHEAD], 4)[J_STATE] = J_IDLE
         _fence()
-    _call2(desc[D_FLOCK], desc[D_LOCK] - 1, _LOCK_UN)
+    _let_go(desc)
 
 
 # -- the shared parts, as C functions ---------------------------------------------------------

@@ -9,9 +9,12 @@ import threading
 import weakref
 from collections.abc import Callable
 
+import numpy as np
+
+from replaybuf.core import robustmutex
 from replaybuf.core.dirfiles import open_own
 
-__all__ = ["ProcessLock"]
+__all__ = ["MutexLock", "ProcessLock"]
 
 
 class _Fd:
@@ -41,6 +44,9 @@ class ProcessLock:
     (a descriptor shared with the parent would share its lock). A lock
     dropped without :meth:`close` closes its file when it is collected.
     """
+
+    #: What :meth:`hold_threads` returns names a lock file descriptor (the commit ``flock``s it).
+    kind = 0
 
     def __init__(self, path: str, on_acquire: Callable[[], None] | None = None) -> None:
         self._path = path
@@ -124,7 +130,96 @@ class ProcessLock:
         self._fd = -1
 
 
-_LOCKS: weakref.WeakSet[ProcessLock] = weakref.WeakSet()
+class MutexLock:
+    """The cross-process lock of a shared-memory buffer: a thread lock plus a robust mutex
+    in the buffer's memory (:mod:`replaybuf.core.robustmutex`).
+
+    It behaves as :class:`ProcessLock` (re-entrant across a process's threads,
+    ``on_acquire`` after every outermost acquisition, a dead holder's lock taken
+    over, ``kill -9`` included) at a fraction of the cost: no system call
+    unless another process holds it.
+    """
+
+    #: What :meth:`hold_threads` returns is the mutex's address.
+    kind = 1
+
+    def __init__(self, memory: np.ndarray, on_acquire: Callable[[], None] | None = None) -> None:
+        self._memory: np.ndarray | None = memory
+        self._address = int(memory.ctypes.data)
+        self._rlock = threading.RLock()
+        self._depth = 0
+        self._pid = os.getpid()
+        self.on_acquire = on_acquire
+        _LOCKS.add(self)
+
+    def _mutex(self) -> np.ndarray:
+        memory = self._memory
+        if memory is None:
+            raise ValueError("this buffer was closed")
+        return memory
+
+    def acquire(self, blocking: bool = True, timeout: float = -1) -> bool:
+        memory = self._mutex()
+        if not self._rlock.acquire(blocking, timeout):
+            return False
+        if self._depth == 0:
+            try:
+                robustmutex.lock(memory)  # a dead holder's: the journal tells what it left
+            except BaseException:
+                self._rlock.release()
+                raise
+            self._depth = 1
+            if self.on_acquire is not None:
+                try:
+                    self.on_acquire()
+                except BaseException:
+                    self._depth = 0
+                    robustmutex.unlock(memory)
+                    self._rlock.release()
+                    raise
+        else:
+            self._depth += 1
+        return True
+
+    def hold_threads(self) -> int:
+        """Take the thread lock only, for a compiled commit that takes the mutex itself
+        (at the address returned); -1, with the thread lock let go again, when it
+        cannot (this thread holds the lock already, the lock is closed)."""
+        self._rlock.acquire()
+        if self._depth or self._memory is None or self._pid != os.getpid():
+            self._rlock.release()
+            return -1
+        return self._address
+
+    def release_threads(self) -> None:
+        self._rlock.release()
+
+    def release(self) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            robustmutex.unlock(self._mutex())
+        self._rlock.release()
+
+    def __enter__(self) -> bool:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    def after_fork(self) -> None:
+        """In a forked child: a fresh thread lock (the mutex is the same one, not held here:
+        a fork while a thread holds it would leave the child waiting on the parent)."""
+        self._rlock = threading.RLock()
+        self._depth = 0
+        self._pid = os.getpid()
+
+    def close(self) -> None:
+        """Stop using the mutex (it must not be held)."""
+        _LOCKS.discard(self)
+        self._memory = None
+
+
+_LOCKS: weakref.WeakSet[ProcessLock | MutexLock] = weakref.WeakSet()
 
 
 def after_fork_in_child() -> None:

@@ -190,8 +190,9 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
         self._buffer = self._make_buffer(self.buffer_size * n_envs, n_envs, seed)
         # The bytes of each lane's newest next_obs (see _obs_key; None before the first add).
         self._pending_key: Any = None
-        # Lanes whose episode the latest add ended: their next row starts a new one anyway.
-        self._ended: np.ndarray | None = None
+        # The latest add's terminated and truncated flags (the lanes whose episode it ended
+        # start a new one anyway); kept as given, combined only when a lane's row moved.
+        self._ended: tuple[np.ndarray, np.ndarray] | None = None
         self._final_obs: dict[int, Obs] = {}  # slot -> true next obs of an episode end
         self._lanes = np.arange(n_envs, dtype=np.int64)
         # The shapes add() takes as they are; flags of a step without time-limit ends.
@@ -334,7 +335,7 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
             for i in np.flatnonzero(term | trunc).tolist():
                 final[int(ptr[i])] = _row(nxt, i)
         self._pending_key = key  # bytes: our own copy, whatever the caller does with nxt
-        self._ended = term | trunc
+        self._ended = (term, trunc)
         self.pos += 1
         if self.pos == self.buffer_size:
             self.full = True
@@ -379,7 +380,8 @@ class ReplayBuffer(sb3_buffers.ReplayBuffer):
             return
         moved = ~_same_rows(pending, rows)
         if self._ended is not None:
-            moved &= ~self._ended
+            term, trunc = self._ended
+            moved &= ~(term | trunc)
         if not moved.any():
             return
         open_lanes = np.zeros(self.n_envs, dtype=bool)
