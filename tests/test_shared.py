@@ -421,3 +421,38 @@ def test_a_process_that_dies_holding_the_lock_is_taken_over(where: str) -> None:
             assert [r.operation for r in buf.recoveries] == ["add"]
     finally:
         buf.close()
+
+
+@pytest.mark.parametrize("lanes", [1, 8])
+def test_adds_of_a_layout_compiled_earlier_take_the_commit_that_locks_itself(lanes: int) -> None:
+    """A layout compiled for another buffer is ready at the first add of a new one, whose
+    journal is made then: the commit still finds the epoch it expects, every time after."""
+    taken = []
+    for _ in range(2):
+        buf = PrioritizedVectorReplayBuffer(
+            64 * lanes, lanes, alpha=0.6, beta=0.4, storage="shared"
+        )
+        fast = buf.__dict__["_fast_add"]
+        went: list[bool] = []
+
+        def counting(data: object, ids: object, fast: Callable = fast, went: list = went) -> object:
+            result = fast(data, ids)
+            went.append(result is not None)
+            return result
+
+        buf.__dict__["_fast_add"] = counting
+        try:
+            for k in range(200):
+                parts = [row(k, j, 1) for j in range(lanes)]
+                step = {
+                    key: np.concatenate([p[key] for p in parts])
+                    for key in parts[0]
+                    if key != "info"
+                }
+                step["info"] = {"lane": np.arange(lanes)}
+                buf.add(step, buffer_ids=np.arange(lanes))
+            check_whole(buf)
+        finally:
+            buf.close()
+        taken.append(sum(went[100:]))
+    assert taken == [100, 100]

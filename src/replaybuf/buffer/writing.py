@@ -398,9 +398,14 @@ class LaneWriter:
         if args is None:
             return None
         desc = layout.desc_locking
-        if desc is None or desc.epoch != self.backing.array_epoch or desc.lock_fd != lock.fd:
+        if (
+            desc is None
+            or desc.epoch != self.backing.array_epoch
+            or desc.lock_fd != lock.fd
+            or desc.lock_epoch != lock.epoch
+        ):
             desc = self._describe(layout, lock)
-            desc.lock_fd = lock.fd
+            desc.lock_fd, desc.lock_epoch = lock.fd, lock.epoch
         if one:
             out = _empty(_ONE, _INT64)
             try:

@@ -125,13 +125,16 @@ class JournalArrays:
 class Descriptor:
     """An int64 descriptor (:attr:`array`) and the arrays it points into (kept alive)."""
 
-    __slots__ = ("array", "arrays", "epoch", "lock_fd")
+    __slots__ = ("array", "arrays", "epoch", "lock_epoch", "lock_fd")
 
     def __init__(self, array: np.ndarray, arrays: list[np.ndarray], epoch: int) -> None:
         self.array = array
         self.arrays = arrays
         self.epoch = epoch
-        self.lock_fd = -1  # the lock file descriptor a locking descriptor names
+        # A locking descriptor's lock (descriptor or mutex address) and the directory epoch
+        # its commit expects to find (another, and the commit refuses: it is made again).
+        self.lock_fd = -1
+        self.lock_epoch = -1
 
 
 def _addr(arr: np.ndarray) -> int:
