@@ -456,3 +456,30 @@ def test_adds_of_a_layout_compiled_earlier_take_the_commit_that_locks_itself(lan
             buf.close()
         taken.append(sum(went[100:]))
     assert taken == [100, 100]
+
+
+@pytest.mark.parametrize("storage", ["ram", "shared"])
+def test_cached_adds_of_a_compiled_layout_go_to_their_cache_and_move_at_the_end(
+    storage: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A cached buffer's ids name caches (lanes 1..n): the commit that locks itself must not
+    take them as lanes, and an episode's end moves it to the main lane."""
+    from replaybuf import CachedReplayBuffer
+    from replaybuf.buffer import layouts
+
+    monkeypatch.setattr(layouts, "COMPILE_AFTER", 1)
+    buf = CachedReplayBuffer(ReplayBuffer(100), 2, 30, storage=storage)
+    try:
+        for k in range(12):
+            for cache in (0, 1):
+                step = row(100 * cache + k, cache, 1)
+                step["terminated"] = np.array([k == 11 and cache == 1])
+                buf.add(step, buffer_ids=[cache])
+        lanes = buf._lanes
+        main = buf.act[lanes.lane_order(0)]
+        np.testing.assert_array_equal(main, 100 + np.arange(12))  # cache 1's whole episode
+        np.testing.assert_array_equal(buf.act[lanes.lane_order(1)], np.arange(12))  # cache 0
+        assert lanes.lane_order(2).size == 0
+    finally:
+        if storage == "shared":
+            buf.close()

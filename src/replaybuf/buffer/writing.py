@@ -880,6 +880,11 @@ class EpisodeCacheWriter(LaneWriter):
             ep_start[row] = moved[0] if moved.size else -1
         return idx, ep_rew, ep_len, ep_start
 
+    def add_locking(self, data: Mapping[str, Any], buffer_ids: Any, lock: LockFields) -> Any:
+        """None: a cached add maps cache ids to lanes and may move an episode, which the
+        locked path does (through :meth:`add`, whose own adds are compiled)."""
+        return None
+
     def extend(self, data: Mapping[str, Any], lane: Any) -> AddResult:
         """Steps of cache ``lane``: each episode that ends inside is committed to lane 0,
         and its rows report the committed slots, as ``add`` reports them."""
