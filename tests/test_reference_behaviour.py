@@ -301,3 +301,37 @@ def test_text_leaves_read_back_as_strings() -> None:
     buf.add(_step(1, obs_next="a longer one", info={"s": "de"}))
     assert buf.obs_next[:2].tolist() == ["str", "a longer one"]
     assert buf[:].info.s.tolist() == ["abc", "de"]
+
+
+# -- a cached buffer whose main buffer holds nothing -----------------------------------------
+
+
+def test_a_cached_buffer_over_an_empty_main_buffer_drops_finished_episodes() -> None:
+    """``CachedReplayBuffer(ReplayBuffer(0), ...)``: the caches collect, an episode that
+    ends is reported (its length and return) and dropped, as the reference does."""
+    buf = CachedReplayBuffer(ReplayBuffer(0), 3, 4)
+    assert buf.maxsize == 12
+    ends = [[False, True, False], [False, False, False], [True, False, False]]
+    results = []
+    for t, ended in enumerate(ends):
+        step = Batch(
+            obs=np.full(3, t),
+            act=np.zeros(3),
+            rew=np.full(3, 1.5),
+            terminated=ended,
+            truncated=[False] * 3,
+        )
+        results.append(buf.add(step))
+    ptr, ep_rew, ep_len, ep_start = results[0]
+    np.testing.assert_array_equal(ptr, [0, -1, 8])  # caches 0, 1, 2 start at 0, 4, 8
+    np.testing.assert_allclose(ep_rew, [0.0, 1.5, 0.0])  # cache 1's one-step episode
+    ptr, ep_rew, ep_len, ep_start = results[1]
+    np.testing.assert_array_equal(ptr, [1, 4, 9])  # cache 1 begins again at its start
+    ptr, ep_rew, ep_len, ep_start = results[2]
+    np.testing.assert_array_equal(ptr, [-1, 5, 10])  # cache 0's episode ended: dropped
+    np.testing.assert_array_equal(ep_len, [3, 0, 0])
+    np.testing.assert_allclose(ep_rew, [4.5, 0.0, 0.0])
+    np.testing.assert_array_equal(ep_start, [-1, 4, 8])
+    assert len(buf) == 5
+    np.testing.assert_array_equal(np.sort(buf.sample_indices(0)), [4, 5, 8, 9, 10])
+    np.testing.assert_array_equal(buf.obs, [0, 1, 2, 0, 1, 2, 0, 0, 0, 1, 2, 0])

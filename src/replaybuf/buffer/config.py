@@ -108,9 +108,17 @@ class BufferConfig:
             raise ValueError(f"a buffer has at most {MAX_LANES} lanes, got {len(caps)}")
         # One lane of 0 is the reference's ReplayBuffer(0): it holds nothing, and add refuses.
         empty = tuple(caps) == (0,) and not isinstance(caps[0], bool)
-        caps = (0,) if empty else tuple(capacity(c, "a lane capacity") for c in caps)
-        if not caps:
+        if not len(caps):
             raise ValueError("capacities is empty: a buffer needs at least one lane")
+        # A cached buffer's main lane may hold nothing too (the reference's
+        # CachedReplayBuffer(ReplayBuffer(0), ...): finished episodes are dropped).
+        keeps_none = bool(self.cached) and len(caps) > 1 and _is_zero(caps[0])
+        if empty:
+            caps = (0,)
+        elif keeps_none:
+            caps = (0, *(capacity(c, "a lane capacity") for c in caps[1:]))
+        else:
+            caps = tuple(capacity(c, "a lane capacity") for c in caps)
         if sum(caps) > MAX_SLOTS:
             raise ValueError(
                 f"the lane capacities add up to {sum(caps)} transitions, more than the "
@@ -118,11 +126,12 @@ class BufferConfig:
             )
         object.__setattr__(self, "capacities", caps)
         stack_num = positive_int(self.stack_num, "stack_num")
-        if stack_num > min(caps) and not empty:
-            lane = caps.index(min(caps))
+        smallest = min(c for c in caps if c) if any(caps) else 0
+        if stack_num > smallest and not empty:
+            lane = caps.index(smallest)
             raise ValueError(
                 f"stack_num ({stack_num}) must not exceed the smallest lane capacity "
-                f"({min(caps)}, lane {lane}): a frame stack longer than its lane is never complete"
+                f"({smallest}, lane {lane}): a frame stack longer than its lane is never complete"
             )
         object.__setattr__(self, "stack_num", stack_num)
         for name in _FLAGS:
@@ -249,3 +258,7 @@ def _text(value: Any, key: str) -> str:
     if not isinstance(value, str):
         raise TypeError(f"setting '{key}' must be text, got {value!r}")
     return value
+
+
+def _is_zero(value: Any) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool) and value == 0

@@ -930,9 +930,13 @@ class EpisodeCacheWriter(LaneWriter):
     def _commit_episode(self, lane: int) -> np.ndarray:
         """Copy cache ``lane``'s transitions to the end of lane 0; empty the cache."""
         lanes = self.lanes
-        order = lanes.lane_order(lane)[-int(lanes.capacity[0]) :]
-        rows = {key: self.storage.gather(key, order) for key in self.storage.keys()}
-        dest = self.append(0, rows, order.size)
+        keep = int(lanes.capacity[0])
+        if keep:
+            order = lanes.lane_order(lane)[-keep:]
+            rows = {key: self.storage.gather(key, order) for key in self.storage.keys()}
+            dest = self.append(0, rows, order.size)
+        else:  # a main lane that holds nothing: the episode is dropped
+            dest = np.zeros(0, dtype=np.int64)
         cache = lanes.lane_order(lane)
         if self.journal is not None:
             self.keep(cache, 0)
