@@ -234,6 +234,11 @@ def test_copy_flag() -> None:
         (1 + 2j, np.dtype(complex)),
         (np.float32(1.0), np.dtype(np.float32)),
         (np.int8(3), np.dtype(np.int8)),
+        (np.uint64(2**63), np.dtype(np.uint64)),
+        (np.float16(0.5), np.dtype(np.float16)),
+        (np.bool_(True), np.dtype(bool)),
+        (np.float64(2.5), np.dtype(np.float64)),
+        (np.complex64(1j), np.dtype(np.complex64)),
     ],
 )
 def test_scalars_become_0d_arrays(value: object, dtype: np.dtype) -> None:

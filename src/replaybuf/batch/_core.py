@@ -30,7 +30,12 @@ _ndarray = np.ndarray
 # datetime and float16 dtypes) take the general conversion path: object arrays of
 # mappings become Batches, text arrays object arrays. One int compare on the hot path.
 _LAST_NUMBER_DTYPE = np.dtype(np.clongdouble).num
-_FAST_SCALARS = frozenset((bool, int, float))
+# Numbers that become 0-d arrays as they are: Python's and NumPy's (an environment's reward
+# is often a NumPy scalar), checked by exact type in the hot path.
+_FAST_SCALARS = frozenset(
+    (bool, int, float, np.bool_, np.float16, np.float32, np.float64)
+    + tuple(np.dtype(c).type for c in "bBhHiIlLqQ")
+)
 _array = np.array
 _new = object.__new__
 _set = object.__setattr__
