@@ -258,6 +258,20 @@ def test_damaged_small_state_is_refused_at_open_naming_the_file(folder: str, cas
         ComposedReplayBuffer.open(folder)
 
 
+@pytest.mark.parametrize("marked", [[-1, 0], [0, 11]])
+def test_a_journal_whose_slot_marks_disagree_with_its_lane_table_is_refused(
+    folder: str, marked: list[int]
+) -> None:
+    """An add in flight names slot 0 as holding nothing (it held a transition), or slot 11
+    as holding one (it held nothing): rolling either back would lose or invent data."""
+    _poke(folder, "journal/table", np.int64, slice(None), 0)
+    _poke(folder, "journal/table", np.int64, 1, 10)  # lane 0 held 10 when it began
+    _poke(folder, "journal/slots", np.int64, slice(0, 2), marked)
+    _poke(folder, "journal/head", np.int64, slice(0, 2), [1, 2])  # an add in flight, 2 rows
+    with pytest.raises(BufferFileError, match="marks slots against its own lane table"):
+        ComposedReplayBuffer.open(folder)
+
+
 def test_a_snapshot_left_by_a_dead_process_is_cleared(folder: str) -> None:
     pid = os.fork()
     if pid == 0:

@@ -33,8 +33,16 @@ _LAST_NUMBER_DTYPE = np.dtype(np.clongdouble).num
 # Numbers that become 0-d arrays as they are: Python's and NumPy's (an environment's reward
 # is often a NumPy scalar), checked by exact type in the hot path.
 _FAST_SCALARS = frozenset(
-    (bool, int, float, np.bool_, np.float16, np.float32, np.float64)
-    + tuple(np.dtype(c).type for c in "bBhHiIlLqQ")
+    (
+        bool,
+        int,
+        float,
+        np.bool_,
+        np.float16,
+        np.float32,
+        np.float64,
+        *(np.dtype(c).type for c in "bBhHiIlLqQ"),
+    )
 )
 _array = np.array
 _new = object.__new__

@@ -41,13 +41,14 @@ import numpy as np
 
 from replaybuf.core.backing import Backing
 from replaybuf.core.commit import JournalArrays
-from replaybuf.core.lanes import LaneState
+from replaybuf.core.lanes import STATE_COLUMNS, LaneState
 from replaybuf.core.storage import ColumnStorage
 
 __all__ = ["IDLE", "Journal", "Recovery", "SlotHooks"]
 
 IDLE, ADD, TREE, RESET, OTHER = 0, 1, 2, 3, 4
 _STATE, _COUNT, _ADDED, _DETAIL = 0, 1, 2, 3
+_LENGTH = STATE_COLUMNS.index("lengths")  # the lane table's column of lengths
 _OPS = {ADD: "add", TREE: "update_weight", RESET: "reset", OTHER: "a whole-buffer operation"}
 # Names of the whole-buffer operations (stored as their index in the journal head).
 OTHER_OPS = ("set_batch", "update", "load_state_dict", "set_array_at_key", "dropnull", "other")
@@ -317,6 +318,14 @@ class Journal:
         slots = np.where(marked < 0, -1 - marked, marked)
         if n and (slots.min() < 0 or slots.max() >= self.lanes.total):
             raise ValueError("the buffer's journal names slots outside the buffer")
+        if n and self.table.shape == self.lanes.table.shape:
+            # A slot is marked as holding nothing exactly when it lay past its lane's length
+            # when the operation began (what the commit decided from the same table).
+            edges = self.lanes.edges
+            lane = np.searchsorted(edges, slots, side="right") - 1
+            held = slots - edges[lane] < self.table[lane, _LENGTH]
+            if not np.array_equal(held, marked >= 0):
+                raise ValueError("the buffer's journal marks slots against its own lane table")
         # The first kept copy of a slot is what it held before the operation.
         uniq, first = np.unique(slots, return_index=True)
         empty = uniq[marked[first] < 0]
