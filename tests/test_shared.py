@@ -483,3 +483,77 @@ def test_cached_adds_of_a_compiled_layout_go_to_their_cache_and_move_at_the_end(
     finally:
         if storage == "shared":
             buf.close()
+
+
+def _robust_buffer() -> ReplayBuffer:
+    from replaybuf.core import robustmutex
+
+    if not robustmutex.available():
+        pytest.skip("this C library has no robust process-shared mutexes")
+    return ReplayBuffer(40, storage="shared")
+
+
+def _child_adds(buf: ReplayBuffer) -> None:
+    buf.add(row(0, 0))
+    os._exit(0)
+
+
+def _another_process_can_add(buf: ReplayBuffer) -> None:
+    child = mp.get_context("fork").Process(target=_child_adds, args=(buf,))
+    child.start()
+    child.join(HANG)
+    assert child.exitcode == 0
+
+
+def test_a_mutex_this_thread_took_without_recording_it_is_adopted_then_let_go() -> None:
+    """A signal's exception between taking the mutex and recording it (SIGTERM's SystemExit
+    in a training script) leaves the thread holding it: the next call goes on, and lets go."""
+    from replaybuf.core import robustmutex
+
+    buf = _robust_buffer()
+    try:
+        for k in range(100):  # past the layout's compile: the commit tries the lock itself
+            buf.add(row(k, 0))
+        robustmutex.lock(buf._lock._memory)  # held, with no acquisition on record
+        buf.add(row(100, 0))
+        assert len(buf) == 40
+        _another_process_can_add(buf)  # the mutex was let go
+    finally:
+        buf.close()
+
+
+def test_an_exception_just_after_the_mutex_is_taken_lets_it_go(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from replaybuf.core import robustmutex
+
+    buf = _robust_buffer()
+    try:
+        real = robustmutex.lock
+
+        def interrupted(memory: np.ndarray) -> bool:
+            real(memory)
+            raise KeyboardInterrupt  # as a signal handler's exception would arrive
+
+        monkeypatch.setattr(robustmutex, "lock", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            buf._lock.acquire()
+        monkeypatch.setattr(robustmutex, "lock", real)
+        _another_process_can_add(buf)
+        buf.add(row(1, 0))
+        assert len(buf) == 2
+    finally:
+        buf.close()
+
+
+def test_one_thread_nesting_two_handles_of_a_buffer_is_a_clear_error() -> None:
+    buf = _robust_buffer()
+    other = pickle.loads(pickle.dumps(buf))
+    try:
+        with buf._lock, pytest.raises(RuntimeError, match="through another handle"):
+            other.add(row(0, 0))
+        other.add(row(0, 0))
+        assert len(buf) == 1
+    finally:
+        other.close()
+        buf.close()

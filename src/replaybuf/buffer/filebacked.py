@@ -129,11 +129,11 @@ def make_lock(buf: ComposedReplayBuffer, backing: FileBacking) -> ProcessLock | 
                     f"{backing.root}: '{MUTEX}' should be {robustmutex.MUTEX_BYTES} bytes of "
                     f"uint8, it is {memory.dtype} of shape {memory.shape}"
                 )
-            return MutexLock(memory, lambda: sync(buf))
+            return MutexLock(memory, backing.root, lambda: sync(buf))
         if not backing.attaching and robustmutex.available():
             memory = backing.allocate(MUTEX, (robustmutex.MUTEX_BYTES,), np.uint8)
             robustmutex.init(memory)
-            return MutexLock(memory, lambda: sync(buf))
+            return MutexLock(memory, backing.root, lambda: sync(buf))
     return ProcessLock(os.path.join(backing.root, "lock"), lambda: sync(buf))
 
 

@@ -143,9 +143,14 @@ class MutexLock:
     #: What :meth:`hold_threads` returns is the mutex's address.
     kind = 1
 
-    def __init__(self, memory: np.ndarray, on_acquire: Callable[[], None] | None = None) -> None:
+    def __init__(
+        self, memory: np.ndarray, root: str, on_acquire: Callable[[], None] | None = None
+    ) -> None:
         self._memory: np.ndarray | None = memory
         self._address = int(memory.ctypes.data)
+        self._root = root
+        _HANDLES[root] = _HANDLES.get(root, 0) + 1
+        self._forget = weakref.finalize(self, _drop_handle, root)  # close() or collection
         self._rlock = threading.RLock()
         self._depth = 0
         self._pid = os.getpid()
@@ -165,7 +170,18 @@ class MutexLock:
         if self._depth == 0:
             try:
                 robustmutex.lock(memory)  # a dead holder's: the journal tells what it left
+            except robustmutex.HeldByThisThread:
+                if _HANDLES.get(self._root, 0) > 1:
+                    self._rlock.release()
+                    raise RuntimeError(
+                        f"this thread holds the lock of the buffer in {self._root} through "
+                        "another handle of it: one thread must not nest two handles' calls"
+                    ) from None
+                # This handle's own acquisition went unrecorded: an exception (a signal
+                # handler's SystemExit) came between the mutex call and the bookkeeping
+                # of an earlier acquire or release. The thread holds it: go on.
             except BaseException:
+                robustmutex.let_go_if_held(memory)
                 self._rlock.release()
                 raise
             self._depth = 1
@@ -216,10 +232,21 @@ class MutexLock:
     def close(self) -> None:
         """Stop using the mutex (it must not be held)."""
         _LOCKS.discard(self)
+        self._forget()
         self._memory = None
 
 
 _LOCKS: weakref.WeakSet[ProcessLock | MutexLock] = weakref.WeakSet()
+# Open MutexLocks of this process per buffer directory (another handle's hold is not ours).
+_HANDLES: dict[str, int] = {}
+
+
+def _drop_handle(root: str) -> None:
+    left = _HANDLES.get(root, 1) - 1
+    if left > 0:
+        _HANDLES[root] = left
+    else:
+        _HANDLES.pop(root, None)
 
 
 def after_fork_in_child() -> None:

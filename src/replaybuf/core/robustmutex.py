@@ -25,7 +25,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["MUTEX_BYTES", "available", "functions", "init", "lock", "unlock"]
+__all__ = [
+    "MUTEX_BYTES",
+    "HeldByThisThread",
+    "available",
+    "functions",
+    "init",
+    "let_go_if_held",
+    "lock",
+    "unlock",
+]
 
 # pthread_mutex_t is 40 bytes on x86-64 glibc and 48 on aarch64: room for either.
 MUTEX_BYTES = 64
@@ -40,6 +49,7 @@ def _libc() -> Any:
     signatures = {
         "pthread_mutex_init": [ptr, ptr],
         "pthread_mutex_lock": [ptr],
+        "pthread_mutex_trylock": [ptr],
         "pthread_mutex_unlock": [ptr],
         "pthread_mutex_consistent": [ptr],
         "pthread_mutexattr_init": [ptr],
@@ -93,17 +103,36 @@ def init(memory: np.ndarray) -> None:
         libc.pthread_mutexattr_destroy(attr)
 
 
+class HeldByThisThread(OSError):
+    """The calling thread holds the mutex already (``EDEADLK`` of an error-checking one)."""
+
+
 def lock(memory: np.ndarray) -> bool:
     """Take the mutex in ``memory`` (waiting); True if its previous holder had died
-    holding it (it is made consistent: the caller recovers what that holder left)."""
+    holding it (it is made consistent: the caller recovers what that holder left).
+    :class:`HeldByThisThread` if this thread holds it."""
     libc = _libc()
     address = _address(memory)
     status = libc.pthread_mutex_lock(address)
     if status == errno.EOWNERDEAD:
         _check(libc.pthread_mutex_consistent(address), "pthread_mutex_consistent")
         return True
+    if status == errno.EDEADLK:
+        raise HeldByThisThread(status, "pthread_mutex_lock: this thread holds the mutex")
     _check(status, "pthread_mutex_lock")
     return False
+
+
+def let_go_if_held(memory: np.ndarray) -> None:
+    """Let go of the mutex if this thread holds it (after an exception that may have come
+    between taking it and recording that it was taken); never waits."""
+    libc = _libc()
+    address = _address(memory)
+    status = libc.pthread_mutex_trylock(address)
+    if status == errno.EOWNERDEAD:
+        libc.pthread_mutex_consistent(address)
+    if status in (0, errno.EDEADLK, errno.EOWNERDEAD):
+        libc.pthread_mutex_unlock(address)
 
 
 def unlock(memory: np.ndarray) -> None:
