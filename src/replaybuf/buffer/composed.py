@@ -36,7 +36,7 @@ import threading
 import weakref
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, nullcontext
-from typing import Any, ClassVar, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -61,6 +61,9 @@ from replaybuf.sampling import (
     TransformSpec,
     Uniform,
 )
+
+if TYPE_CHECKING:
+    from replaybuf.buffer.prefetch import Prefetcher
 
 __all__ = ["ComposedReplayBuffer", "LaneView"]
 
@@ -754,6 +757,17 @@ class ComposedReplayBuffer:
             transform.apply(batch, indices)
         return batch, indices
 
+    def _gather(
+        self, indices: np.ndarray, extras: dict[str, np.ndarray]
+    ) -> tuple[Batch, np.ndarray]:
+        """The batch of drawn ``indices`` (the second half of :meth:`_sample`, for prefetch)."""
+        batch = reading.batch_at(self._ctx, indices)
+        if extras:
+            batch.__dict__.update(extras)
+        for transform in self._transforms:
+            transform.apply(batch, indices)
+        return batch, indices
+
     def _draw(self, size: int | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Indices as ``sample_indices`` gives them, with the sampler's per-row extras."""
         if size is not None and size > 0:
@@ -845,6 +859,53 @@ class ComposedReplayBuffer:
         from replaybuf.buffer import windowed
 
         return windowed.sample_sequences(self, batch_size, length, burn_in, pad, timeout)
+
+    def prefetch(
+        self, batch_size: int, depth: int = 2, *, method: str = "sample", **kwargs: Any
+    ) -> Prefetcher:
+        """An endless iterator of ``(batch, indices)`` prepared ``depth`` batches ahead.
+
+        Each batch is what ``method`` (``"sample"``, ``"sample_nstep"`` or
+        ``"sample_sequences"``) called with ``batch_size`` and ``kwargs``
+        returns (``n_step`` and ``gamma``; ``length``, ``burn_in`` and ``pad``;
+        ``timeout`` for the rate limiter); the copying happens in a background
+        thread while the caller trains. Use it in a ``with`` block (or call
+        ``close()``): its thread stops then, or when the iterator is collected.
+
+        Draws happen in the caller's thread, in order: batch ``k + depth`` is
+        drawn when batch ``k`` is handed out (batches ``0 .. depth - 1`` when
+        the iterator is made). So, with a fixed seed, the index draws are the
+        ones the same number of plain calls would make, and a priority update
+        (``update_weight``) made after receiving batch ``k`` applies to the
+        draws from batch ``k + depth + 1`` on: a batch handed out may predate
+        the latest ``depth`` updates, never more. Its indices carry the
+        generations of its draw, so an update for a slot rewritten since is
+        skipped, as for any sample. A batch whose buffer was written between its
+        draw and its copy is drawn again with the copy (every batch sees the
+        buffer as it was between two writes); a rate limiter admits and counts
+        each batch when it is first drawn (prepared batches never handed out
+        count too), and ``next()`` waits for it at most ``timeout`` seconds (then
+        ``TimeoutError``, with nothing changed: call ``next()`` again). Errors of
+        a sample (in the caller's thread or the worker's) are raised by
+        ``next()``. For a memory-mapped buffer the pages of each prepared batch's
+        rows are requested from the disk together, ahead of the copy.
+
+        Examples
+        --------
+        >>> from replaybuf import PrioritizedReplayBuffer
+        >>> buf = PrioritizedReplayBuffer(100, alpha=0.6, beta=0.4)
+        >>> for t in range(10):
+        ...     _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=False, truncated=False))
+        >>> with buf.prefetch(4, depth=2, method="sample_nstep", n_step=3, gamma=0.9) as it:
+        ...     for _ in range(3):
+        ...         batch, indices = next(it)
+        ...         buf.update_weight(indices, np.abs(batch.returns))
+        >>> batch.returns.shape, it.closed
+        ((4,), True)
+        """
+        from replaybuf.buffer import plans
+
+        return plans.prefetcher(self, batch_size, depth, method, kwargs)
 
     def iter_batches(
         self,

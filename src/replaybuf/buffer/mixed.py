@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -27,6 +27,9 @@ from replaybuf.batch import Batch
 from replaybuf.batch._convert import tensor_to_numpy
 from replaybuf.buffer.composed import ComposedReplayBuffer
 from replaybuf.sampling.stamps import stamp_of, stamped
+
+if TYPE_CHECKING:
+    from replaybuf.buffer.prefetch import Prefetcher
 
 __all__ = ["MixedReplay"]
 
@@ -155,8 +158,7 @@ class MixedReplay:
         for name, buf, count in zip(self._names, self._buffers, counts, strict=True):
             if count and len(buf) == 0:
                 raise ValueError(f"source '{name}' holds no transitions to sample {count} from")
-        parts, slots, generations, codes = [], [], [], []
-        weighted = any(hasattr(buf, "update_weight") for buf in self._buffers)
+        pieces = []
         for k, (buf, count) in enumerate(zip(self._buffers, counts, strict=True)):
             if not count:
                 continue
@@ -164,25 +166,76 @@ class MixedReplay:
                 part, idx = draw(buf, int(count))
             except ValueError as err:  # e.g. no sequence start of that length
                 raise ValueError(f"source '{self._names[k]}': {err}") from err
-            if len(idx) != count:  # e.g. no sequence start of that length
-                raise ValueError(
-                    f"source '{self._names[k]}' gave {len(idx)} rows, not {count}: it has "
-                    "nothing of that kind to sample"
-                )
+            self._check_count(k, idx, int(count))  # before the next source is drawn from
+            # Only sources that take priority updates need the generations back.
+            updates = hasattr(buf, "update_weight")
+            pieces.append((k, part, idx, buf.generations(idx) if updates else None))
+        return self._assemble(int(batch_size), pieces)
+
+    def _assemble(
+        self, batch_size: int, pieces: list[tuple[int, Batch, np.ndarray, np.ndarray | None]]
+    ) -> tuple[Batch, np.ndarray]:
+        """One batch of the sources' parts ``(source, batch, slots, generations or None)``:
+        rows by source, ``source`` codes, global indices that carry the generations."""
+        parts, slots, generations, codes = [], [], [], []
+        weighted = any(hasattr(buf, "update_weight") for buf in self._buffers)
+        counts = self.counts(batch_size)
+        for k, part, idx, gens in pieces:
+            count = int(counts[k])
+            self._check_count(k, idx, count)
             if weighted and "weight" not in part.__dict__:
                 part.__dict__["weight"] = np.ones(count)
             parts.append(part)
             slots.append(np.asarray(idx, dtype=np.int64) + self._offsets[k])
-            # Only sources that take priority updates need the generations back.
-            updates = hasattr(buf, "update_weight")
-            generations.append(buf.generations(idx) if updates else np.full(count, -1))
+            generations.append(np.full(count, -1) if gens is None else gens)
             codes.append(np.full(count, k, dtype=np.int64))
         batch = Batch.cat(parts)
         batch.__dict__["source"] = np.concatenate(codes)
-        indices, stamp = stamped(int(batch_size), -1)  # clock -1: always compare generations
+        indices, stamp = stamped(batch_size, -1)  # clock -1: always compare generations
         np.concatenate(slots, out=indices)
         np.concatenate(generations, out=stamp)
         return batch, indices
+
+    def _check_count(self, k: int, idx: np.ndarray, count: int) -> None:
+        if len(idx) != count:  # e.g. no sequence start of that length
+            raise ValueError(
+                f"source '{self._names[k]}' gave {len(idx)} rows, not {count}: it has "
+                "nothing of that kind to sample"
+            )
+
+    def prefetch(
+        self, batch_size: int, depth: int = 2, *, method: str = "sample", **kwargs: Any
+    ) -> Prefetcher:
+        """An iterator of mixed ``(batch, indices)`` prepared ``depth`` ahead in a thread.
+
+        As :meth:`ComposedReplayBuffer.prefetch <replaybuf.ComposedReplayBuffer.prefetch>`,
+        with ``method`` one of ``"sample"``, ``"sample_nstep"``, ``"sample_sequences"``
+        and its keyword arguments. Each batch is drawn source by source, in the
+        order of the sources, each source's draw as its own prefetch would make it;
+        a source with a rate limiter waits as its ``sample`` does (``timeout=``
+        applies to each source). ``update_weight(indices, td)`` with the indices of a
+        prefetched batch routes to the sources as for :meth:`sample`.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from replaybuf import Batch, MixedReplay, ReplayBuffer
+        >>> expert, agent = ReplayBuffer(10), ReplayBuffer(10)
+        >>> for t in range(5):
+        ...     for buf in (expert, agent):
+        ...         _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=False, truncated=False))
+        >>> mix = MixedReplay({"expert": expert, "agent": agent}, {"expert": 1, "agent": 3})
+        >>> with mix.prefetch(8, depth=2) as batches:
+        ...     batch, indices = next(batches)
+        >>> np.bincount(batch.source).tolist()
+        [2, 6]
+        """
+        from replaybuf.buffer import plans
+        from replaybuf.buffer.prefetch import Prefetcher, check_depth
+
+        size, method, args, timeout = plans.check_request(batch_size, method, kwargs)
+        depth = check_depth(depth)
+        return Prefetcher(plans.MixedPlan(self, size, method, args, timeout), depth)
 
     # -- priorities ---------------------------------------------------------------------------
 

@@ -30,7 +30,17 @@ from replaybuf.sampling.sequences import (
 if TYPE_CHECKING:
     from replaybuf.buffer.composed import ComposedReplayBuffer
 
-__all__ = ["iter_batches", "nstep_batch", "sample_nstep", "sample_sequences", "sequence_batch"]
+__all__ = [
+    "iter_batches",
+    "nstep_batch",
+    "nstep_draw",
+    "nstep_gather",
+    "sample_nstep",
+    "sample_sequences",
+    "sequence_batch",
+    "sequence_draw",
+    "sequence_gather",
+]
 
 NSTEP_KEYS = ("returns", "bootstrap_discount")
 SEQUENCE_KEYS = ("mask", "burn_in")
@@ -95,22 +105,42 @@ def sample_nstep(
     _refuse_transforms(buf, "sample_nstep")
 
     def draw() -> tuple[Batch, np.ndarray]:
-        # Checked once the limiter lets the call in: adds may arrive while it waits.
-        _refuse_collisions(buf, NSTEP_KEYS, "sample_nstep")
-        _refuse_empty(buf, "sample_nstep")
-        _refuse_without_obs(buf, "sample_nstep")
-        indices, extras = buf._draw(size)
-        if indices.size == 0:
-            raise ValueError(
-                "sample_nstep: no stored transition can be sampled (with sample_avail, "
-                "none has a complete frame stack yet)"
-            )
-        batch = nstep_batch(buf._ctx, indices, n_step, gamma)
-        if extras:
-            batch.__dict__.update(extras)
-        return batch, indices
+        indices, extras = nstep_draw(buf, size)
+        return nstep_gather(buf, indices, extras, n_step, gamma)
 
     return buf._limited(buf._limiter, "sample", draw, (), timeout)
+
+
+def nstep_draw(
+    buf: ComposedReplayBuffer, size: int | None
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The slots of an n-step sample and their extras (the buffer's lock held): the draw,
+    which :func:`nstep_gather` turns into the batch (``prefetch`` runs them apart)."""
+    # Checked once the limiter lets the call in: adds may arrive while it waits.
+    _refuse_collisions(buf, NSTEP_KEYS, "sample_nstep")
+    _refuse_empty(buf, "sample_nstep")
+    _refuse_without_obs(buf, "sample_nstep")
+    indices, extras = buf._draw(size)
+    if indices.size == 0:
+        raise ValueError(
+            "sample_nstep: no stored transition can be sampled (with sample_avail, "
+            "none has a complete frame stack yet)"
+        )
+    return indices, extras
+
+
+def nstep_gather(
+    buf: ComposedReplayBuffer,
+    indices: np.ndarray,
+    extras: dict[str, np.ndarray],
+    n_step: int,
+    gamma: float,
+) -> tuple[Batch, np.ndarray]:
+    """``(batch, indices)`` of drawn n-step slots (the buffer's lock held)."""
+    batch = nstep_batch(buf._ctx, indices, n_step, gamma)
+    if extras:
+        batch.__dict__.update(extras)
+    return batch, indices
 
 
 # -- sequences ---------------------------------------------------------------------------------
@@ -162,34 +192,53 @@ def sample_sequences(
     _refuse_transforms(buf, "sample_sequences")
 
     def draw() -> tuple[Batch, np.ndarray]:
-        _refuse_collisions(buf, SEQUENCE_KEYS, "sample_sequences")
-        if size == 0:  # no sequence asked for, none given (an empty buffer included)
-            starts = np.zeros(0, dtype=np.int64)
-            extras = buf.sampler.extras(starts)
-        else:
-            _refuse_empty(buf, "sample_sequences")
-            # pad=False draws and rejects before it can know that no start is valid: a
-            # refused call must leave the generators as they were.
-            streams = buf._streams
-            saved = None if pad or length == 1 else streams.state_dict()
-            starts, extras = draw_starts(buf.sampler, size, length, pad)
-            if starts.size == 0:
-                if saved is not None:
-                    streams.keys[...], streams.pos[...] = saved["keys"], saved["pos"]
-                    streams.gauss[...] = saved["gauss"]
-                why = (
-                    f"no stored episode has {length} steps left from any start (pad=False)"
-                    if not pad and length > 1
-                    else "with sample_avail, no transition has a complete frame stack yet"
-                )
-                raise ValueError(f"sample_sequences: nothing can be sampled: {why}")
-        seq = sequence_batch(buf._ctx, starts, length, burn_in)
-        if extras:
-            seq.__dict__.update(extras)
-        return seq, starts
+        starts, extras = sequence_draw(buf, size, length, pad)
+        return sequence_gather(buf, starts, extras, length, burn_in)
 
     # Each sequence counts as one sample; zero sequences neither wait nor count.
     return buf._limited(buf._limiter if size else None, "sample", draw, (), timeout)
+
+
+def sequence_draw(
+    buf: ComposedReplayBuffer, size: int, length: int, pad: bool
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The starts of a sequence sample and their extras (the buffer's lock held): the
+    draw, which :func:`sequence_gather` turns into the batch."""
+    _refuse_collisions(buf, SEQUENCE_KEYS, "sample_sequences")
+    if size == 0:  # no sequence asked for, none given (an empty buffer included)
+        starts = np.zeros(0, dtype=np.int64)
+        return starts, buf.sampler.extras(starts)
+    _refuse_empty(buf, "sample_sequences")
+    # pad=False draws and rejects before it can know that no start is valid: a
+    # refused call must leave the generators as they were.
+    streams = buf._streams
+    saved = None if pad or length == 1 else streams.state_dict()
+    starts, extras = draw_starts(buf.sampler, size, length, pad)
+    if starts.size == 0:
+        if saved is not None:
+            streams.keys[...], streams.pos[...] = saved["keys"], saved["pos"]
+            streams.gauss[...] = saved["gauss"]
+        why = (
+            f"no stored episode has {length} steps left from any start (pad=False)"
+            if not pad and length > 1
+            else "with sample_avail, no transition has a complete frame stack yet"
+        )
+        raise ValueError(f"sample_sequences: nothing can be sampled: {why}")
+    return starts, extras
+
+
+def sequence_gather(
+    buf: ComposedReplayBuffer,
+    starts: np.ndarray,
+    extras: dict[str, np.ndarray],
+    length: int,
+    burn_in: int,
+) -> tuple[Batch, np.ndarray]:
+    """``(seq, starts)`` of drawn sequence starts (the buffer's lock held)."""
+    seq = sequence_batch(buf._ctx, starts, length, burn_in)
+    if extras:
+        seq.__dict__.update(extras)
+    return seq, starts
 
 
 # -- epochs ------------------------------------------------------------------------------------
