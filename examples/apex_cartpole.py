@@ -11,8 +11,10 @@ Distributed prioritized experience replay (Horgan et al., 2018) on one machine:
   passed to a process re-attaches there). One add per step of all its
   environments: every call takes the buffer's cross-process lock, so 16
   environments per actor make 16 times fewer calls than one;
-- the learner (this process) samples it with ``buffer.sample_nstep`` (3-step
-  returns), takes double-DQN steps (the learner of ``dqn_cartpole.py``), sets
+- the learner (this process) samples it with ``buffer.prefetch(...,
+  method="sample_nstep")`` (3-step returns, ``--prefetch`` batches prepared
+  ahead in a thread while it trains), takes double-DQN steps (the learner of
+  ``dqn_cartpole.py``), sets
   the priorities with ``buffer.update_weight``, and publishes its weights to a
   shared array that the actors copy every ``--sync-every`` of their steps;
 - a :class:`~replaybuf.SampleToInsertRatio` rate limiter holds
@@ -88,6 +90,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=32.0,
         help="sampled rows per added row the rate limiter holds (0: no limiter)",
     )
+    p.add_argument(
+        "--prefetch",
+        type=int,
+        default=2,
+        help="batches the learner keeps prepared in a thread (0: plain sample_nstep calls)",
+    )
     p.add_argument("--eps-base", type=float, default=0.4, help="Ape-X's epsilon base")
     p.add_argument("--eps-alpha", type=float, default=7.0, help="Ape-X's epsilon exponent")
     p.add_argument("--publish-every", type=int, default=10, help="updates between publishes")
@@ -96,7 +104,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--start-method",
         choices=("fork", "spawn", "forkserver"),
         # fork starts an actor in milliseconds (spawn re-imports torch: seconds); it is
-        # safe here since nothing has started threads yet. Elsewhere fork is not.
+        # safe here since nothing has started threads yet (the learner's prefetch thread
+        # starts after the actors). Elsewhere fork is not.
         default="fork" if sys.platform == "linux" else "spawn",
         help="how actor processes start",
     )
@@ -112,6 +121,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--buffer-size must hold --learning-starts and a slot for every environment")
     if not args.samples_per_insert >= 0:
         p.error(f"--samples-per-insert must be >= 0, got {args.samples_per_insert}")
+    if args.prefetch < 0:
+        p.error(f"--prefetch must be >= 0, got {args.prefetch}")
     return args
 
 
@@ -353,6 +364,7 @@ def main(argv: list[str] | None = None) -> int:
         limiter = SampleToInsertRatio(spi, args.learning_starts, error_buffer=slack)
     lanes = args.actors * args.envs_per_actor
     procs: list[Any] = []
+    learner: Learner | None = None
     progress = Progress(ctx, args.actors)
     buffer = PrioritizedVectorReplayBuffer(
         args.buffer_size,
@@ -446,6 +458,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         print(line, flush=True)
     finally:
+        if learner is not None:
+            learner.close()  # its thread reads the buffer: stopped before the buffer closes
         stop_actors(procs, progress)
         buffer.close()
         evaluator.close()

@@ -3,8 +3,10 @@
 Built from replaybuf's pieces: a :class:`~replaybuf.collector.Collector`
 steps 8 CartPole environments into a
 :class:`~replaybuf.PrioritizedVectorReplayBuffer`; the learner samples it
-with ``buffer.sample_nstep`` (n-step returns computed by the buffer at sample
-time) and feeds the TD errors back with ``buffer.update_weight``. A second collector evaluates
+with ``buffer.prefetch(..., method="sample_nstep")`` (n-step returns computed
+by the buffer at sample time, ``--prefetch`` batches prepared ahead in a
+background thread while it trains) and feeds the TD errors back with
+``buffer.update_weight``. A second collector evaluates
 the greedy policy (an even number of episodes per environment, so short
 episodes are not over-represented).
 
@@ -32,7 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from replaybuf import PrioritizedVectorReplayBuffer, VectorReplayBuffer
+from replaybuf import Batch, Prefetcher, PrioritizedVectorReplayBuffer, VectorReplayBuffer
 from replaybuf.collector import Collector, CollectStats
 
 
@@ -61,13 +63,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--collect-steps", type=int, default=16, help="environment steps per round")
     p.add_argument("--updates", type=int, default=8, help="gradient steps per round")
     p.add_argument("--target-update", type=int, default=500, help="gradient steps per target sync")
+    p.add_argument(
+        "--prefetch",
+        type=int,
+        default=2,
+        help="batches prepared ahead in a background thread (0: plain sample_nstep calls)",
+    )
     p.add_argument("--eps-start", type=float, default=1.0)
     p.add_argument("--eps-end", type=float, default=0.05)
     p.add_argument("--eps-steps", type=int, default=30_000, help="steps of the epsilon decay")
     # One thread: for a network this small a second one gains little, and on a busy
     # 2-core machine torch's threads spin against each other (20x slower updates).
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.prefetch < 0:
+        p.error(f"--prefetch must be >= 0, got {args.prefetch}")
+    return args
 
 
 class QNet(nn.Module):
@@ -127,16 +138,45 @@ class Learner:
         self.n_step = args.n_step
         self.batch_size = args.batch_size
         self.target_update = args.target_update
+        self.depth = args.prefetch
+        if self.depth < 0:
+            raise ValueError(f"--prefetch must be >= 0, got {self.depth}")
         self.updates = 0
+        self._batches: Prefetcher | None = None
+        self._timeout: float | None = None
+
+    def sample(self, timeout: float | None = None) -> tuple[Batch, np.ndarray]:
+        """The next n-step batch: prepared ahead by the prefetcher, or drawn now."""
+        if self.depth == 0:
+            return self.buffer.sample_nstep(
+                self.batch_size, self.n_step, self.gamma, timeout=timeout
+            )
+        if self._batches is None or timeout != self._timeout:
+            self.close()  # a prefetcher's timeout is fixed: a new one for a new timeout
+            self._timeout = timeout
+            self._batches = self.buffer.prefetch(
+                self.batch_size,
+                self.depth,
+                method="sample_nstep",
+                n_step=self.n_step,
+                gamma=self.gamma,
+                timeout=timeout,
+            )
+        return next(self._batches)
+
+    def close(self) -> None:
+        """Stop the prefetcher's thread (before the buffer is closed)."""
+        if self._batches is not None:
+            self._batches.close()
+            self._batches = None
 
     def update(self, timeout: float | None = None) -> float:
         """One gradient step; ``timeout``: how long a rate-limited buffer may hold the sample
         back (then ``TimeoutError``, nothing done; ``apex_cartpole.py`` uses it)."""
         # n-step returns come from the buffer: the window stays in its episode, and
-        # bootstrap_discount is 0 after a termination (gamma**m otherwise).
-        batch, idx = self.buffer.sample_nstep(
-            self.batch_size, self.n_step, self.gamma, timeout=timeout
-        )
+        # bootstrap_discount is 0 after a termination (gamma**m otherwise). A prefetched
+        # batch was drawn up to --prefetch updates ago (priorities and beta of then).
+        batch, idx = self.sample(timeout)
         obs = torch.as_tensor(batch.obs, dtype=torch.float32)
         act = torch.as_tensor(batch.act, dtype=torch.int64)
         obs_next = torch.as_tensor(batch.obs_next, dtype=torch.float32)  # to bootstrap from
@@ -192,6 +232,24 @@ def main(argv: list[str] | None = None) -> int:
         policy, eval_envs, VectorReplayBuffer(args.eval_envs * 500, args.eval_envs)
     )
 
+    try:
+        return run(args, train, evaluator, policy, learner, buffer, start)
+    finally:
+        learner.close()
+        train.close()
+        evaluator.close()
+
+
+def run(
+    args: argparse.Namespace,
+    train: Collector,
+    evaluator: Collector,
+    policy: DQNPolicy,
+    learner: Learner,
+    buffer: PrioritizedVectorReplayBuffer,
+    start: float,
+) -> int:
+    """The training loop of :func:`main`: random steps, then rounds of collect and update."""
     train.reset_env(seed=args.seed)
     steps = train.collect(n_step=args.learning_starts, random=True).n_collected_steps
     print(
@@ -239,8 +297,6 @@ def main(argv: list[str] | None = None) -> int:
         f"over {confirm.n_collected_episodes} episodes",
         flush=True,
     )
-    train.close()
-    evaluator.close()
     return 0
 
 

@@ -7,6 +7,7 @@ import importlib.util
 import re
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from types import ModuleType
 
@@ -99,8 +100,59 @@ def test_learner_update_uses_the_buffers_n_step_targets() -> None:
     np.testing.assert_allclose(batch.bootstrap_discount, [0, 0, 0, 0.25, 0.5, 0.25, 0.5])
     np.testing.assert_array_equal(batch.obs_next[:, 0], [2.5, 2.5, 2.5, 4.5, 4.5, 6.5, 6.5])
     learner = dqn.Learner(dqn.QNet(4, 2, 8), buf, args)
-    loss = learner.update()
+    try:
+        loss = learner.update()
+    finally:
+        learner.close()
     assert np.isfinite(loss) and learner.updates == 1
+
+
+def test_the_learner_trains_from_prefetch_on_the_plain_calls_batches() -> None:
+    import torch
+
+    from replaybuf import PrioritizedVectorReplayBuffer
+
+    dqn = load_example()
+
+    def run(depth: int) -> tuple[list[list[int]], int]:
+        args = dqn.parse_args(["--envs", "2", "--batch-size", "8", "--prefetch", str(depth)])
+        buf = PrioritizedVectorReplayBuffer(40, 2, alpha=0.6, beta=0.4, random_seed=5)
+        rng = np.random.default_rng(0)
+        for _ in range(30):
+            buf.add(
+                {
+                    "obs": rng.random((2, 4), dtype=np.float32),
+                    "act": rng.integers(0, 2, 2),
+                    "rew": np.ones(2),
+                    "terminated": rng.random(2) < 0.1,
+                    "truncated": np.zeros(2, dtype=bool),
+                    "obs_next": rng.random((2, 4), dtype=np.float32),
+                },
+                buffer_ids=[0, 1],
+            )
+        torch.manual_seed(0)
+        learner = dqn.Learner(dqn.QNet(4, 2, 8), buf, args)
+        drawn = []
+        try:
+            for _ in range(depth + 1):
+                _, idx = learner.sample()
+                drawn.append(idx.tolist())
+                buf.update_weight(idx, np.full(8, 2.0))
+            threads = [t for t in threading.enumerate() if t.name.startswith("replaybuf-")]
+        finally:
+            learner.close()
+        for thread in threads:
+            thread.join(60.0)
+            assert not thread.is_alive()
+        return drawn, len(threads)
+
+    plain, none = run(0)
+    prefetched, one = run(2)
+    # Updates reach a prefetcher's draws depth + 1 batches on: its first depth + 1
+    # batches are drawn before any update, as a plain loop's first batch is.
+    assert prefetched[0] == plain[0] and (none, one) == (0, 1)
+    with pytest.raises(SystemExit):
+        dqn.parse_args(["--prefetch", "-1"])
 
 
 def test_policy_explores_only_through_exploration_noise() -> None:

@@ -14,6 +14,7 @@ from replaybuf.batch import Batch
 from replaybuf.buffer.composed import ComposedReplayBuffer
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.buffer.mixed import MixedReplay
+from replaybuf.buffer.prefetch import Prefetcher
 from replaybuf.buffer.presets import (
     CachedReplayBuffer,
     HERReplayBuffer,
@@ -62,6 +63,7 @@ __all__ = [
     "HERVectorReplayBuffer",
     "MinSize",
     "MixedReplay",
+    "Prefetcher",
     "PrioritizedReplayBuffer",
     "PrioritizedReplayBufferManager",
     "PrioritizedVectorReplayBuffer",

@@ -123,6 +123,19 @@ class Prefetcher(Iterator[tuple[Batch, np.ndarray]]):
     ----------
     depth:
         Batches prepared ahead of the one handed out.
+
+    Examples
+    --------
+    >>> buf = ReplayBuffer(20, random_seed=0)
+    >>> for t in range(8):
+    ...     _ = buf.add(Batch(obs=t, act=0, rew=1.0, terminated=False, truncated=False))
+    >>> batches = buf.prefetch(4, depth=2)
+    >>> batch, indices = next(batches)
+    >>> batch.obs.shape, batches
+    ((4,), <Prefetcher depth=2, 2 under way>)
+    >>> batches.close()
+    >>> next(batches, "stopped"), batches.closed
+    ('stopped', True)
     """
 
     def __init__(self, plan: Plan, depth: int, what: str = "prefetch") -> None:
