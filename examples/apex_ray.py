@@ -10,8 +10,10 @@ The pieces (Horgan et al., 2018, "Distributed Prioritized Experience Replay"):
   were given: environment ``i`` is lane ``i``; lanes are dealt to the
   ``--shards`` prioritized shards.
 - The learner (this process) samples n-step double-DQN batches from all
-  shards at once, exactly as from one prioritized buffer, sends the TD
-  errors back with ``update_weight``, and hands the explorers fresh weights
+  shards at once, as from one prioritized buffer, through
+  ``buffer.prefetch(..., method="sample_nstep")``: ``--prefetch`` batches'
+  requests are in flight (one call per shard each) while it trains. It sends
+  the TD errors back with ``update_weight``, and hands the explorers fresh weights
   each time one of them returns. ``--replay-ratio`` keeps the updates per
   environment step fixed however the machine shares its cores: an explorer
   waits while the learner is more than one explorer call behind.
@@ -42,7 +44,7 @@ import ray
 import torch
 from torch import nn
 
-from replaybuf import Batch
+from replaybuf import Batch, Prefetcher
 from replaybuf.ray import DistributedReplayBuffer
 
 
@@ -71,7 +73,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--replay-ratio", type=float, default=0.5, help="updates per env step")
     p.add_argument("--target-update", type=int, default=500, help="updates per target sync")
     p.add_argument("--warmup-steps", type=int, default=30_000, help="steps of the eps decay")
-    return p.parse_args(argv)
+    p.add_argument(
+        "--prefetch",
+        type=int,
+        default=2,
+        help="batches the learner keeps requested ahead (0: plain sample_nstep calls)",
+    )
+    args = p.parse_args(argv)
+    if args.prefetch < 0:
+        p.error(f"--prefetch must be >= 0, got {args.prefetch}")
+    return args
 
 
 class QNet(nn.Module):
@@ -177,10 +188,30 @@ class Learner:
         self.buffer = buffer
         self.args = args
         self.updates = 0
+        self._batches: Prefetcher | None = None
+
+    def sample(self) -> tuple[Batch, np.ndarray]:
+        """The next n-step batch: requested ahead by the prefetcher, or drawn now."""
+        a = self.args
+        if a.prefetch == 0:
+            return self.buffer.sample_nstep(a.batch_size, a.n_step, a.gamma)
+        if self._batches is None:
+            self._batches = self.buffer.prefetch(
+                a.batch_size, a.prefetch, method="sample_nstep", n_step=a.n_step, gamma=a.gamma
+            )
+        return next(self._batches)
+
+    def close(self) -> None:
+        """Stop the prefetcher (before the buffer is closed)."""
+        if self._batches is not None:
+            self._batches.close()
+            self._batches = None
 
     def update(self) -> float:
         a = self.args
-        batch, idx = self.buffer.sample_nstep(a.batch_size, a.n_step, a.gamma)
+        # A prefetched batch was drawn up to --prefetch updates ago (see prefetch's
+        # docstring for how stale the shards' totals behind it may be).
+        batch, idx = self.sample()
         obs = torch.as_tensor(batch.obs, dtype=torch.float32)
         act = torch.as_tensor(batch.act, dtype=torch.int64)
         obs_next = torch.as_tensor(batch.obs_next, dtype=torch.float32)
@@ -328,6 +359,7 @@ def train(args: argparse.Namespace) -> int:
         f"{confirm.std():.1f} over {len(confirm)} episodes",
         flush=True,
     )
+    learner.close()
     for explorer in explorers:
         ray.kill(explorer)
     buffer.close()

@@ -30,7 +30,7 @@ import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -45,6 +45,9 @@ from replaybuf.ray._linger import Linger
 from replaybuf.ray._shard import ShardServer, buffer_config
 from replaybuf.sampling.prioritized import check_beta, check_number
 from replaybuf.sampling.stamps import stamp_of, stamped
+
+if TYPE_CHECKING:
+    from replaybuf.buffer.prefetch import Prefetcher
 
 __all__ = ["DistributedReplayBuffer", "ShardRestartedWarning", "ShardUnavailableError"]
 
@@ -66,9 +69,7 @@ def _locked(method: _F) -> _F:
     @functools.wraps(method)
     def locked(self: DistributedReplayBuffer, *args: Any, **kwargs: Any) -> Any:
         with self._mutex:
-            if self._deferred is not None:
-                exc, self._deferred = self._deferred, None
-                raise exc
+            self._raise_deferred()
             return method(self, *args, **kwargs)
 
     return locked  # type: ignore[return-value]
@@ -927,6 +928,69 @@ class DistributedReplayBuffer:
         args = {"length": length, "burn_in": burn_in, "pad": pad}
         return self._sample("sample_sequences", batch_size, args, timeout)
 
+    def prefetch(
+        self, batch_size: int, depth: int = 2, *, method: str = "sample", **kwargs: Any
+    ) -> Prefetcher:
+        """An iterator of ``(batch, indices)`` with ``depth`` batches' requests in flight.
+
+        As :meth:`ComposedReplayBuffer.prefetch
+        <replaybuf.ComposedReplayBuffer.prefetch>` (``method`` one of
+        ``"sample"``, ``"sample_nstep"``, ``"sample_sequences"``, with their
+        keyword arguments and ``timeout=``), for shards: each batch is one
+        asynchronous call to every shard, which takes the priority updates held
+        for it, draws its count of rows and sends its status back with them,
+        and ``depth`` batches are in flight while the learner trains (a plain
+        ``sample`` makes two round trips to every shard, one after the other).
+        The per-shard counts come from the multinomial of the shards' masses as
+        they reported them with batch ``j - depth - 1`` at the oldest, for batch
+        ``j``: they miss at most the adds and priority updates of the last
+        ``depth + 1`` batches' time. A priority update made after receiving
+        batch ``k`` reaches the shards with batch ``k + depth + 1`` (the rows
+        within each shard follow it from there) and the shards' shares from
+        batch ``k + 2 * depth + 2`` on at the latest. Without adds or updates
+        the batches are the plain calls' (the same seed gives the same draws).
+        A rate limiter admits each batch when it is drawn (one call to its
+        coordinator); ``next()`` waits for it at most ``timeout``. The
+        iterator's worker thread waits for the shards' answers and assembles
+        the batches; ``close()`` (or the ``with`` block) stops it, and must
+        come before :meth:`close`.
+
+        Examples
+        --------
+        >>> import ray
+        >>> from replaybuf import Batch
+        >>> from replaybuf.ray import DistributedReplayBuffer
+        >>> _ = ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+        >>> buf = DistributedReplayBuffer(64, buffer_num=4, num_shards=2, prioritized=True,
+        ...                               alpha=0.6, beta=0.4)
+        >>> for t in range(3):
+        ...     buf.add(Batch(obs=[t] * 4, act=[0] * 4, rew=[1.0] * 4,
+        ...                   terminated=[False] * 4, truncated=[False] * 4))
+        >>> with buf.prefetch(8, depth=4) as batches:
+        ...     for _ in range(3):
+        ...         batch, indices = next(batches)
+        ...         buf.update_weight(indices, np.ones(8))
+        >>> batch.weight.shape
+        (8,)
+        >>> buf.close()
+        >>> ray.shutdown()
+        """
+        from replaybuf.buffer.plans import check_request
+        from replaybuf.buffer.prefetch import Prefetcher, check_depth
+        from replaybuf.ray._prefetch import RayPlan
+
+        size, method, args, timeout = check_request(batch_size, method, kwargs)
+        depth = check_depth(depth)
+        if self._closed:
+            raise RuntimeError("this DistributedReplayBuffer handle is closed")
+        return Prefetcher(RayPlan(self, size, method, args, timeout), depth, "prefetch-ray")
+
+    def _raise_deferred(self) -> None:
+        """Raise (once) an error the handle's timer thread met since the last call."""
+        if self._deferred is not None:
+            exc, self._deferred = self._deferred, None
+            raise exc
+
     def _counts(self, batch_size: Any, masses: np.ndarray) -> np.ndarray | None:
         """Rows per shard: multinomial over the masses; None for "every transition"."""
         if batch_size is None:
@@ -965,19 +1029,38 @@ class DistributedReplayBuffer:
             # No count at all: batch_size < 0, which shard 0 answers with no rows.
             per = {k: int(c) for k, c in enumerate(counts) if c} or {0: int(batch_size)}
         answers = self._ask([(k, "sample", (method, c, kwargs)) for k, c in per.items()])
-        parts, slots, generations, priorities = [], [], [], []
-        for k, (part, local, gen, prio) in zip(per, answers, strict=True):
+        return self._assemble(list(per), answers, statuses, batch_size != 0, None)
+
+    def _assemble(
+        self,
+        shards: list[int],
+        answers: Sequence[tuple[Any, np.ndarray, np.ndarray, np.ndarray | None]],
+        statuses: list[dict[str, Any]],
+        mix: bool,
+        order: np.ndarray | None,
+    ) -> tuple[Batch, np.ndarray]:
+        """One batch of the shards' answers ``(batch, slots, generations, priorities)``:
+        global indices, rows shuffled together (``mix``; by ``order`` when it was drawn
+        already, as a prefetcher draws it), importance weights over all shards."""
+        parts, slots, generations = [], [], []
+        priorities: list[np.ndarray] = []
+        for k, (part, local, gen, prio) in zip(shards, answers, strict=True):
             parts.append(part)
             slots.append(local + self._offsets[k])
             generations.append(gen)
-            priorities.append(prio)
+            if prio is not None:
+                priorities.append(prio)
         batch = parts[0] if len(parts) == 1 else Batch.cat(parts)
         flat = np.concatenate(slots) if slots else np.zeros(0, dtype=np.int64)
         gens = np.concatenate(generations) if generations else np.zeros(0, dtype=np.int64)
-        if len(parts) > 1 and batch_size != 0:
+        if order is not None and order.size == flat.size:
+            pass  # drawn with the counts
+        elif len(parts) > 1 and mix and order is None:
             order = self._rng.permutation(flat.size)  # shards' rows mixed, as one buffer's are
         else:
-            order = np.arange(flat.size)  # a copy: Ray hands out read-only arrays
+            # A copy: Ray hands out read-only arrays. (A prefetched batch whose shard
+            # gave fewer rows than asked, e.g. one restarted empty, keeps them in order.)
+            order = np.arange(flat.size)
         batch, flat, gens = batch[order], flat[order], gens[order]
         if self._layout.prioritized:
             prio = (np.concatenate(priorities) if priorities else np.zeros(0))[order]

@@ -102,6 +102,15 @@ class LimiterServer:
         """Admit a sample of ``batch_size`` rows once one may go on; count it."""
         self.limiter.admit_sample(lambda: np.empty(batch_size), (), timeout)
 
+    def try_sample(self, batch_size: int) -> bool:
+        """Admit and count a sample of ``batch_size`` rows if one may go on now; else False
+        (nothing counted, no wait: a prefetcher's draw ahead of the learner)."""
+        with self.ledger.lock:
+            if not self.limiter.can_sample():
+                return False
+            self.sample(batch_size, None)
+            return True
+
     def can_sample(self) -> bool:
         """Whether a sample would go ahead now."""
         return self.limiter.can_sample()

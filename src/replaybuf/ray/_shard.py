@@ -263,6 +263,24 @@ class ShardServer:
         priorities = buf.weight[slots] if self.spec["prioritized"] else None
         return batch, slots, generations, priorities
 
+    def sample_status(
+        self,
+        method: str,
+        count: int,
+        kwargs: dict[str, Any],
+        updates: Sequence[tuple[Any, ...]] = (),
+    ) -> tuple[tuple[Any, np.ndarray, np.ndarray, np.ndarray | None] | None, dict[str, Any]]:
+        """A prefetched batch's call: ``updates`` applied, ``count`` rows drawn, the status.
+
+        One round trip per shard and batch: the learner's priority updates go
+        with it (applied before the draw, as a status call applies them) and the
+        shard's status after the draw comes back with the rows, for the learner's
+        next draws. ``count`` 0 draws nothing (``sample``'s 0 would mean every row).
+        """
+        self.update_many(updates)
+        part = self.sample(method, count, kwargs) if count else None
+        return part, self.status()
+
     def get(self, slots: np.ndarray) -> Any:
         """The transitions at ``slots`` (``buffer[slots]``)."""
         return self.buffer[np.asarray(slots, dtype=np.int64)]
