@@ -14,7 +14,10 @@ Rows, all in one run so the ratios compare like with like:
 - **learner**: ``sample(256)`` then ``update_weight`` of the sampled indices
   in a loop from a full buffer of prioritized transitions (writers idle):
   updates per second and the per-call latency of ``sample`` (p50, p90, p99),
-  with 1, 2, 4 shards; and ``sample(256)`` alone from uniform buffers, the
+  with 1, 2, 4 shards; the same loop from ``prefetch(256, depth=--depth)``
+  (``depth`` batches' requests in flight, one call per shard and batch, or
+  per ``--per-call`` batches; the latency is then how long ``next()``
+  waits); and ``sample(256)`` alone from uniform buffers, the
   work TorchRL's ``RayReplayBuffer`` (one actor, ``RandomSampler``) can do
   here: its ``PrioritizedSampler`` needs a C++ extension this torchrl build
   lacks.
@@ -63,6 +66,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--shards", type=int, nargs="+", default=[1, 2, 4])
     p.add_argument("--multinode", action="store_true", help="Ray's multi-node simulation")
     p.add_argument("--no-torchrl", action="store_true")
+    p.add_argument("--depth", type=int, default=4, help="prefetch depth of the learner rows")
+    p.add_argument("--per-call", type=int, default=4, help="batches_per_call of a prefetch row")
+    p.add_argument("--learner-only", action="store_true", help="skip the writer rows")
     p.add_argument("--json", default=None, help="also write the results here")
     return p.parse_args(argv)
 
@@ -245,9 +251,10 @@ def run(args: argparse.Namespace, placement: Any = None) -> dict[str, Any]:
             lanes = list(range(w * args.envs, (w + 1) * args.envs))
             return replaybuf_writer.options(**where).remote(buf, lanes, args.steps, args.obs_dim)
 
-        rate = writer_row(make, write, args, place)
-        results["writers"][f"replaybuf {shards} shard(s)"] = rate
-        print(f"writers  replaybuf {shards} shard(s): {rate:10.0f} transitions/s", flush=True)
+        if not args.learner_only:
+            rate = writer_row(make, write, args, place)
+            results["writers"][f"replaybuf {shards} shard(s)"] = rate
+            print(f"writers  replaybuf {shards} shard(s): {rate:10.0f} transitions/s", flush=True)
 
         buf = make()
         try:
@@ -262,10 +269,20 @@ def run(args: argparse.Namespace, placement: Any = None) -> dict[str, Any]:
             row = learner_row(buf, sample, update, args)
             if placement is not None or shards == max(args.shards):
                 row["bytes_per_sample"] = sample_bytes(buf, args.batch)
+            ahead = {}
+            for per_call in sorted({1, args.per_call}):
+                prefetch = buf.prefetch(args.batch, args.depth, batches_per_call=per_call)
+                with prefetch as batches:
+                    ahead[per_call] = learner_row(buf, lambda b, i=batches: next(i), update, args)
         finally:
             buf.close()
         results["learner"][f"replaybuf {shards} shard(s)"] = row
         print(f"learner  replaybuf {shards} shard(s): {json.dumps(row)}", flush=True)
+        for per_call, got in ahead.items():
+            name = f"replaybuf {shards} shard(s), prefetch depth {args.depth}"
+            name += f", {per_call} batches per call" if per_call > 1 else ""
+            results["learner"][name] = got
+            print(f"learner  {name}: {json.dumps(got)}", flush=True)
         if placement is None and not args.no_torchrl:  # the work TorchRL's buffer can do
             buf = replaybuf_buffer(args, shards, prioritized=False)
             try:
@@ -281,7 +298,7 @@ def run(args: argparse.Namespace, placement: Any = None) -> dict[str, Any]:
         import torch
         from tensordict import TensorDict
 
-        for chunk in (1, args.chunk):
+        for chunk in () if args.learner_only else (1, args.chunk):
 
             def twrite(buf: Any, w: int, where: dict[str, Any], chunk: int = chunk) -> Any:
                 return torchrl_writer.options(**where).remote(

@@ -102,26 +102,32 @@ def assert_same(a: Batch, b: Batch, where: str) -> None:
 
 
 @pytest.mark.parametrize(
-    ("method", "kwargs"),
+    ("method", "kwargs", "per_call"),
     [
-        ("sample", {}),
-        ("sample_nstep", {"n_step": 3, "gamma": 0.9}),
-        ("sample_sequences", {"length": 4, "burn_in": 1}),
+        ("sample", {}, 1),
+        ("sample", {}, 3),
+        ("sample_nstep", {"n_step": 3, "gamma": 0.9}, 1),
+        ("sample_sequences", {"length": 4, "burn_in": 1}, 2),
     ],
 )
-def test_prefetched_batches_are_the_plain_calls_batches(method: str, kwargs: dict) -> None:
+def test_prefetched_batches_are_the_plain_calls_batches(
+    method: str, kwargs: dict, per_call: int
+) -> None:
     buf, ref = filled(7), filled(7)
     try:
         give_priorities(buf, 1)
         give_priorities(ref, 1)
         depth = 3
-        with buf.prefetch(32, depth, method=method, **kwargs) as batches:
+        prefetch = buf.prefetch(32, depth, method=method, batches_per_call=per_call, **kwargs)
+        with prefetch as batches:
             for k in range(8):
                 batch, idx = next(batches)
                 want, want_idx = getattr(ref, method)(32, **kwargs)
                 np.testing.assert_array_equal(idx, want_idx, err_msg=f"batch {k}")
                 assert_same(batch, want, f"batch {k}")
-        for _ in range(depth):  # the prefetcher drew depth batches it never handed out
+        # The prefetcher drew depth batches it never handed out, and the rest of their group.
+        drawn = -(-(8 + depth) // per_call) * per_call
+        for _ in range(drawn - 8):
             getattr(ref, method)(32, **kwargs)
         # Priority updates with those very indices land the same way on both.
         buf.update_weight(idx, np.ones(idx.shape[0]))
@@ -137,7 +143,10 @@ def test_prefetched_batches_are_the_plain_calls_batches(method: str, kwargs: dic
         ref.close()
 
 
-def test_the_prefetched_distribution_is_the_global_one_and_follows_updates() -> None:
+@pytest.mark.parametrize("per_call", [1, 3])
+def test_the_prefetched_distribution_is_the_global_one_and_follows_updates(
+    per_call: int,
+) -> None:
     buf = filled(3)
     try:
         slots, prio = give_priorities(buf, 2)
@@ -148,11 +157,11 @@ def test_the_prefetched_distribution_is_the_global_one_and_follows_updates() -> 
         flipped = np.where(slots >= buf.offsets[1], 0.05, 4.0) * np.linspace(1, 2, slots.size)
         after = np.zeros(buf.maxsize)
         new_prio = (flipped + np.finfo(np.float32).eps) ** 0.8
-        late = 2 * depth + 2  # from here on the shards' shares follow the update too
+        late = 2 * (depth + per_call)  # from here on the shards' shares follow it too
         after[slots] = n * size * new_prio / new_prio.sum()
         before_counts = np.zeros(buf.maxsize)
         after_counts = np.zeros(buf.maxsize)
-        with buf.prefetch(size, depth) as batches:
+        with buf.prefetch(size, depth, batches_per_call=per_call) as batches:
             for _ in range(n):
                 _, idx = next(batches)
                 before_counts += np.bincount(idx, minlength=buf.maxsize)
@@ -272,6 +281,8 @@ def test_close_stops_the_worker_and_bad_arguments_start_nothing() -> None:
             buf.prefetch(4, method="sample_nstep")
         with pytest.raises(ValueError, match="depth must be >= 1"):
             buf.prefetch(4, 0)
+        with pytest.raises(ValueError, match="batches_per_call must be at least 1"):
+            buf.prefetch(4, batches_per_call=0)
         assert threading.active_count() == count
         dropped = buf.prefetch(8, 2)
         next(dropped)

@@ -929,7 +929,13 @@ class DistributedReplayBuffer:
         return self._sample("sample_sequences", batch_size, args, timeout)
 
     def prefetch(
-        self, batch_size: int, depth: int = 2, *, method: str = "sample", **kwargs: Any
+        self,
+        batch_size: int,
+        depth: int = 2,
+        *,
+        method: str = "sample",
+        batches_per_call: int = 1,
+        **kwargs: Any,
     ) -> Prefetcher:
         """An iterator of ``(batch, indices)`` with ``depth`` batches' requests in flight.
 
@@ -954,6 +960,13 @@ class DistributedReplayBuffer:
         iterator's worker thread waits for the shards' answers and assembles
         the batches; ``close()`` (or the ``with`` block) stops it, and must
         come before :meth:`close`.
+
+        ``batches_per_call=G`` draws ``G`` batches at once, in one call per
+        shard, for learners whose per-call cost (about 0.5 ms per shard here)
+        bounds them: the draws are still the plain calls' (without adds or
+        updates), the limiter admits the ``G`` batches together, and the bounds
+        above become ``k + depth + G`` (rows within each shard) and
+        ``k + 2 * (depth + G)`` (the shards' shares).
 
         Examples
         --------
@@ -981,9 +994,11 @@ class DistributedReplayBuffer:
 
         size, method, args, timeout = check_request(batch_size, method, kwargs)
         depth = check_depth(depth)
+        per_call = positive_int(batches_per_call, "batches_per_call")
         if self._closed:
             raise RuntimeError("this DistributedReplayBuffer handle is closed")
-        return Prefetcher(RayPlan(self, size, method, args, timeout), depth, "prefetch-ray")
+        plan = RayPlan(self, size, method, args, timeout, per_call)
+        return Prefetcher(plan, depth, "prefetch-ray")
 
     def _raise_deferred(self) -> None:
         """Raise (once) an error the handle's timer thread met since the last call."""

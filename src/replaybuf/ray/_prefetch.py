@@ -28,6 +28,12 @@ next draw): the rows within each shard follow it from that batch on, and the
 shards' shares from batch ``k + 2 * depth + 2`` on at the latest. Without adds
 or updates the masses do not move and the batches are exactly the plain
 calls' (a fixed seed gives the same draws).
+
+``batches_per_call=G`` draws ``G`` batches together (their counts and
+permutations in the plain calls' order) into one call per shard, which draws
+them one after the other: the learner's cost per call is then paid once per
+``G`` batches. Updates travel with the next group's calls, so the bounds
+become ``k + depth + G`` and ``k + 2 * (depth + G)``.
 """
 
 from __future__ import annotations
@@ -44,19 +50,25 @@ if TYPE_CHECKING:
 __all__ = ["RayPlan"]
 
 
+class _Group:
+    """The calls of ``len(batches)`` batches drawn together (one call per shard), and
+    their answers once fetched (the worker fetches them for the group's first batch)."""
+
+    __slots__ = ("answers", "calls", "refs", "statuses")
+
+    def __init__(self, calls: list[tuple[int, str, tuple[Any, ...]]], refs: list[Any]) -> None:
+        self.calls, self.refs = calls, refs
+        self.answers: list[list[Any]] | None = None  # per shard: its part of each batch
+        self.statuses: list[dict[str, Any]] | None = None
+
+
 class _Drawn:
-    """A batch on its way: its shards and counts, its permutation, the calls' refs."""
+    """One batch of a group: its shards (those with rows) and the permutation mixing them."""
 
-    __slots__ = ("calls", "order", "refs", "shards")
+    __slots__ = ("group", "order", "place", "shards")
 
-    def __init__(
-        self,
-        shards: list[int],
-        order: np.ndarray | None,
-        calls: list[tuple[int, str, tuple[Any, ...]]],
-        refs: list[Any],
-    ) -> None:
-        self.shards, self.order, self.calls, self.refs = shards, order, calls, refs
+    def __init__(self, group: _Group, place: int, shards: list[int], order: Any) -> None:
+        self.group, self.place, self.shards, self.order = group, place, shards, order
 
 
 class RayPlan:
@@ -69,12 +81,15 @@ class RayPlan:
         method: str,
         args: dict[str, Any],
         timeout: float | None,
+        per_call: int = 1,
     ) -> None:
         self.buf = buf
         self.size = size
         self.method = method
         self.args = args
         self.timeout = timeout
+        self.per_call = per_call
+        self._ready: list[_Drawn] = []  # drawn with an earlier batch's call, not handed out
         with buf._mutex:
             buf._raise_deferred()
             buf._reap()
@@ -86,49 +101,71 @@ class RayPlan:
         return np.array([s["mass"] for s in statuses], dtype=np.float64)
 
     def draw(self, wait: bool) -> _Drawn | None:
+        if self._ready:  # a batch of the group under way: its call is made
+            return self._ready.pop(0)
         buf = self.buf
+        group = self.per_call
         with buf._mutex:
             buf._raise_deferred()
             coordinator = buf._coordinator
-            if coordinator is not None:
+            if coordinator is not None:  # the group's batches are admitted together
                 buf._send_all()  # this handle's own rows count before it waits for them
+                rows = group * self.size
                 if wait:
-                    buf._limited(coordinator.sample.remote(self.size, self.timeout))
-                elif not buf._limited(coordinator.try_sample.remote(self.size)):
+                    buf._limited(coordinator.sample.remote(rows, self.timeout))
+                elif not buf._limited(coordinator.try_sample.remote(rows)):
                     return None
             buf._reap()
             buf._send_all()  # Ray runs one caller's calls to an actor in order: seen first
-            counts = buf._counts(self.size, self._masses)
-            assert counts is not None  # size >= 1
-            per = {k: int(c) for k, c in enumerate(counts) if c}
-            # Drawn now, in the place a plain sample draws it (after the counts).
-            order = buf._rng.permutation(self.size) if len(per) > 1 else None
+            counts, drawn = [], []
+            for _ in range(group):  # each batch's counts, then its permutation, as plain calls
+                c = buf._counts(self.size, self._masses)
+                assert c is not None  # size >= 1
+                shards = [k for k in range(len(c)) if c[k]]
+                order = buf._rng.permutation(self.size) if len(shards) > 1 else None
+                counts.append(c)
+                drawn.append((shards, order))
             updates, buf._updates = buf._updates, [[] for _ in buf._updates]
             calls = [
-                (k, "sample_status", (self.method, per.get(k, 0), self.args, updates[k]))
+                (
+                    k,
+                    "sample_status",
+                    (self.method, [int(c[k]) for c in counts], self.args, updates[k]),
+                )
                 for k in range(buf.num_shards)
             ]
             refs = [getattr(buf._shards[k], name).remote(*a) for k, name, a in calls]
-            return _Drawn(sorted(per), order, calls, refs)
+        batch = _Group(calls, refs)
+        tokens = [_Drawn(batch, i, shards, order) for i, (shards, order) in enumerate(drawn)]
+        self._ready = tokens[1:]
+        return tokens[0]
 
     def hint(self, token: Any) -> None:
         """Nothing to ask ahead: the calls are in flight since the draw."""
 
     def gather(self, token: _Drawn) -> tuple[Batch, np.ndarray]:
         buf = self.buf
-        answers = self._answers(token)  # without the lock: the learner goes on meanwhile
+        group = token.group
+        if group.answers is None:  # the group's first batch (one worker: in order)
+            answers = self._answers(group)  # without the lock: the learner goes on meanwhile
+            with buf._mutex:
+                statuses = [status for _, status in answers]
+                for k, status in enumerate(statuses):
+                    if status["token"] != buf._tokens[k]:
+                        buf._restarted(k)
+                    buf._seen_inserted[k] = status["inserted"]
+                self._masses = self._of(statuses)
+            group.statuses = statuses
+            group.answers = [parts for parts, _ in answers]
+            group.refs = []  # the answers are here: let Ray free them
+        assert group.statuses is not None
         with buf._mutex:
-            statuses = [status for _, status in answers]
-            for k, status in enumerate(statuses):
-                if status["token"] != buf._tokens[k]:
-                    buf._restarted(k)
-                buf._seen_inserted[k] = status["inserted"]
-            self._masses = self._of(statuses)
-            parts = [answers[k][0] for k in token.shards]
-            return buf._assemble(token.shards, parts, statuses, True, token.order)
+            shards = token.shards
+            parts = [group.answers[k][token.place] for k in shards]
+            return buf._assemble(shards, parts, group.statuses, True, token.order)
 
-    def _answers(self, token: _Drawn) -> list[Any]:
-        """Every shard's ``(part, status)``; a call that met a shard Ray is restarting is
+    def _answers(self, group: _Group) -> list[Any]:
+        """Every shard's ``(parts, status)``; a call that met a shard Ray is restarting is
         made again once the shard is back, as for any call (``_ask``)."""
         import ray
 
@@ -136,11 +173,11 @@ class RayPlan:
 
         buf = self.buf
         try:
-            return list(ray.get(token.refs))
+            return list(ray.get(group.refs))
         except Exception:
             pass
         out = []
-        for (k, name, args), ref in zip(token.calls, token.refs, strict=True):
+        for (k, name, args), ref in zip(group.calls, group.refs, strict=True):
             try:
                 out.append(buf._result(k, ref))
             except _Restarting:

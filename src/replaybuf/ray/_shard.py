@@ -266,20 +266,22 @@ class ShardServer:
     def sample_status(
         self,
         method: str,
-        count: int,
+        counts: Sequence[int],
         kwargs: dict[str, Any],
         updates: Sequence[tuple[Any, ...]] = (),
-    ) -> tuple[tuple[Any, np.ndarray, np.ndarray, np.ndarray | None] | None, dict[str, Any]]:
-        """A prefetched batch's call: ``updates`` applied, ``count`` rows drawn, the status.
+    ) -> tuple[list[tuple[Any, np.ndarray, np.ndarray, np.ndarray | None] | None], dict[str, Any]]:
+        """Prefetched batches' call: ``updates`` applied, then each batch's count of rows
+        drawn (in order; a count of 0 draws nothing, where ``sample``'s 0 would mean
+        every row), then the status.
 
-        One round trip per shard and batch: the learner's priority updates go
-        with it (applied before the draw, as a status call applies them) and the
-        shard's status after the draw comes back with the rows, for the learner's
-        next draws. ``count`` 0 draws nothing (``sample``'s 0 would mean every row).
+        One round trip per shard for one or several batches: the learner's priority
+        updates go with it (applied before the draws, as a status call applies them)
+        and the shard's status after the draws comes back with the rows, for the
+        learner's next draws.
         """
         self.update_many(updates)
-        part = self.sample(method, count, kwargs) if count else None
-        return part, self.status()
+        parts = [self.sample(method, int(c), kwargs) if c else None for c in counts]
+        return parts, self.status()
 
     def get(self, slots: np.ndarray) -> Any:
         """The transitions at ``slots`` (``buffer[slots]``)."""
