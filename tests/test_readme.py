@@ -26,6 +26,7 @@ def test_readme_has_quick_start_with_two_commands() -> None:
 
 def test_readme_examples_run() -> None:
     pytest.importorskip("gymnasium")
+    pytest.importorskip("lz4")  # the compressed-observations example (the compress extra)
     blocks = python_blocks()
     assert len(blocks) >= 8
     namespace: dict[str, object] = {}

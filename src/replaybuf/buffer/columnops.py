@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from replaybuf.batch import Batch
+from replaybuf.core.compressed import CompressedColumn
 from replaybuf.core.storage import _castable, as_leaf
 
 if TYPE_CHECKING:
@@ -166,6 +167,11 @@ def set_array_at_key(
             column = storage.add_column(key, arr.shape[1:], arr.dtype)
             if fill is not None:
                 column[:] = fill[0]
+        elif isinstance(column, CompressedColumn):
+            raise TypeError(
+                f"set_array_at_key: '{key}' is a compressed column (compress=): its rows are "
+                "written by adds only"
+            )
         elif not isinstance(column, np.ndarray):
             raise ValueError(f"set_array_at_key: '{key}' holds nested data, not an array")
         elif column.shape[1:] != arr.shape[1:] or not _castable(arr.dtype, column.dtype):

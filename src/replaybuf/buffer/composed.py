@@ -45,6 +45,7 @@ from replaybuf.buffer import columnops, filebacked, indexing, reading, restack, 
 from replaybuf.buffer.config import BufferConfig, capacity, positive_int
 from replaybuf.buffer.writing import AddResult, EpisodeCacheWriter, LaneWriter
 from replaybuf.core.backing import Backing, make_backing
+from replaybuf.core.compressed import parse_compress
 from replaybuf.core.dirfiles import remove_own_files
 from replaybuf.core.filebacking import FileBacking
 from replaybuf.core.generators import Streams
@@ -102,6 +103,11 @@ class ComposedReplayBuffer:
     rate_limiter:
         A :class:`~replaybuf.SampleToInsertRatio` or :class:`~replaybuf.MinSize`:
         sampling and adding then wait as it says (:mod:`replaybuf.limiter`).
+    compress:
+        Columns kept compressed (needs the ``compress`` extra, python-lz4):
+        ``"lz4"`` for every image-like column (uint8, at least two dimensions
+        per row), or a mapping of key paths to codecs (``{"obs": "lz4"}``).
+        Sampling returns exactly the rows an uncompressed buffer returns.
 
     Examples
     --------
@@ -145,6 +151,7 @@ class ComposedReplayBuffer:
         storage: str = "ram",
         rate_limiter: RateLimiter | None = None,
         path: str | None = None,
+        compress: str | Mapping[str, str] | None = None,
     ) -> None:
         lanes: tuple[int, ...] = (
             (capacity(capacities, "capacities"),)
@@ -166,6 +173,7 @@ class ComposedReplayBuffer:
                 rows_per_lane=rows_per_lane,
                 cached=cached,
                 storage=storage,
+                compress=parse_compress(compress),
             ),
             path=path,
         )
@@ -212,7 +220,7 @@ class ComposedReplayBuffer:
                 if backing.attaching:  # other processes may use it: build under the lock
                     lock.acquire()
             lanes = LaneState(np.array(config.capacities, dtype=np.int64), backing)
-            storage = ColumnStorage(lanes.total, backing)
+            storage = ColumnStorage(lanes.total, backing, config.compress, lanes)
             streams = Streams(config.random_seed, 1 if lanes.num == 1 else lanes.num + 1, backing)
             ctx = SamplerContext(
                 backing, lanes, storage, streams, config.stack_num, not config.ignore_obs_next, lock

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from replaybuf.core.compressed import parse_compress
 from replaybuf.sampling import SamplerSpec, TransformSpec, Uniform, sampler_spec, transform_spec
 
 __all__ = ["MAX_LANES", "MAX_SLOTS", "BufferConfig", "capacity", "positive_int"]
@@ -81,6 +82,10 @@ class BufferConfig:
     storage:
         Where the arrays live: ``"ram"``, ``"memmap"`` (files in a directory) or
         ``"shared"`` (files in ``/dev/shm``, shared by processes).
+    compress:
+        Which columns are kept compressed, as canonical text
+        (:func:`~replaybuf.core.compressed.parse_compress`; the constructor also
+        takes ``"lz4"`` or a mapping of key paths to codecs): ``""`` for none.
 
     Examples
     --------
@@ -99,6 +104,7 @@ class BufferConfig:
     rows_per_lane: bool = False
     cached: bool = False
     storage: str = "ram"
+    compress: str = ""
 
     def __post_init__(self) -> None:
         caps = self.capacities
@@ -148,6 +154,12 @@ class BufferConfig:
             raise ValueError("a cached buffer needs a main lane and at least one cache lane")
         if self.storage not in _STORAGES:
             raise ValueError(f"storage must be one of {list(_STORAGES)}, got {self.storage!r}")
+        object.__setattr__(self, "compress", parse_compress(self.compress))
+        if self.compress and self.storage != "ram":
+            raise ValueError(
+                f"compress= is not available with storage={self.storage!r} yet: compressed "
+                "columns live in RAM buffers (storage='ram')"
+            )
 
     @property
     def maxsize(self) -> int:
@@ -179,6 +191,7 @@ class BufferConfig:
             "rows_per_lane": self.rows_per_lane,
             "cached": self.cached,
             "storage": self.storage,
+            "compress": self.compress,
             "sampler": self.sampler.kind,
             "transforms": ",".join(t.kind for t in self.transforms),
         }

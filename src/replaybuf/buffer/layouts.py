@@ -38,6 +38,7 @@ import numpy as np
 
 from replaybuf.batch import Batch
 from replaybuf.core import commit
+from replaybuf.core.compressed import CompressedColumn
 
 __all__ = ["COMPILE_AFTER", "Layout", "learn"]
 
@@ -112,12 +113,16 @@ class Layout:
         Per argument: ``"array"`` or the scalar type class it takes (:data:`SCALAR_CLASS`).
     ready:
         Whether the commit has been compiled for this layout's inputs.
+    compressed:
+        ``(key, column)`` of the compressed top-level columns the input fills:
+        their values are not the commit's; the writer encodes them around it.
     entry:
         The compiled entry its adds call (:func:`replaybuf.core.commit.entry`).
     """
 
     __slots__ = (
         "columns",
+        "compressed",
         "desc",
         "desc_locking",
         "entry",
@@ -128,8 +133,15 @@ class Layout:
         "signatures",
     )
 
-    def __init__(self, extract: Any, columns: list[np.ndarray], kinds: tuple[str, ...]) -> None:
+    def __init__(
+        self,
+        extract: Any,
+        columns: list[np.ndarray],
+        kinds: tuple[str, ...],
+        compressed: tuple[tuple[str, CompressedColumn], ...] = (),
+    ) -> None:
         self.extract = extract
+        self.compressed = compressed
         self.columns = columns
         self.kinds = kinds
         self.ready = False
@@ -235,8 +247,13 @@ def build(
     ):
         return None
     covered = 4
+    compressed: list[tuple[str, CompressedColumn]] = []
     for name in data:
         if name in _STEP_KEYS or name in skip:
+            continue
+        if type(tree.get(name)) is CompressedColumn:
+            compressed.append((name, tree[name]))
+            covered += 1
             continue
         got = gen.value(name, data[name], tree.get(name), "d")
         if got == _NO_COLUMN:
@@ -246,7 +263,7 @@ def build(
         covered += got
     if covered != leaf_count:
         return UNFIT  # this layout leaves columns out: the planning path zero-fills them
-    return Layout(gen.compile(), gen.columns, tuple(gen.kinds))
+    return Layout(gen.compile(), gen.columns, tuple(gen.kinds), tuple(compressed))
 
 
 class _Source:

@@ -11,13 +11,14 @@ the multiple inheritance is only in the types.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from replaybuf.buffer.composed import ComposedReplayBuffer
 from replaybuf.buffer.config import MAX_LANES, MAX_SLOTS, BufferConfig, capacity, positive_int
+from replaybuf.core.compressed import parse_compress
 from replaybuf.limiter import RateLimiter
 from replaybuf.sampling import Hindsight, Prioritized
 from replaybuf.sampling.hindsight import RewardFn
@@ -45,6 +46,7 @@ _SETTINGS = (
     "rate_limiter",
     "storage",
     "path",
+    "compress",
 )
 
 
@@ -53,6 +55,11 @@ def _settings(face: str, kwargs: dict[str, Any]) -> dict[str, Any]:
     if unknown:
         raise TypeError(f"{face}() got unexpected keyword arguments {unknown}")
     return kwargs
+
+
+def _compress(compress: Any) -> dict[str, Any]:
+    """``compress=`` of a manager: its lane buffers' setting unless given (None)."""
+    return {} if compress is None else {"compress": parse_compress(compress)}
 
 
 def _is_zero(size: Any) -> bool:
@@ -122,6 +129,12 @@ class ReplayBuffer(ComposedReplayBuffer):
     rate_limiter:
         A :class:`~replaybuf.SampleToInsertRatio` or :class:`~replaybuf.MinSize`
         (every face takes one): ``sample`` and ``add`` then wait as it says.
+    compress:
+        Columns kept compressed (every face takes it; a manager defaults to its
+        lane buffers' setting): ``"lz4"`` for every image-like column (uint8, at
+        least two dimensions per row) or ``{"obs": "lz4"}`` for named key paths.
+        Needs the ``compress`` extra. Reads and samples are exactly those of an
+        uncompressed buffer; see the README's "Compressed observations".
 
     Examples
     --------
@@ -145,6 +158,7 @@ class ReplayBuffer(ComposedReplayBuffer):
         rate_limiter: RateLimiter | None = None,
         storage: str = "ram",
         path: str | None = None,
+        compress: str | Mapping[str, str] | None = None,
     ) -> None:
         ComposedReplayBuffer.__init__(
             self,
@@ -158,6 +172,7 @@ class ReplayBuffer(ComposedReplayBuffer):
             rate_limiter=rate_limiter,
             storage=storage,
             path=path,
+            compress=compress,
         )
 
 
@@ -191,9 +206,10 @@ class ReplayBufferManager(ReplayBuffer):
         rate_limiter: RateLimiter | None = None,
         storage: str = "ram",
         path: str | None = None,
+        compress: str | Mapping[str, str] | None = None,
     ) -> None:
         config = _from_list("ReplayBufferManager", buffer_list, ReplayBuffer)
-        self._build(config.replace(storage=storage), path=path)
+        self._build(config.replace(storage=storage, **_compress(compress)), path=path)
         self._bind_limiter(rate_limiter)
 
 
@@ -301,9 +317,10 @@ class PrioritizedReplayBufferManager(PrioritizedReplayBuffer, ReplayBufferManage
         rate_limiter: RateLimiter | None = None,
         storage: str = "ram",
         path: str | None = None,
+        compress: str | Mapping[str, str] | None = None,
     ) -> None:
         config = _from_list("PrioritizedReplayBufferManager", buffer_list, PrioritizedReplayBuffer)
-        self._build(config.replace(storage=storage), path=path)
+        self._build(config.replace(storage=storage, **_compress(compress)), path=path)
         self._bind_limiter(rate_limiter)
 
 
@@ -385,6 +402,7 @@ class CachedReplayBuffer(ReplayBufferManager):
         rate_limiter: RateLimiter | None = None,
         storage: str = "ram",
         path: str | None = None,
+        compress: str | Mapping[str, str] | None = None,
     ) -> None:
         caches = positive_int(cached_buffer_num, "cached_buffer_num")
         if caches > MAX_LANES:
@@ -414,6 +432,7 @@ class CachedReplayBuffer(ReplayBufferManager):
                 rows_per_lane=True,
                 cached=True,
                 storage=storage,
+                **_compress(compress),
             ),
             path=path,
         )
@@ -489,9 +508,10 @@ class HERReplayBufferManager(HERReplayBuffer, ReplayBufferManager):
         rate_limiter: RateLimiter | None = None,
         storage: str = "ram",
         path: str | None = None,
+        compress: str | Mapping[str, str] | None = None,
     ) -> None:
         config = _from_list("HERReplayBufferManager", buffer_list, HERReplayBuffer)
-        self._build(config.replace(storage=storage), path=path)
+        self._build(config.replace(storage=storage, **_compress(compress)), path=path)
         self._bind_limiter(rate_limiter)
 
 

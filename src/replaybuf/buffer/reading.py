@@ -218,8 +218,7 @@ def shifted_obs_next(ctx: SamplerContext, slots: np.ndarray, obs: np.ndarray) ->
     """
     flat = np.asarray(slots, dtype=np.int64).reshape(-1)
     nxt = kernels().next_index(flat, *ctx.nav())
-    column = ctx.storage.tree["obs"]
-    assert isinstance(column, np.ndarray)
+    column: Any = ctx.storage.tree["obs"]  # an array, or a compressed column (it decodes)
     out = _outpool.empty(obs.shape, obs.dtype)
     out[:, :-1] = obs[:, 1:]
     column.take(nxt, axis=0, out=out[:, -1], mode="clip")

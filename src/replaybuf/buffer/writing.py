@@ -36,10 +36,11 @@ from replaybuf.buffer.config import BufferConfig
 from replaybuf.buffer.layouts import Layout, learn
 from replaybuf.core import commit
 from replaybuf.core.commit import Descriptor, LockFields, TreeHook, describe
+from replaybuf.core.compressed import CompressedColumn, Pending
 from replaybuf.core.journal import Journal
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.lazy import kernels
-from replaybuf.core.storage import ColumnStorage, WritePlan, as_leaf
+from replaybuf.core.storage import ColumnStorage, NewColumn, WritePlan, as_leaf
 
 AddResult = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -242,6 +243,11 @@ class LaneWriter:
             if layout is not None and layout.ready:
                 # The compiled path, inline: it runs on every environment step.
                 args = layout.extract(data)
+                placed = None
+                if args is not None and layout.compressed:
+                    placed = _place_fast(layout.compressed, data, _LANE_0, True)
+                    if placed is None:
+                        args = None
                 if args is not None:
                     desc = layout.desc
                     if desc is None or desc.epoch != self.backing.array_epoch:
@@ -254,6 +260,8 @@ class LaneWriter:
                     if ret is not None:
                         if out.item(0) >= 0:
                             slots = out[0]
+                            if placed is not None:
+                                _write_placed(placed, slots)
                             if self.notify is not None:
                                 self.notify(slots)
                             if ret != 0.0 or out.item(1):
@@ -297,6 +305,13 @@ class LaneWriter:
         args = layout.extract(data)
         if args is None:
             return None
+        placed = None
+        if layout.compressed:
+            if lanes.ndim != 1 or not lanes.size or kernels().check_lane_ids(lanes, self.lanes.num):
+                return None  # the planning path explains
+            placed = _place_fast(layout.compressed, data, lanes, False)
+            if placed is None:
+                return None
         desc = layout.desc
         if desc is None or desc.epoch != self.backing.array_epoch:
             desc = self._describe(layout)
@@ -313,6 +328,8 @@ class LaneWriter:
             self._grow(rows)
             return self._add_rows_compiled(layout, data, buffer_ids)
         slots = out[0]
+        if placed is not None:
+            _write_placed(placed, slots)
         if self.notify is not None:
             self.notify(slots)
         return slots, ret, out[1], out[2]
@@ -331,7 +348,7 @@ class LaneWriter:
         :meth:`add` as the dict they stand for, which checks and explains.
         """
         layout = self._rows.get(keys) if self._version == self.storage.version else None
-        if layout is not None and layout.ready and not self.checks:
+        if layout is not None and layout.ready and not self.checks and not layout.compressed:
             desc = layout.desc
             if desc is None or desc.epoch != self.backing.array_epoch:
                 desc = self._describe(layout)
@@ -381,8 +398,8 @@ class LaneWriter:
         else:
             layout = self._rows.get(tuple(data))
             one = False
-        if layout is None or not layout.ready:
-            return None
+        if layout is None or not layout.ready or layout.compressed:
+            return None  # compressed frames are placed under the buffer's own lock
         args = layout.extract(data)
         if args is None:
             return None
@@ -458,6 +475,7 @@ class LaneWriter:
         steps = _reward_steps(rew_arr)
         self._check_reserved(prepared)
         plan = self.storage.plan(prepared, None)
+        self._place(plan, _LANE_0)
         self.lanes.set_reward_shape(rew_arr.shape)
         slots, ret, ep_len, ep_start = self.commit(
             _LANE_0, np.array([term]), np.array([trunc]), steps, book=True
@@ -571,6 +589,7 @@ class LaneWriter:
     def _add_rows(self, data: Mapping[str, Any], lanes: np.ndarray) -> AddResult:
         p = self._prepare_rows(data, lanes.shape[0])
         term, trunc, steps, plan = p.term, p.trunc, p.steps, p.plan
+        self._place(plan, lanes)
         self.lanes.set_reward_shape(p.rew_shape)
         slots, ret, ep_len, ep_start = self.commit(lanes, term, trunc, steps, True)
         self.storage.write(plan, slots)
@@ -604,13 +623,13 @@ class LaneWriter:
     def _extend(self, p: _Rows, j: int, rows: int) -> AddResult:
         """Write checked rows ``p`` to the end of lane ``j`` (see :meth:`extend`)."""
         plan = p.plan
-        self.lanes.set_reward_shape(p.rew_shape)
         cap = int(self.lanes.capacity[j])
-        slots, ret, ep_len, ep_start = self.commit(
-            np.full(rows, j, dtype=np.int64), p.term, p.trunc, p.steps, True
-        )
+        lanes = np.full(rows, j, dtype=np.int64)
         # Rows beyond the lane's capacity are overwritten by later ones: write the last cap.
         first = max(rows - cap, 0)
+        self._place(plan, lanes, first)
+        self.lanes.set_reward_shape(p.rew_shape)
+        slots, ret, ep_len, ep_start = self.commit(lanes, p.term, p.trunc, p.steps, True)
         runs = [(a, b, row + first) for a, b, row in _runs(slots[first:])]
         self.storage.write_runs(plan, runs)
         if self.notify is not None:
@@ -689,11 +708,35 @@ class LaneWriter:
         without booking episode statistics (``update``, cache commits); return their slots."""
         plan = self.storage.plan(prepared, count)
         lanes = np.full(count, lane, dtype=np.int64)
+        self._place(plan, lanes)
         slots = self.commit(lanes, _NO_BOOL, _NO_BOOL, _NO_FLOAT, book=False)[0]
         self.storage.write(plan, slots)
         if self.notify is not None:
             self.notify(slots)
         return slots
+
+    def _place(self, plan: WritePlan, lanes: np.ndarray, first: int = 0) -> None:
+        """Encode the plan's compressed values into free arena bytes, for the slots the
+        commit is about to claim for ``lanes`` (rows before ``first`` are not written):
+        what may fail (allocating a larger arena) happens before anything is claimed,
+        and the write after the commit only sets index rows."""
+        if not self.storage.compress:
+            return
+        rows = lanes.shape[0]
+        for i, (target, value) in enumerate(plan.assign):
+            column = target.array if type(target) is NewColumn else target
+            if type(column) is CompressedColumn:
+                values = np.asarray(value).reshape(rows, *column.row_shape)
+                plan.assign[i] = (target, column.place(values, lanes, first=first)[0])
+        if plan.untouched:
+            kept = []
+            for column in plan.untouched:
+                if type(column) is CompressedColumn:  # a key the write leaves out: zeros
+                    zeros = np.zeros((rows, *column.row_shape), dtype=column.dtype)
+                    plan.assign.append((column, column.place(zeros, lanes, first=first)[0]))
+                else:
+                    kept.append(column)
+            plan.untouched = kept
 
     def _check_reserved(self, prepared: Mapping[str, Any]) -> None:
         taken = self.reserved.intersection(prepared)
@@ -769,6 +812,33 @@ def _runs(slots: np.ndarray) -> list[tuple[int, int, int]]:
     starts = [0, *breaks.tolist()]
     stops = [*breaks.tolist(), int(slots.size)]
     return [(int(slots[a]), int(slots[b - 1]) + 1, a) for a, b in zip(starts, stops, strict=True)]
+
+
+def _place_fast(
+    compressed: tuple[tuple[str, CompressedColumn], ...],
+    data: Mapping[str, Any],
+    lanes: np.ndarray,
+    one: bool,
+) -> list[tuple[CompressedColumn, Pending]] | None:
+    """The compiled path's compressed values, encoded for the next claims of ``lanes``;
+    None unless each is an array of its column's dtype and shape (the planning path
+    converts or explains)."""
+    placed = []
+    rows = lanes.shape[0]
+    for key, column in compressed:
+        value = data[key]
+        if type(value) is not np.ndarray or value.dtype is not column.dtype:
+            return None
+        if value.shape != (column.row_shape if one else (rows, *column.row_shape)):
+            return None
+        placed.append((column, column.place(value.reshape(rows, *column.row_shape), lanes)[0]))
+    return placed
+
+
+def _write_placed(placed: list[tuple[CompressedColumn, Pending]], slots: np.ndarray) -> None:
+    """After the commit claimed ``slots``: point their index rows at the placed frames."""
+    for column, pending in placed:
+        column.index[slots] = pending.rows
 
 
 def _nested_rows(data: Mapping[str, Any]) -> dict[str, Any]:
@@ -914,6 +984,11 @@ class EpisodeCacheWriter(LaneWriter):
         lanes.table[lane] = 0
         lanes.returns[lane] = 0.0
         lanes.bump(cache)
+        if self.storage.compress:
+            # Compressed rows of slots that hold nothing are empty: their bytes are reused.
+            for _, column in self.storage.leaves():
+                if type(column) is CompressedColumn:
+                    column.index[cache] = 0
         # The emptied cache keeps its rows, as the reference's does (they hold nothing
         # now; the next write of a slot writes or zeroes every column).
         self.remove(cache)

@@ -54,7 +54,13 @@ from replaybuf.batch import Batch
 from replaybuf.batch._convert import object_rows, tensor_to_numpy
 from replaybuf.core import outpool as _outpool
 from replaybuf.core.backing import Backing
+from replaybuf.core.compressed import (
+    CompressedColumn,
+    CompressedSlice,
+    compressed_path,
+)
 
+# A leaf is an array or a CompressedColumn, which reads like one (it is typed as one).
 Node: TypeAlias = "np.ndarray | dict[str, Node]"
 
 # Columns whose dtype the buffer fixes, whatever the first row carried.
@@ -214,11 +220,22 @@ class ColumnStorage:
         Rows of every column.
     backing:
         Where columns are allocated.
+    compress:
+        The buffer's canonical ``compress`` setting
+        (:func:`~replaybuf.core.compressed.parse_compress`): which new columns
+        are :class:`~replaybuf.core.compressed.CompressedColumn`.
+    lanes:
+        The lane state (compressed columns keep one arena per lane); needed
+        when ``compress`` is set.
     """
 
-    def __init__(self, capacity: int, backing: Backing) -> None:
+    def __init__(
+        self, capacity: int, backing: Backing, compress: str = "", lanes: Any = None
+    ) -> None:
         self.capacity = int(capacity)
         self.backing = backing
+        self.compress = compress
+        self.lanes = lanes
         self.tree: dict[str, Node] = {}
         self._leaf_count = 0
         # Bumped whenever columns appear or are replaced (row views rebuild on it).
@@ -344,7 +361,13 @@ class ColumnStorage:
     def _allocate(self, node: NewColumn) -> np.ndarray:
         """The array of a new column, or a MemoryError that names it and its size."""
         shape = (self.capacity, *node.row_shape)
+        codec = compressed_path(self.compress, node.path, node.row_shape, node.dtype)
         try:
+            if codec:
+                return CompressedColumn(  # type: ignore[return-value]
+                    self.backing, node.path, self.capacity, node.row_shape, node.dtype, codec,
+                    self.lanes,
+                )
             return self.backing.allocate("columns/" + node.path, shape, node.dtype)
         except (MemoryError, ValueError) as exc:  # ValueError: numpy's "array is too big"
             nbytes = math.prod(shape) * node.dtype.itemsize
@@ -375,8 +398,12 @@ class ColumnStorage:
                     nodes.append(value)
                 elif (check := getattr(value, "check_rows", None)) is not None:
                     check(rows)
-        for path, _ in list(self.leaves()):
-            self.backing.release("columns/" + path)
+        for path, column in list(self.leaves()):
+            if type(column) is CompressedColumn:
+                for name in column.names():
+                    self.backing.release(name)
+            else:
+                self.backing.release("columns/" + path)
         self.tree = self._copy_node(tree, "", rows)
         self._leaf_count = sum(1 for _ in _walk(self.tree, ""))
         self._schema_changed()
@@ -391,6 +418,14 @@ class ColumnStorage:
                 out[key] = self._copy_node(value, path + "/", rows)
                 continue
             shape, dtype = tuple(value.shape), np.dtype(value.dtype)
+            codec = compressed_path(self.compress, path, shape[1:], dtype) if len(shape) else ""
+            if codec:
+                column = CompressedColumn(
+                    self.backing, path, self.capacity, shape[1:], dtype, codec, self.lanes
+                )
+                column.fill(value, rows)
+                out[key] = column  # type: ignore[assignment]  # it reads like an array
+                continue
             try:
                 arr = self.backing.allocate("columns/" + path, shape, dtype)
                 if isinstance(value, np.ndarray):
@@ -574,6 +609,8 @@ def gather_rows(node: Node, index: Any) -> np.ndarray | Batch:
 def _gather(node: Node, index: Any) -> np.ndarray | Batch:
     if isinstance(node, dict):
         return Batch._from_dict({k: _gather(v, index) for k, v in node.items()})
+    if type(node) is not np.ndarray:  # a compressed column (or a lane's rows of one)
+        return node[index]
     if type(index) is np.ndarray:
         # take() is several times faster than fancy indexing for row gathers.
         # Columns are C-contiguous rows, so a row is strides[0] bytes.
@@ -586,7 +623,12 @@ def _gather(node: Node, index: Any) -> np.ndarray | Batch:
 
 
 def _slice_tree(node: dict[str, Node], rows: slice) -> dict[str, Node]:
-    return {k: _slice_tree(v, rows) if isinstance(v, dict) else v[rows] for k, v in node.items()}
+    return {
+        k: _slice_tree(v, rows)
+        if isinstance(v, dict)
+        else (CompressedSlice(v, rows) if type(v) is CompressedColumn else v[rows])
+        for k, v in node.items()
+    }
 
 
 def _copy_tree(node: dict[str, Node]) -> dict[str, Any]:

@@ -1,0 +1,79 @@
+"""The codecs a compressed column may use, found in the libraries that implement them.
+
+A compressed column never runs a codec written here. ``"lz4"`` is LZ4's
+block format, as the ``lz4`` package (python-lz4, the ``compress`` extra)
+builds it: the compiled kernels of :mod:`replaybuf.core.compress_kernels`
+call LZ4's own C functions, which python-lz4's extension module exports
+(``LZ4_decompress_safe`` and friends), by address. So a batch is decoded in
+one compiled call, with the GIL released, straight into the batch's memory:
+python-lz4's Python API (``lz4.block.decompress``) returns a new ``bytes``
+per frame and cannot write into a caller's buffer.
+
+Why LZ4: measured on 84×84 Atari frames (``benchmarks/atari_compression.py``),
+LZ4 decodes a frame several times faster than Zstandard (python-zstandard's
+``ZstdDecompressor``) and Blosc2's LZ4 (whose 32-byte chunk header alone
+is a tenth of a compressed Pong frame), and with a key frame as its
+dictionary (``LZ4_decompress_safe_usingDict``) it keeps most of the gain of a
+delta between frames.
+
+Nothing here is imported by ``import replaybuf``; ``lz4`` is imported the
+first time a compressed column is made.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+import numpy as np
+
+__all__ = ["CODECS", "F_COMPRESS", "F_CONTINUE", "F_DECODE", "F_DECODE_DICT", "F_LOAD_DICT"]
+
+CODECS = ("lz4",)
+# Positions in the function table handed to the kernels.
+F_DECODE, F_DECODE_DICT, F_COMPRESS, F_LOAD_DICT, F_CONTINUE, F_STATE = range(6)
+_SYMBOLS = (
+    "LZ4_decompress_safe",
+    "LZ4_decompress_safe_usingDict",
+    "LZ4_compress_fast_extState",
+    "LZ4_loadDict",
+    "LZ4_compress_fast_continue",
+    "LZ4_sizeofState",
+)
+_table: list[np.ndarray] = []
+
+
+def check_codec(name: str, what: str) -> None:
+    """ValueError naming ``what`` unless ``name`` is a known codec."""
+    if name not in CODECS:
+        raise ValueError(f"{what}: unknown codec {name!r}; the codecs are {list(CODECS)}")
+
+
+def functions(codec: str = "lz4") -> np.ndarray:
+    """The codec's C functions as an int64 table of addresses (see ``F_*``); the last
+    entry is the size of LZ4's compression state. ImportError if the library is missing."""
+    check_codec(codec, "compress")
+    if _table:
+        return _table[0]
+    try:
+        from lz4.block import _block  # type: ignore[import-not-found,unused-ignore]
+    except ImportError:
+        raise ImportError(
+            "compressed columns (compress='lz4') need the lz4 package: "
+            "pip install 'replaybuf[compress]'"
+        ) from None
+    lib = ctypes.CDLL(_block.__file__)
+    table = np.zeros(len(_SYMBOLS), dtype=np.int64)
+    for i, name in enumerate(_SYMBOLS):
+        try:
+            fn = getattr(lib, name)
+        except AttributeError:
+            raise ImportError(
+                f"the installed lz4 package does not export LZ4's C function {name}, which "
+                "compressed columns call: install python-lz4's wheel from PyPI (lz4>=4)"
+            ) from None
+        table[i] = int(ctypes.cast(fn, ctypes.c_void_p).value or 0)
+    sizeof = ctypes.CFUNCTYPE(ctypes.c_int)(int(table[F_STATE]))
+    table[F_STATE] = int(sizeof())
+    table.flags.writeable = False
+    _table.append(table)
+    return table

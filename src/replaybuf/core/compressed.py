@@ -1,0 +1,641 @@
+"""Compressed columns: a column kind of the storage whose rows live compressed.
+
+A :class:`CompressedColumn` stands in the column tree where an array would
+(``storage.tree["obs"]``) and reads like one: ``shape``, ``dtype``,
+``take``, indexing and ``np.asarray`` give the decoded rows. Underneath it
+is an index array of ``(capacity, 4)`` int64 (``columns/<path>@index``) and
+one arena of bytes per lane (``columns/<path>@arena<j>``), all allocated
+through the backing, so ``nbytes`` and the process's memory show what the
+frames really take. The layout, and why writes never touch bytes that a
+rolled-back write could need, is in :mod:`replaybuf.core.compress_kernels`.
+
+Writing is two steps, around the commit that claims the slots:
+
+1. :meth:`CompressedColumn.place` encodes the rows into free arena bytes,
+   for the slots the claims are about to take (a lane without room has its
+   arena grown first: its records are copied packed into a larger one, as
+   they are, never encoded again) and returns a :class:`Pending`;
+2. ``column[slots] = pending`` writes the index rows, after the commit
+   (which journals their old values on file backings).
+
+So the storage's plan/write split holds: everything that may fail (encode,
+allocate) happens before the commit, and what follows it cannot fail.
+
+Which columns are compressed is the buffer's ``compress`` setting
+(:func:`parse_compress`): key paths and their codec, or every image-like
+column (uint8, at least two dimensions per row).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from replaybuf.core import outpool as _outpool
+from replaybuf.core.backing import Backing
+from replaybuf.core.codecs import CODECS, check_codec, functions
+from replaybuf.core.lazy import imported
+
+__all__ = [
+    "KEY_EVERY",
+    "CompressedColumn",
+    "CompressedRows",
+    "CompressedSlice",
+    "Pending",
+    "compressed_path",
+    "parse_compress",
+]
+
+# A key frame every KEY_EVERY frames of a lane: one lookup decodes at most two records.
+KEY_EVERY = 8
+# LZ4's acceleration (1: its default, the best ratio of its fast mode).
+ACCELERATION = 1
+# The largest row a compressed column holds (LZ4 blocks address up to 2 GB; the index
+# keeps a key's length in 32 bits).
+MAX_ROW_BYTES = 2**31 - 1
+# First arena of a lane: room for its capacity at this ratio (it grows when needed).
+FIRST_RATIO = 64
+MIN_ARENA = 4096
+
+
+def kernels() -> Any:
+    """:mod:`replaybuf.core.compress_kernels` (numba; imported on first use)."""
+    return imported("replaybuf.core.compress_kernels")
+
+
+def parse_compress(value: Any) -> str:
+    """The ``compress`` setting as its canonical text (what configurations and files keep).
+
+    ``None``/``""``: nothing compressed. A codec name (``"lz4"``): every
+    image-like column (uint8 with at least two dimensions per row). A mapping
+    of key paths (``"obs"``, ``"obs/image"`` or ``"obs.image"``) to codec
+    names: those columns. Canonical text: ``""``, ``"lz4"``, or
+    ``"obs=lz4,obs/image=lz4"`` (paths sorted).
+    """
+    if value is None or value == "":
+        return ""
+    if isinstance(value, str):
+        if "=" not in value:
+            check_codec(value, "compress")
+            return value
+        pairs: dict[str, Any] = {}
+        for part in value.split(","):
+            path, sep, codec = part.partition("=")
+            if not sep or not path:
+                raise ValueError(f"compress: {part!r} is not 'key=codec'")
+            pairs[path] = codec
+        value = pairs
+    if not isinstance(value, Mapping):
+        raise TypeError(
+            f"compress must be a codec name (e.g. 'lz4') or a mapping of keys to codecs, "
+            f"got {type(value).__name__}"
+        )
+    if not value:
+        return ""
+    items = []
+    for key, codec in value.items():
+        if not isinstance(key, str) or not key.strip("./"):
+            raise TypeError(f"compress: keys must be key paths (text), got {key!r}")
+        path = key.replace(".", "/").strip("/")
+        if any(not part for part in path.split("/")) or any(c in path for c in "=,"):
+            raise ValueError(f"compress: {key!r} is not a key path")
+        if not isinstance(codec, str):
+            raise TypeError(f"compress: the codec of '{key}' must be text, got {codec!r}")
+        check_codec(codec, f"compress['{key}']")
+        items.append((path, codec))
+    return ",".join(f"{path}={codec}" for path, codec in sorted(items))
+
+
+def compressed_path(setting: str, path: str, row_shape: tuple[int, ...], dtype: np.dtype) -> str:
+    """The codec that column ``path`` (rows of ``row_shape`` and ``dtype``) is compressed
+    with under the canonical ``setting``, or ``""``. A named path that cannot be
+    compressed (objects, empty rows) is a TypeError naming it."""
+    if not setting:
+        return ""
+    if setting in CODECS:
+        image = dtype == np.uint8 and len(row_shape) >= 2 and math.prod(row_shape) > 1
+        return setting if image else ""
+    for part in setting.split(","):
+        key, _, codec = part.partition("=")
+        if key == path:
+            if dtype.hasobject or dtype.kind in "USV":
+                raise TypeError(
+                    f"key '{path}': compress names it, but its values ({dtype}) are not "
+                    "numbers: only fixed-size numeric rows can be compressed"
+                )
+            if math.prod(row_shape) * dtype.itemsize < 2:
+                raise ValueError(
+                    f"key '{path}': compress names it, but its rows of shape {row_shape} "
+                    f"({dtype}) hold under 2 bytes: nothing to compress"
+                )
+            return codec
+    return ""
+
+
+class Pending:
+    """Index rows that :meth:`CompressedColumn.place` prepared, written by assigning them."""
+
+    __slots__ = ("rows",)
+
+    def __init__(self, rows: np.ndarray) -> None:
+        self.rows = rows
+
+    def __getitem__(self, key: Any) -> Pending:
+        return Pending(self.rows[key])
+
+
+class CompressedRows:
+    """A compressed column's content as plain arrays (a state's value, a file's column).
+
+    ``index`` is ``(capacity, 4)`` int64 and ``arenas`` one uint8 array per
+    lane, as in :mod:`replaybuf.core.compress_kernels`. It reads like a column
+    source: ``shape``/``dtype`` of the decoded column, and ``read_into(out,
+    ranges)`` decodes rows (a buffer that does not compress the key).
+    """
+
+    def __init__(
+        self,
+        codec: str,
+        row_shape: tuple[int, ...],
+        dtype: Any,
+        index: np.ndarray,
+        arenas: list[np.ndarray],
+        edges: np.ndarray,
+    ) -> None:
+        self.codec = codec
+        self.row_shape = tuple(int(n) for n in row_shape)
+        self.dtype = np.dtype(dtype)
+        self.index = np.ascontiguousarray(index, dtype=np.int64)
+        self.arenas = [np.ascontiguousarray(a, dtype=np.uint8) for a in arenas]
+        self.edges = edges
+        self.shape = (index.shape[0], *self.row_shape)
+        self.addrs, self.sizes = _arena_table(self.arenas)
+
+    @property
+    def row_bytes(self) -> int:
+        return math.prod(self.row_shape) * self.dtype.itemsize
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.index.nbytes + sum(a.nbytes for a in self.arenas))
+
+    def read_into(self, out: np.ndarray, ranges: list[tuple[int, int]]) -> None:
+        for lo, hi in ranges:
+            slots = np.arange(lo, hi, dtype=np.int64)
+            out[lo:hi] = _decode_rows(self, slots)
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        out = _decode_rows(self, np.arange(self.shape[0], dtype=np.int64))
+        return out if dtype is None else out.astype(dtype)
+
+
+def _arena_table(arenas: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The addresses and sizes of ``arenas`` (what the kernels read them through)."""
+    addrs = np.array([a.ctypes.data for a in arenas], dtype=np.int64)
+    sizes = np.array([a.shape[0] for a in arenas], dtype=np.int64)
+    return addrs, sizes
+
+
+def _decode_rows(col: Any, slots: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Rows ``slots`` (int64, any shape) of a compressed column or its rows, decoded."""
+    flat = np.ascontiguousarray(slots, dtype=np.int64).reshape(-1)
+    shape = (*slots.shape, *col.row_shape)
+    if out is None:
+        nbytes = flat.shape[0] * col.row_bytes
+        make = _outpool.empty if nbytes >= _outpool.MIN_BYTES else np.empty
+        out = make(shape, col.dtype)
+    rows = _byte_rows(out, flat.shape[0], col.row_bytes)
+    target = rows if rows is not None else np.empty((flat.shape[0], col.row_bytes), np.uint8)
+    if flat.shape[0]:
+        if flat.min() < 0 or flat.max() >= col.index.shape[0]:
+            raise IndexError(f"slots out of range [0, {col.index.shape[0]})")
+        keyraw = np.empty(col.row_bytes, dtype=np.uint8)
+        bad = kernels().decode(
+            functions(col.codec), col.index, col.addrs, col.sizes, col.edges, flat, target, keyraw
+        )
+        if bad >= 0:
+            raise ValueError(
+                f"a compressed frame is damaged (slot {int(flat[bad])}): it does not decode "
+                "to one row"
+            )
+    if rows is None:
+        out[...] = target.view(col.dtype).reshape(shape)
+    return out
+
+
+def _byte_rows(out: np.ndarray, n: int, width: int) -> np.ndarray | None:
+    """``out`` as ``(n, width)`` uint8 rows sharing its memory, or None if it cannot be."""
+    try:
+        rows = out.reshape(n, -1)
+        if not np.shares_memory(rows, out) and out.size:
+            return None
+        if rows.strides[1] != rows.itemsize:
+            return None
+        rows = rows.view(np.uint8)
+    except (ValueError, AttributeError):
+        return None
+    if rows.shape != (n, width):
+        return None
+    return rows
+
+
+class CompressedColumn:
+    """A column of ``capacity`` rows kept compressed (see the module docstring).
+
+    Parameters
+    ----------
+    backing:
+        Where its index and arenas are allocated.
+    path:
+        The column's key path (``obs``, ``obs/image``).
+    capacity, row_shape, dtype:
+        Rows, the shape and dtype of one row.
+    codec:
+        The codec's name (``"lz4"``).
+    lanes:
+        The buffer's :class:`~replaybuf.core.lanes.LaneState` (the ring of
+        each lane's arena follows the lane).
+    """
+
+    def __init__(
+        self,
+        backing: Backing,
+        path: str,
+        capacity: int,
+        row_shape: tuple[int, ...],
+        dtype: Any,
+        codec: str,
+        lanes: Any,
+        attach: bool = False,
+    ) -> None:
+        self.fns = functions(codec)  # ImportError before anything is allocated
+        self.backing = backing
+        self.path = path
+        self.codec = codec
+        self.row_shape = tuple(int(n) for n in row_shape)
+        self.dtype = np.dtype(dtype)
+        self.shape = (int(capacity), *self.row_shape)
+        self.ndim = len(self.shape)
+        self.row_bytes = math.prod(self.row_shape) * self.dtype.itemsize
+        if self.row_bytes > MAX_ROW_BYTES:
+            raise ValueError(
+                f"key '{path}': rows of {self.row_bytes} bytes are too large to compress "
+                f"(at most {MAX_ROW_BYTES})"
+            )
+        self.lanes = lanes
+        self.edges = lanes.edges
+        name = "columns/" + path + "@index"
+        if attach:
+            self.index = backing[name]
+            self.arenas = [backing[self._arena_name(j)] for j in range(lanes.num)]
+        else:
+            self.index = backing.allocate(name, (self.shape[0], 4), np.int64)
+            self.arenas = []
+            for j in range(lanes.num):
+                cap = int(lanes.edges[j + 1] - lanes.edges[j])
+                size = max(MIN_ARENA, cap * self.row_bytes // FIRST_RATIO)
+                self.arenas.append(backing.allocate(self._arena_name(j), (size,), np.uint8))
+        self.addrs, self.sizes = _arena_table(self.arenas)
+        # LZ4's compression state (8-byte aligned) and row scratch, reused by every write.
+        words = -(-int(self.fns[-1]) // 8)
+        self._state = np.zeros(words, dtype=np.int64).view(np.uint8)
+        self._scratch = np.empty(self.row_bytes, dtype=np.uint8)
+        self._keyraw = np.empty(self.row_bytes, dtype=np.uint8)
+
+    def _arena_name(self, lane: int) -> str:
+        return f"columns/{self.path}@arena{lane}"
+
+    def names(self) -> list[str]:
+        """The backing names of its arrays."""
+        return ["columns/" + self.path + "@index"] + [
+            self._arena_name(j) for j in range(len(self.arenas))
+        ]
+
+    # -- reading like an array ------------------------------------------------------------------
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes it holds: the index and every arena (what the frames really take)."""
+        return int(self.index.nbytes + sum(a.nbytes for a in self.arenas))
+
+    @property
+    def raw_nbytes(self) -> int:
+        """Bytes the same column would take uncompressed."""
+        return self.shape[0] * self.row_bytes
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def take(
+        self, indices: Any, axis: int = 0, out: np.ndarray | None = None, mode: str = "raise"
+    ) -> np.ndarray:
+        """Rows ``indices`` decoded (into ``out`` when given), as ``ndarray.take`` along 0."""
+        if axis != 0:
+            raise ValueError("a compressed column is taken along axis 0 only")
+        slots = np.asarray(indices, dtype=np.int64)
+        if out is not None and out.shape != (*slots.shape, *self.row_shape):
+            raise ValueError(f"out has shape {out.shape}, not {(*slots.shape, *self.row_shape)}")
+        return _decode_rows(self, slots, out)
+
+    def __getitem__(self, key: Any) -> Any:
+        if isinstance(key, tuple):
+            head, rest = key[0], key[1:]
+            return self[head][(slice(None), *rest) if np.ndim(self._slots(head)) else rest]
+        slots = self._slots(key)
+        rows = _decode_rows(self, np.asarray(slots, dtype=np.int64))
+        return rows
+
+    def _slots(self, key: Any) -> Any:
+        if isinstance(key, slice):
+            return np.arange(*key.indices(self.shape[0]), dtype=np.int64)
+        if isinstance(key, int | np.integer):
+            k = int(key)
+            if not -self.shape[0] <= k < self.shape[0]:
+                raise IndexError(f"index {k} out of range for a column of {self.shape[0]} rows")
+            return np.int64(k % self.shape[0])
+        arr = np.asarray(key)
+        if arr.dtype == bool:
+            return np.flatnonzero(arr)
+        arr = arr.astype(np.int64)
+        return np.where(arr < 0, arr + self.shape[0], arr)
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        out = self[:]
+        return out if dtype is None else out.astype(dtype)
+
+    def __repr__(self) -> str:
+        return (
+            f"CompressedColumn({self.path!r}, shape={self.shape}, dtype={self.dtype}, "
+            f"codec={self.codec!r}, nbytes={self.nbytes})"
+        )
+
+    # -- writing --------------------------------------------------------------------------------
+
+    def place(
+        self,
+        values: np.ndarray,
+        lanes: np.ndarray,
+        slots: np.ndarray | None = None,
+        first: int = 0,
+        after: tuple[int, int] | None = None,
+    ) -> tuple[Pending, np.ndarray]:
+        """Encode ``values`` (rows of this column's row shape) for the next claims of
+        ``lanes`` (or at ``slots``) into free arena bytes; the index rows to write after
+        the claims, and the slots. Rows before ``first`` are not written (only counted).
+        ``after``: the column is being filled anew, one lane per call; ``(-1, -1)`` for
+        its first rows, else the (newest, oldest) slots filled so far."""
+        rows = lanes.shape[0]
+        frames = np.ascontiguousarray(values).reshape(rows, -1).view(np.uint8)
+        if frames.shape[1] != self.row_bytes:
+            raise ValueError(
+                f"key '{self.path}': rows of {frames.shape[1]} bytes, not {self.row_bytes}"
+            )
+        predict = slots is None
+        out = np.empty(rows, dtype=np.int64) if slots is None else slots
+        pending = np.zeros((rows, 4), dtype=np.int64)
+        k = kernels()
+        while True:
+            status = k.place(
+                self.fns,
+                self._state,
+                self.index,
+                self.addrs,
+                self.sizes,
+                self.edges,
+                self.lanes.table,
+                frames,
+                lanes,
+                out,
+                predict,
+                -2 if after is None else after[0],
+                -1 if after is None else after[1],
+                first,
+                KEY_EVERY,
+                ACCELERATION,
+                pending,
+                self._scratch,
+                self._keyraw,
+            )
+            if status == k.OK:
+                return Pending(pending), out
+            if status == k.BAD_ORDER:
+                raise ValueError("rows of one lane must be consecutive in a compressed write")
+            self._grow(int(status), rows - first, after)
+
+    def _grow(self, lane: int, rows: int, after: tuple[int, int] | None) -> None:
+        """Give lane ``lane`` a larger arena, its records copied in (never encoded again)."""
+        old = self.arenas[lane]
+        order = self.lanes.lane_order(lane).astype(np.int64)
+        if after is not None:  # filling anew: the records so far are those up to `newest`
+            order = (
+                order[: int(np.flatnonzero(order == after[0])[0]) + 1]
+                if after[0] >= 0
+                else order[:0]
+            )
+        need = old.shape[0] + rows * self.row_bytes
+        size = max(old.shape[0] + old.shape[0] // 4, need)
+        index = self.index
+        saved = index[order].copy()
+        while True:
+            try:
+                arena = np.zeros(size, dtype=np.uint8)
+            except MemoryError:
+                raise MemoryError(
+                    f"key '{self.path}': cannot grow lane {lane}'s arena to {size} bytes"
+                ) from None
+            used = kernels().relay(index, order, old, arena, self.row_bytes)
+            if used >= 0:
+                break
+            index[order] = saved
+            size *= 2
+        new = self.backing.allocate(self._arena_name(lane), (size,), np.uint8)
+        new[:used] = arena[:used]
+        self.arenas[lane] = new
+        self.addrs, self.sizes = _arena_table(self.arenas)
+        self.backing.array_epoch += 1
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        if type(value) is Pending:
+            self.index[key] = value.rows[0] if isinstance(key, int | np.integer) else value.rows
+            return
+        if isinstance(key, slice) and (value is None or (np.isscalar(value) and value == 0)):
+            self.index[key] = 0  # those slots hold nothing (a reset)
+            return
+        raise TypeError(
+            f"key '{self.path}' is compressed: its rows are written by adds, not assigned"
+        )
+
+    def clear(self) -> None:
+        """Every slot holds nothing (the arenas' bytes are free)."""
+        self.index[...] = 0
+
+    # -- whole columns ----------------------------------------------------------------------------
+
+    def copy(self) -> CompressedRows:
+        """The content as :class:`CompressedRows`: its stored records, packed (not re-encoded)."""
+        index = self.index.copy()
+        arenas = []
+        for j, old in enumerate(self.arenas):
+            order = self.lanes.lane_order(j).astype(np.int64)
+            arena = np.zeros(old.shape[0], dtype=np.uint8)
+            used = kernels().relay(index, order, old, arena, self.row_bytes)
+            if used < 0:
+                raise ValueError(
+                    f"key '{self.path}': the compressed records of lane {j} are damaged"
+                )
+            arenas.append(arena[:used].copy())
+        return CompressedRows(self.codec, self.row_shape, self.dtype, index, arenas, self.edges)
+
+    def rows_view(self) -> CompressedRows:
+        """The live content as :class:`CompressedRows` (not copied, not packed)."""
+        return CompressedRows(
+            self.codec, self.row_shape, self.dtype, self.index, self.arenas, self.edges
+        )
+
+    def fill(self, source: Any, ranges: list[tuple[int, int]]) -> None:
+        """Make the rows of the stored slots (``ranges``) those of ``source``: a
+        :class:`CompressedRows` (its records copied, checked), an array or a column source
+        (encoded, lane by lane, oldest first). The other slots hold nothing."""
+        self.index[...] = 0
+        stored = np.zeros(self.shape[0], dtype=bool)
+        for lo, hi in ranges:
+            stored[lo:hi] = True
+        if type(source) is CompressedColumn:
+            source = source.rows_view()
+        if isinstance(source, CompressedRows):
+            self._adopt(source, stored)
+            return
+        for j in range(self.lanes.num):
+            order = self.lanes.lane_order(j).astype(np.int64)
+            # Oldest first, in chunks (a file's column is read a chunk at a time).
+            for lo in range(0, order.size, _CHUNK):
+                part = order[lo : lo + _CHUNK]
+                values = _rows_of(source, part, self.shape, self.dtype)
+                lanes = np.full(part.size, j, dtype=np.int64)
+                after = (-1, -1) if lo == 0 else (int(order[lo - 1]), int(order[0]))
+                pending, _ = self.place(values, lanes, slots=part, after=after)
+                self.index[part] = pending.rows
+
+    def _adopt(self, source: CompressedRows, stored: np.ndarray) -> None:
+        if source.codec != self.codec or source.row_shape != self.row_shape:
+            raise ValueError(
+                f"key '{self.path}': compressed rows of {source.codec} {source.row_shape} do not "
+                f"fit a column of {self.codec} {self.row_shape}"
+            )
+        if source.dtype != self.dtype:
+            raise TypeError(
+                f"key '{self.path}': compressed rows of dtype {source.dtype}, not {self.dtype}"
+            )
+        if len(source.arenas) != self.lanes.num or source.index.shape != self.index.shape:
+            raise ValueError(f"key '{self.path}': compressed rows of another lane layout")
+        index = np.ascontiguousarray(source.index, dtype=np.int64).copy()
+        index[~stored] = 0
+        k = kernels()
+        for j in range(self.lanes.num):
+            order = self.lanes.lane_order(j).astype(np.int64)
+            src = np.ascontiguousarray(source.arenas[j], dtype=np.uint8)
+            size = max(self.arenas[j].shape[0], src.shape[0], MIN_ARENA)
+            arena = self.backing.allocate(self._arena_name(j), (size,), np.uint8)
+            if k.relay(index, order, src, arena, self.row_bytes) < 0:
+                raise ValueError(
+                    f"key '{self.path}': a compressed frame of lane {j} lies outside its arena"
+                )
+            self.arenas[j] = arena
+        self.addrs, self.sizes = _arena_table(self.arenas)
+        self.index[...] = index
+        check = self.damaged(np.flatnonzero(stored).astype(np.int64))
+        if check is not None:
+            self.index[...] = 0
+            raise ValueError(
+                f"key '{self.path}': the compressed frame of slot {check} does not decode to "
+                f"one row of {self.row_bytes} bytes"
+            )
+        self.backing.array_epoch += 1
+
+    def damaged(self, slots: np.ndarray) -> int | None:
+        """The first of ``slots`` whose frame does not decode to exactly one row, or None."""
+        step = max(1, (1 << 22) // max(self.row_bytes, 1))
+        out = np.empty((min(step, max(slots.size, 1)), self.row_bytes), dtype=np.uint8)
+        keyraw = np.empty(self.row_bytes, dtype=np.uint8)
+        for lo in range(0, slots.size, step):
+            part = slots[lo : lo + step]
+            bad = kernels().decode(
+                self.fns,
+                self.index,
+                self.addrs,
+                self.sizes,
+                self.edges,
+                part,
+                out[: part.size],
+                keyraw,
+            )
+            if bad >= 0:
+                return int(part[bad])
+        return None
+
+
+class CompressedSlice:
+    """Rows ``[start, stop)`` of a compressed column (a lane view's), read-only and live."""
+
+    def __init__(self, column: CompressedColumn, rows: slice) -> None:
+        start, stop, _ = rows.indices(column.shape[0])
+        self.column = column
+        self.start = start
+        self.shape = (stop - start, *column.row_shape)
+        self.ndim = len(self.shape)
+        self.dtype = column.dtype
+        self.row_shape = column.row_shape
+        self.codec = column.codec
+
+    @property
+    def nbytes(self) -> int:
+        return self.column.nbytes
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _slots(self, key: Any) -> Any:
+        if isinstance(key, slice):
+            return np.arange(*key.indices(self.shape[0]), dtype=np.int64) + self.start
+        arr = np.asarray(key)
+        if arr.dtype == bool:
+            return np.flatnonzero(arr) + self.start
+        arr = arr.astype(np.int64)
+        if arr.size and (arr.min() < -self.shape[0] or arr.max() >= self.shape[0]):
+            raise IndexError(f"index out of range for {self.shape[0]} rows")
+        return np.where(arr < 0, arr + self.shape[0], arr) + self.start
+
+    def take(
+        self, indices: Any, axis: int = 0, out: np.ndarray | None = None, mode: str = "raise"
+    ) -> np.ndarray:
+        return self.column.take(self._slots(np.asarray(indices)), axis, out, mode)
+
+    def __getitem__(self, key: Any) -> Any:
+        if isinstance(key, tuple):
+            rest = key[1:]
+            return self[key[0]][(slice(None), *rest) if np.ndim(self._slots(key[0])) else rest]
+        return self.column[self._slots(key)]
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        out = self[:]
+        return out if dtype is None else out.astype(dtype)
+
+
+# Rows encoded per call when a column is filled from an array or a file.
+_CHUNK = 4096
+
+
+def _rows_of(source: Any, slots: np.ndarray, shape: tuple[int, ...], dtype: np.dtype) -> Any:
+    """Rows ``slots`` (consecutive runs) of an array or a column source (``read_into``)."""
+    if isinstance(source, np.ndarray):
+        return source[slots]
+    # np.empty of the whole column reserves address space only: the pages read are the
+    # chunk's.
+    whole = np.empty(shape, dtype=dtype)
+    breaks = np.flatnonzero(np.diff(slots) != 1) + 1
+    runs = [(int(r[0]), int(r[-1]) + 1) for r in np.split(slots, breaks) if r.size]
+    source.read_into(whole, runs)
+    return whole[slots]
