@@ -277,6 +277,11 @@ def test_extend_update_reset_and_state() -> None:
     other = make("lz4")
     other.load_state_dict(state)
     check_reads(plain_again(), other)
+    # A copied state (its arenas elsewhere in memory) decodes into an uncompressed buffer.
+    decoded = make(None)
+    decoded.load_state_dict(pickle.loads(pickle.dumps(state)))
+    assert isinstance(decoded._storage.tree["obs"], np.ndarray)
+    check_reads(plain_again(), decoded)
     # update() copies (decoded) rows in; reset clears.
     target = make("lz4")
     twin = make(None)

@@ -191,10 +191,11 @@ class BufferConfig:
             "rows_per_lane": self.rows_per_lane,
             "cached": self.cached,
             "storage": self.storage,
-            "compress": self.compress,
             "sampler": self.sampler.kind,
             "transforms": ",".join(t.kind for t in self.transforms),
         }
+        if self.compress:  # only when set: other buffers' files stay as older versions read
+            attrs["compress"] = self.compress
         for key, value in self.sampler.settings().items():
             attrs[f"sampler.{key}"] = value
         for spec in self.transforms:

@@ -46,6 +46,7 @@ __all__ = [
     "CompressedSlice",
     "Pending",
     "compressed_path",
+    "first_damaged",
     "parse_compress",
 ]
 
@@ -164,7 +165,9 @@ class CompressedRows:
         index: np.ndarray,
         arenas: list[np.ndarray],
         edges: np.ndarray,
+        path: str = "",
     ) -> None:
+        self.path = path
         self.codec = codec
         self.row_shape = tuple(int(n) for n in row_shape)
         self.dtype = np.dtype(dtype)
@@ -172,6 +175,15 @@ class CompressedRows:
         self.arenas = [np.ascontiguousarray(a, dtype=np.uint8) for a in arenas]
         self.edges = edges
         self.shape = (index.shape[0], *self.row_shape)
+        self.addrs, self.sizes = _arena_table(self.arenas)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The arenas' addresses are this process's: a copy finds its own.
+        return {k: v for k, v in self.__dict__.items() if k not in ("addrs", "sizes")}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.arenas = [np.ascontiguousarray(a, dtype=np.uint8) for a in self.arenas]
         self.addrs, self.sizes = _arena_table(self.arenas)
 
     @property
@@ -186,6 +198,10 @@ class CompressedRows:
         for lo, hi in ranges:
             slots = np.arange(lo, hi, dtype=np.int64)
             out[lo:hi] = _decode_rows(self, slots)
+
+    def damaged(self, slots: np.ndarray) -> int | None:
+        """The first of ``slots`` whose frame does not decode to exactly one row, or None."""
+        return first_damaged(self, slots)
 
     def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
         out = _decode_rows(self, np.arange(self.shape[0], dtype=np.int64))
@@ -217,9 +233,10 @@ def _decode_rows(col: Any, slots: np.ndarray, out: np.ndarray | None = None) -> 
             functions(col.codec), col.index, col.addrs, col.sizes, col.edges, flat, target, keyraw
         )
         if bad >= 0:
+            name = f"key '{col.path}': " if col.path else ""
             raise ValueError(
-                f"a compressed frame is damaged (slot {int(flat[bad])}): it does not decode "
-                "to one row"
+                f"{name}a compressed frame is damaged (slot {int(flat[bad])}): it does not "
+                "decode to one row"
             )
     if rows is None:
         out[...] = target.view(col.dtype).reshape(shape)
@@ -487,12 +504,14 @@ class CompressedColumn:
                     f"key '{self.path}': the compressed records of lane {j} are damaged"
                 )
             arenas.append(arena[:used].copy())
-        return CompressedRows(self.codec, self.row_shape, self.dtype, index, arenas, self.edges)
+        return CompressedRows(
+            self.codec, self.row_shape, self.dtype, index, arenas, self.edges.copy(), self.path
+        )
 
     def rows_view(self) -> CompressedRows:
         """The live content as :class:`CompressedRows` (not copied, not packed)."""
         return CompressedRows(
-            self.codec, self.row_shape, self.dtype, self.index, self.arenas, self.edges
+            self.codec, self.row_shape, self.dtype, self.index, self.arenas, self.edges, self.path
         )
 
     def fill(self, source: Any, ranges: list[tuple[int, int]]) -> None:
@@ -557,24 +576,25 @@ class CompressedColumn:
 
     def damaged(self, slots: np.ndarray) -> int | None:
         """The first of ``slots`` whose frame does not decode to exactly one row, or None."""
-        step = max(1, (1 << 22) // max(self.row_bytes, 1))
-        out = np.empty((min(step, max(slots.size, 1)), self.row_bytes), dtype=np.uint8)
-        keyraw = np.empty(self.row_bytes, dtype=np.uint8)
-        for lo in range(0, slots.size, step):
-            part = slots[lo : lo + step]
-            bad = kernels().decode(
-                self.fns,
-                self.index,
-                self.addrs,
-                self.sizes,
-                self.edges,
-                part,
-                out[: part.size],
-                keyraw,
-            )
-            if bad >= 0:
-                return int(part[bad])
-        return None
+        return first_damaged(self, slots)
+
+
+def first_damaged(col: Any, slots: np.ndarray) -> int | None:
+    """The first of ``slots`` whose frame in ``col`` (a compressed column or its rows) does
+    not decode to exactly one row, or None; decoded a few MiB at a time."""
+    width = col.row_bytes
+    step = max(1, (1 << 22) // max(width, 1))
+    out = np.empty((min(step, max(slots.size, 1)), width), dtype=np.uint8)
+    keyraw = np.empty(width, dtype=np.uint8)
+    fns = functions(col.codec)
+    for lo in range(0, slots.size, step):
+        part = np.ascontiguousarray(slots[lo : lo + step], dtype=np.int64)
+        bad = kernels().decode(
+            fns, col.index, col.addrs, col.sizes, col.edges, part, out[: part.size], keyraw
+        )
+        if bad >= 0:
+            return int(part[bad])
+    return None
 
 
 class CompressedSlice:

@@ -3,7 +3,8 @@
 A file holds a buffer's configuration and its whole state, the same two
 things a pickle holds (:meth:`ComposedReplayBuffer.state_dict`).
 
-Layout (``FORMAT_VERSION`` 3)::
+Layout (``FORMAT_VERSION`` 4; a file without compressed columns is written as
+format 3, which it equals then)::
 
     (header)     512 bytes: "REPLAYBUF", the length and CRC-32 of the rest
     /            attrs: format="replaybuf-buffer", format_version, buffer_class,
@@ -20,6 +21,8 @@ Layout (``FORMAT_VERSION`` 3)::
     /nones/...   for a string column holding None: which rows are None
     /rng/...     MT19937 states of the sampling generators (keys, pos, gauss)
     /sampler/... the sampler's state: arrays as datasets, numbers as attributes
+    /compressed/ the compressed columns (``compress=``), frames as they are stored
+                 (format 4, :mod:`replaybuf.io.hdf5_compressed`)
 
 The file begins with a 512-byte header outside HDF5's own structures (an HDF5
 user block) that holds the length and CRC-32 of everything after it
@@ -57,6 +60,7 @@ import numpy as np
 
 from replaybuf.buffer.config import BufferConfig
 from replaybuf.core.atomic import replace_atomically
+from replaybuf.core.compressed import CompressedColumn, CompressedRows
 from replaybuf.errors import BufferFileError, BufferFileNotFoundError
 from replaybuf.io import plain, tianshou_files
 from replaybuf.io.registry import buffer_class
@@ -75,12 +79,15 @@ if TYPE_CHECKING:
     from replaybuf.buffer.composed import ComposedReplayBuffer
 
 FORMAT = "replaybuf-buffer"
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
+# Files without compressed columns are written as format 3 (older versions read them).
+_PLAIN_VERSION = 3
 _COMPRESSIONS = (None, "gzip", "lzf")
 _STR_KIND = "str"
 _JSON_KIND = "json"
 _PARTS = ("lanes", "rng", "sampler")
 _TOP = frozenset({"config", "lanes", "data", "nones", "rng", "sampler"})
+_TOP_V4 = _TOP | {"compressed"}
 _TOP_V1 = frozenset({"config", "lanes", "data", "rng", "extra"})
 
 
@@ -148,6 +155,8 @@ def _columns_to_save(tree: Mapping[str, Any]) -> list[tuple[str, np.ndarray, str
     """
     out = []
     for path, arr in _leaves(tree, ""):
+        if type(arr) is CompressedColumn or type(arr) is CompressedRows:
+            continue  # kept compressed: written by _write from the tree
         if arr.dtype.kind == "O":
             flat = arr.reshape(-1)
             if all(isinstance(v, str) or v is None for v in flat):
@@ -204,8 +213,13 @@ def _write(
 ) -> None:
     from replaybuf import __version__
 
+    packed = [
+        (path, leaf)
+        for path, leaf in _leaves(state["data"], "")
+        if type(leaf) is CompressedColumn or type(leaf) is CompressedRows
+    ]
     f.attrs["format"] = FORMAT
-    f.attrs["format_version"] = FORMAT_VERSION
+    f.attrs["format_version"] = FORMAT_VERSION if packed else _PLAIN_VERSION
     f.attrs["buffer_class"] = class_name
     f.attrs["library_version"] = __version__
     group = f.create_group("config")
@@ -250,6 +264,10 @@ def _write(
         else:
             ds = _column_dataset(data, path, arr.shape, arr.dtype, compression)
             _write_rows(ds, [arr[lo:hi] for lo, hi in ranges], ranges)
+    if packed:
+        from replaybuf.io import hdf5_compressed
+
+        hdf5_compressed.write(f, packed, ranges)
 
 
 def _whole_dataset(group: h5py.Group, name: str, value: np.ndarray, compress: bool = False) -> None:
@@ -390,7 +408,7 @@ def _read(
         raise BufferFileError(f"invalid format version {version}")
     entries = {e.path: e for e in inventory(f)}
     tops = {path.split("/")[1] for path in entries if path != "/"}
-    unknown = sorted(tops - (_TOP_V1 if version == 1 else _TOP))
+    unknown = sorted(tops - (_TOP_V1 if version == 1 else _TOP_V4 if version >= 4 else _TOP))
     if unknown:
         raise BufferFileError(f"holds objects a buffer file does not have: {unknown}")
     if version >= 2 and not sealed:
@@ -429,7 +447,36 @@ def _read(
         state["sampler"] = reader.part("sampler", "biuf", lanes_limit)
     budget = memory_budget() if max_bytes is None else max_bytes
     state["data"] = reader.columns(maxsize, budget)
+    if "/compressed" in entries:
+        from replaybuf.io import hdf5_compressed
+
+        packed, _ = hdf5_compressed.read(
+            f, entries, capacities, max(budget - reader.used, 0)
+        )
+        for key, column in packed:
+            _graft(state["data"], key, column, config)
     return file_cls, config, state
+
+
+def _graft(tree: dict[str, Any], key: str, column: Any, config: BufferConfig) -> None:
+    """Put a compressed column read from a file at ``key`` of the column tree."""
+    from replaybuf.core.compressed import compressed_path
+
+    if compressed_path(config.compress, key, column.row_shape, column.dtype) != column.codec:
+        raise BufferFileError(
+            f"compressed column '{key}': the configuration (compress={config.compress!r}) "
+            "does not compress it"
+        )
+    node = tree
+    *parents, leaf = key.split("/")
+    for part in parents:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise BufferFileError(f"compressed column '{key}': '{part}' is a column, not a group")
+        node = child
+    if leaf in node:
+        raise BufferFileError(f"column '{key}' is stored both compressed and plain")
+    node[leaf] = column
 
 
 class _Reader:
@@ -437,6 +484,7 @@ class _Reader:
 
     def __init__(self, f: h5py.File, entries: dict[str, Entry], version: int) -> None:
         self.f, self.entries, self.version = f, entries, version
+        self.used = 0  # bytes the columns read so far claim
 
     def _entry(self, path: str, group: bool) -> Entry:
         entry = self.entries.get("/" + path)
@@ -503,6 +551,7 @@ class _Reader:
                 node = node.setdefault(part, {})
             none_entry = self.entries.get("/nones/" + key)
             node[leaf] = _ColumnSource(self.f, key, entry, kind, none_entry, self.version)
+        self.used = total
         for path, entry in self.entries.items():  # empty nested groups (info with no keys)
             if path.startswith("/data/") and entry.is_group:
                 node = tree
