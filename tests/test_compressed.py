@@ -5,7 +5,7 @@ the same steps, sampled with the same seed. The twins must return the same
 indices and byte-identical batches (stacks, rebuilt ``obs_next``, n-step
 windows, sequences, priorities, hindsight goals, lane views), after
 overwrites, episode ends, resets, cache commits and arena growth. Frames mix
-a structured picture (which LZ4 compresses, and a key frame's dictionary
+a structured picture (which LZ4 compresses, and its XOR to a key frame
 makes small) with noise (which does not compress and is stored raw).
 """
 

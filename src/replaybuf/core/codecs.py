@@ -4,17 +4,19 @@ A compressed column never runs a codec written here. ``"lz4"`` is LZ4's
 block format, as the ``lz4`` package (python-lz4, the ``compress`` extra)
 builds it: the compiled kernels of :mod:`replaybuf.core.compress_kernels`
 call LZ4's own C functions, which python-lz4's extension module exports
-(``LZ4_decompress_safe`` and friends), by address. So a batch is decoded in
-one compiled call, with the GIL released, straight into the batch's memory:
-python-lz4's Python API (``lz4.block.decompress``) returns a new ``bytes``
-per frame and cannot write into a caller's buffer.
+(``LZ4_decompress_safe``, ``LZ4_compress_fast_extState``), by address. So a
+batch is decoded in one compiled call, with the GIL released, straight into
+the batch's memory: python-lz4's Python API (``lz4.block.decompress``)
+returns a new ``bytes`` per frame and cannot write into a caller's buffer
+(nor can python-zstandard's ``ZstdDecompressor.decompress``; Blosc2's
+``decompress2`` can, but its 32-byte chunk header alone is a tenth of a
+compressed Pong frame).
 
 Why LZ4: measured on 84×84 Atari frames (``benchmarks/atari_compression.py``),
-LZ4 decodes a frame several times faster than Zstandard (python-zstandard's
-``ZstdDecompressor``) and Blosc2's LZ4 (whose 32-byte chunk header alone
-is a tenth of a compressed Pong frame), and with a key frame as its
-dictionary (``LZ4_decompress_safe_usingDict``) it keeps most of the gain of a
-delta between frames.
+LZ4 decodes a frame several times faster than Zstandard. Frames between key
+frames are stored as LZ4 of their XOR difference to the key frame (mostly
+zeros, which LZ4 encodes and decodes at memory speed): the delta filter is
+a byte-wise XOR in the kernels, the compression is LZ4's.
 
 Nothing here is imported by ``import replaybuf``; ``lz4`` is imported the
 first time a compressed column is made.
@@ -26,19 +28,12 @@ import ctypes
 
 import numpy as np
 
-__all__ = ["CODECS", "F_COMPRESS", "F_CONTINUE", "F_DECODE", "F_DECODE_DICT", "F_LOAD_DICT"]
+__all__ = ["CODECS", "F_COMPRESS", "F_DECODE", "F_STATE", "check_codec", "functions"]
 
 CODECS = ("lz4",)
 # Positions in the function table handed to the kernels.
-F_DECODE, F_DECODE_DICT, F_COMPRESS, F_LOAD_DICT, F_CONTINUE, F_STATE = range(6)
-_SYMBOLS = (
-    "LZ4_decompress_safe",
-    "LZ4_decompress_safe_usingDict",
-    "LZ4_compress_fast_extState",
-    "LZ4_loadDict",
-    "LZ4_compress_fast_continue",
-    "LZ4_sizeofState",
-)
+F_DECODE, F_COMPRESS, F_STATE = range(3)
+_SYMBOLS = ("LZ4_decompress_safe", "LZ4_compress_fast_extState", "LZ4_sizeofState")
 _table: list[np.ndarray] = []
 
 

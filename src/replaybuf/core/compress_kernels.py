@@ -8,8 +8,9 @@ lane, an *arena* of bytes. A slot's frame is a *record* of ``LEN`` bytes at
 - ``LEN == 0``: the slot holds nothing; it reads as zeros;
 - ``LEN == row bytes``: the frame is stored raw (it did not compress);
 - ``KOFF == OFF``: a *key frame*, LZ4-compressed on its own;
-- otherwise a *delta*: LZ4-compressed with the key frame (the record at
-  ``KOFF``, ``KINFO & 0xFFFFFFFF`` bytes) as its dictionary.
+- otherwise a *delta*: LZ4 of the frame's byte-wise XOR with its key frame
+  (the record at ``KOFF``, ``KINFO & 0xFFFFFFFF`` bytes), mostly zeros
+  where consecutive frames agree.
 
 ``KINFO >> 32`` counts the frames since the key (0 for a key). Every lane
 starts a new key frame once ``every`` frames used the last one, so one
@@ -42,7 +43,7 @@ from numba import carray, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from replaybuf.core.codecs import F_COMPRESS, F_CONTINUE, F_DECODE, F_DECODE_DICT, F_LOAD_DICT
+from replaybuf.core.codecs import F_COMPRESS, F_DECODE
 from replaybuf.core.kernels import CURSOR, LAST, LENGTH, _lane_of
 
 OFF, LEN, KOFF, KINFO = 0, 1, 2, 3
@@ -83,13 +84,8 @@ def _c_call(pattern: str) -> Any:
 
 # int LZ4_decompress_safe(const char* src, char* dst, int srcSize, int dstCapacity)
 _decode: Any = _c_call("ppii")
-# int LZ4_decompress_safe_usingDict(src, dst, srcSize, dstCapacity, dictStart, dictSize)
-_decode_dict: Any = _c_call("ppiipi")
-# int LZ4_compress_fast_extState(void* state, src, dst, srcSize, dstCapacity, acceleration),
-# and LZ4_compress_fast_continue(LZ4_stream_t*, src, dst, srcSize, dstCapacity, acceleration)
+# int LZ4_compress_fast_extState(void* state, src, dst, srcSize, dstCapacity, acceleration)
 _compress: Any = _c_call("pppiii")
-# int LZ4_loadDict(LZ4_stream_t* stream, const char* dictionary, int dictSize)
-_load_dict: Any = _c_call("ppi")
 
 
 def _ptr_typing(typingctx, addr):
@@ -116,6 +112,13 @@ def _copy(dst: np.ndarray, src: np.ndarray, n: int) -> None:
         dst[b] = src[b]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _xor(dst: np.ndarray, a: np.ndarray, b: np.ndarray, n: int) -> None:
+    """``dst[:n] = a[:n] ^ b[:n]`` (the delta filter, and its inverse)."""
+    for i in range(n):
+        dst[i] = a[i] ^ b[i]
+
+
 @njit(cache=True, nogil=True)
 def place(
     fns: np.ndarray,
@@ -137,6 +140,7 @@ def place(
     pending: np.ndarray,
     scratch: np.ndarray,
     keyraw: np.ndarray,
+    delta: np.ndarray,
 ) -> int:
     """Encode ``frames[first:]`` (rows of bytes) for lanes ``lanes`` into free arena bytes.
 
@@ -204,7 +208,7 @@ def place(
         src = frames[r]
         key = kdist + 1 >= every
         if not key and not have_key:
-            # The dictionary: the key record, decoded (a raw key is its own frame).
+            # The key frame the delta is taken to, decoded (a raw key is its own frame).
             if klen == width:
                 _copy(keyraw, arena[koff:], width)
                 have_key = True
@@ -214,27 +218,19 @@ def place(
                 )
                 have_key = got == width
             key = not have_key
-        if key:
-            n = _compress(
-                fns[F_COMPRESS],
-                state.ctypes.data,
-                src.ctypes.data,
-                scratch.ctypes.data,
-                width,
-                width - 1,
-                accel,
-            )
-        else:
-            _load_dict(fns[F_LOAD_DICT], state.ctypes.data, keyraw.ctypes.data, width)
-            n = _compress(
-                fns[F_CONTINUE],
-                state.ctypes.data,
-                src.ctypes.data,
-                scratch.ctypes.data,
-                width,
-                width - 1,
-                accel,
-            )
+        body = src
+        if not key:
+            _xor(delta, src, keyraw, width)
+            body = delta
+        n = _compress(
+            fns[F_COMPRESS],
+            state.ctypes.data,
+            body.ctypes.data,
+            scratch.ctypes.data,
+            width,
+            width - 1,
+            accel,
+        )
         stored_raw = n <= 0
         if stored_raw:
             n = width
@@ -325,15 +321,9 @@ def decode(
                         key_lane = -1
                         return r
                 key_lane, key_off = j, koff
-            got = _decode_dict(
-                fns[F_DECODE_DICT],
-                arena[off:].ctypes.data,
-                dst.ctypes.data,
-                n,
-                width,
-                keyraw.ctypes.data,
-                width,
-            )
+            got = _decode(fns[F_DECODE], arena[off:].ctypes.data, dst.ctypes.data, n, width)
+            if got == width:
+                _xor(dst, dst, keyraw, width)
         if got != width:
             return r
     return -1

@@ -36,7 +36,7 @@ import numpy as np
 
 from replaybuf.core import outpool as _outpool
 from replaybuf.core.backing import Backing
-from replaybuf.core.codecs import CODECS, check_codec, functions
+from replaybuf.core.codecs import CODECS, F_STATE, check_codec, functions
 from replaybuf.core.lazy import imported
 
 __all__ = [
@@ -317,10 +317,11 @@ class CompressedColumn:
                 self.arenas.append(backing.allocate(self._arena_name(j), (size,), np.uint8))
         self.addrs, self.sizes = _arena_table(self.arenas)
         # LZ4's compression state (8-byte aligned) and row scratch, reused by every write.
-        words = -(-int(self.fns[-1]) // 8)
+        words = -(-int(self.fns[F_STATE]) // 8)
         self._state = np.zeros(words, dtype=np.int64).view(np.uint8)
         self._scratch = np.empty(self.row_bytes, dtype=np.uint8)
         self._keyraw = np.empty(self.row_bytes, dtype=np.uint8)
+        self._delta = np.empty(self.row_bytes, dtype=np.uint8)
 
     def _arena_name(self, lane: int) -> str:
         return f"columns/{self.path}@arena{lane}"
@@ -435,6 +436,7 @@ class CompressedColumn:
                 pending,
                 self._scratch,
                 self._keyraw,
+                self._delta,
             )
             if status == k.OK:
                 return Pending(pending), out
