@@ -279,14 +279,19 @@ def decode(
     edges: np.ndarray,
     slots: np.ndarray,
     out: np.ndarray,
-    keyraw: np.ndarray,
+    keys: np.ndarray,
+    tags: np.ndarray,
 ) -> int:
     """Decode the frames of ``slots`` into the rows of ``out`` (``(len(slots), bytes)``
     uint8, each row contiguous). Returns -1, or the first position whose record is damaged
-    (out of its arena, or not decoding to exactly one row)."""
+    (out of its arena, or not decoding to exactly one row).
+
+    ``keys`` (``(C, bytes)``) caches decoded key frames, ``tags`` (``(C, 2)``) says
+    whose (lane, key offset; lane -1: none): the frames of a stack, and a next
+    observation, share their key. The caller empties ``tags`` whenever arena bytes
+    may have changed."""
     width = out.shape[1]
-    key_lane = -1
-    key_off = -1
+    slots_c = keys.shape[0]
     for r in range(slots.shape[0]):
         s = slots[r]
         dst = out[r]
@@ -307,23 +312,26 @@ def decode(
         if koff == off:
             got = _decode(fns[F_DECODE], arena[off:].ctypes.data, dst.ctypes.data, n, width)
         else:
-            if j != key_lane or koff != key_off:
+            h = ((koff >> 3) ^ (koff >> 13) ^ (j * 7919)) % slots_c
+            key = keys[h]
+            if tags[h, 0] != j or tags[h, 1] != koff:
+                tags[h, 0] = -1
                 klen = index[s, KINFO] & _LOW
                 if koff < 0 or klen <= 0 or klen > width or koff + klen > size:
                     return r
                 if klen == width:
-                    _copy(keyraw, arena[koff:], width)
+                    _copy(key, arena[koff:], width)
                 else:
                     got = _decode(
-                        fns[F_DECODE], arena[koff:].ctypes.data, keyraw.ctypes.data, klen, width
+                        fns[F_DECODE], arena[koff:].ctypes.data, key.ctypes.data, klen, width
                     )
                     if got != width:
-                        key_lane = -1
                         return r
-                key_lane, key_off = j, koff
+                tags[h, 0] = j
+                tags[h, 1] = koff
             got = _decode(fns[F_DECODE], arena[off:].ctypes.data, dst.ctypes.data, n, width)
             if got == width:
-                _xor(dst, dst, keyraw, width)
+                _xor(dst, dst, key, width)
         if got != width:
             return r
     return -1

@@ -29,6 +29,7 @@ column (uint8, at least two dimensions per row).
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -228,10 +229,11 @@ def _decode_rows(col: Any, slots: np.ndarray, out: np.ndarray | None = None) -> 
     if flat.shape[0]:
         if flat.min() < 0 or flat.max() >= col.index.shape[0]:
             raise IndexError(f"slots out of range [0, {col.index.shape[0]})")
-        keyraw = np.empty(col.row_bytes, dtype=np.uint8)
+        keys, tags = _key_cache(col)
         bad = kernels().decode(
-            functions(col.codec), col.index, col.addrs, col.sizes, col.edges, flat, target, keyraw
-        )
+            functions(col.codec), col.index, col.addrs, col.sizes, col.edges, flat, target,
+            keys, tags,
+        )  # fmt: skip
         if bad >= 0:
             name = f"key '{col.path}': " if col.path else ""
             raise ValueError(
@@ -241,6 +243,29 @@ def _decode_rows(col: Any, slots: np.ndarray, out: np.ndarray | None = None) -> 
     if rows is None:
         out[...] = target.view(col.dtype).reshape(shape)
     return out
+
+
+# Decoded key frames a thread keeps per compressed column (direct-mapped by offset).
+KEY_CACHE = 64
+
+
+def _key_cache(col: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The key-frame cache of ``col`` for this thread: a live column's persists between
+    reads and is emptied when its arenas changed (``col.gen``); rows get a fresh one."""
+    if type(col) is not CompressedColumn:
+        return np.empty((4, col.row_bytes), np.uint8), np.full((4, 2), -1, np.int64)
+    local = col._local
+    cache = getattr(local, "keys", None)
+    if cache is None:
+        cache = local.keys = (
+            np.empty((KEY_CACHE, col.row_bytes), np.uint8),
+            np.full((KEY_CACHE, 2), -1, np.int64),
+        )
+        local.gen = col.gen
+    elif local.gen != col.gen:
+        cache[1][:, 0] = -1
+        local.gen = col.gen
+    return cache
 
 
 def _byte_rows(out: np.ndarray, n: int, width: int) -> np.ndarray | None:
@@ -322,6 +347,10 @@ class CompressedColumn:
         self._scratch = np.empty(self.row_bytes, dtype=np.uint8)
         self._keyraw = np.empty(self.row_bytes, dtype=np.uint8)
         self._delta = np.empty(self.row_bytes, dtype=np.uint8)
+        # Bumped whenever arena bytes may change (a write, a grown arena, a fill): the
+        # threads' caches of decoded key frames (_key_cache) are then emptied.
+        self.gen = 0
+        self._local = threading.local()
 
     def _arena_name(self, lane: int) -> str:
         return f"columns/{self.path}@arena{lane}"
@@ -413,6 +442,7 @@ class CompressedColumn:
             )
         predict = slots is None
         out = np.empty(rows, dtype=np.int64) if slots is None else slots
+        self.gen += 1
         pending = np.zeros((rows, 4), dtype=np.int64)
         k = kernels()
         while True:
@@ -474,6 +504,7 @@ class CompressedColumn:
         new[:used] = arena[:used]
         self.arenas[lane] = new
         self.addrs, self.sizes = _arena_table(self.arenas)
+        self.gen += 1
         self.backing.array_epoch += 1
 
     def __setitem__(self, key: Any, value: Any) -> None:
@@ -490,6 +521,7 @@ class CompressedColumn:
     def clear(self) -> None:
         """Every slot holds nothing (the arenas' bytes are free)."""
         self.index[...] = 0
+        self.gen += 1
 
     # -- whole columns ----------------------------------------------------------------------------
 
@@ -566,6 +598,7 @@ class CompressedColumn:
                 )
             self.arenas[j] = arena
         self.addrs, self.sizes = _arena_table(self.arenas)
+        self.gen += 1
         self.index[...] = index
         check = self.damaged(np.flatnonzero(stored).astype(np.int64))
         if check is not None:
@@ -587,12 +620,13 @@ def first_damaged(col: Any, slots: np.ndarray) -> int | None:
     width = col.row_bytes
     step = max(1, (1 << 22) // max(width, 1))
     out = np.empty((min(step, max(slots.size, 1)), width), dtype=np.uint8)
-    keyraw = np.empty(width, dtype=np.uint8)
+    keys = np.empty((4, width), dtype=np.uint8)
+    tags = np.full((4, 2), -1, dtype=np.int64)  # a fresh cache: nothing decoded is trusted
     fns = functions(col.codec)
     for lo in range(0, slots.size, step):
         part = np.ascontiguousarray(slots[lo : lo + step], dtype=np.int64)
         bad = kernels().decode(
-            fns, col.index, col.addrs, col.sizes, col.edges, part, out[: part.size], keyraw
+            fns, col.index, col.addrs, col.sizes, col.edges, part, out[: part.size], keys, tags
         )
         if bad >= 0:
             return int(part[bad])
