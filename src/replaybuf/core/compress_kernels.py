@@ -139,8 +139,8 @@ def place(
     accel: int,
     pending: np.ndarray,
     scratch: np.ndarray,
-    keyraw: np.ndarray,
-    delta: np.ndarray,
+    lane_keys: np.ndarray,
+    lane_tags: np.ndarray,
 ) -> int:
     """Encode ``frames[first:]`` (rows of bytes) for lanes ``lanes`` into free arena bytes.
 
@@ -153,6 +153,11 @@ def place(
     must be consecutive. ``pending[r]`` receives row ``r``'s index row, which
     the caller writes at ``slots[r]`` once the slots are claimed. Returns OK,
     or the lane whose arena has no room (nothing that was stored changed).
+
+    ``lane_keys[j]`` holds lane ``j``'s last key frame decoded, that of the
+    record at ``lane_tags[j]`` (-1: none), so an add does not decode it again;
+    the caller empties ``lane_tags`` when records move. ``scratch`` is two rows
+    of bytes: the compressed record, and the delta.
     """
     rows = frames.shape[0]
     width = frames.shape[1]
@@ -165,6 +170,9 @@ def place(
     koff = 0
     klen = 0
     have_key = False
+    keyraw = lane_keys[0]
+    out = scratch[0]
+    delta = scratch[1]
     seen = np.zeros(0, dtype=np.int64)
     for r in range(rows):
         j = lanes[r]
@@ -181,6 +189,7 @@ def place(
             cap = edges[j + 1] - edges[j]
             length = table[j, LENGTH] if newest_given == -2 else (newest_given >= 0) * 1
             have_key = False
+            keyraw = lane_keys[j]
             kdist = every
             if length == 0:
                 head, tail, wrapped = 0, -1, False
@@ -197,6 +206,7 @@ def place(
                     koff = index[newest, KOFF]
                     klen = index[newest, KINFO] & _LOW
                     kdist = index[newest, KINFO] >> 32
+                    have_key = lane_tags[j] == koff
         cap = edges[j + 1] - edges[j]
         if predict:
             slots[r] = edges[j] + (table[j, CURSOR] + count) % cap
@@ -217,6 +227,7 @@ def place(
                     fns[F_DECODE], arena[koff:].ctypes.data, keyraw.ctypes.data, klen, width
                 )
                 have_key = got == width
+            lane_tags[j] = koff if have_key else -1
             key = not have_key
         body = src
         if not key:
@@ -226,7 +237,7 @@ def place(
             fns[F_COMPRESS],
             state.ctypes.data,
             body.ctypes.data,
-            scratch.ctypes.data,
+            out.ctypes.data,
             width,
             width - 1,
             accel,
@@ -255,10 +266,11 @@ def place(
         if stored_raw:
             _copy(arena[p:], src, n)
         else:
-            _copy(arena[p:], scratch, n)
+            _copy(arena[p:], out, n)
         if key:
             koff, klen, kdist = p, n, 0
             _copy(keyraw, src, width)
+            lane_tags[j] = p
             have_key = True
         else:
             kdist += 1

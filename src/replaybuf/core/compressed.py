@@ -344,9 +344,10 @@ class CompressedColumn:
         # LZ4's compression state (8-byte aligned) and row scratch, reused by every write.
         words = -(-int(self.fns[F_STATE]) // 8)
         self._state = np.zeros(words, dtype=np.int64).view(np.uint8)
-        self._scratch = np.empty(self.row_bytes, dtype=np.uint8)
-        self._keyraw = np.empty(self.row_bytes, dtype=np.uint8)
-        self._delta = np.empty(self.row_bytes, dtype=np.uint8)
+        self._scratch = np.empty((2, self.row_bytes), dtype=np.uint8)
+        # Each lane's last key frame, decoded, and whose record it is (-1: none).
+        self._lane_keys = np.empty((lanes.num, self.row_bytes), dtype=np.uint8)
+        self._lane_tags = np.full(lanes.num, -1, dtype=np.int64)
         # Bumped whenever arena bytes may change (a write, a grown arena, a fill): the
         # threads' caches of decoded key frames (_key_cache) are then emptied.
         self.gen = 0
@@ -465,8 +466,8 @@ class CompressedColumn:
                 ACCELERATION,
                 pending,
                 self._scratch,
-                self._keyraw,
-                self._delta,
+                self._lane_keys,
+                self._lane_tags,
             )
             if status == k.OK:
                 return Pending(pending), out
@@ -504,7 +505,7 @@ class CompressedColumn:
         new[:used] = arena[:used]
         self.arenas[lane] = new
         self.addrs, self.sizes = _arena_table(self.arenas)
-        self.gen += 1
+        self._moved()
         self.backing.array_epoch += 1
 
     def __setitem__(self, key: Any, value: Any) -> None:
@@ -518,10 +519,15 @@ class CompressedColumn:
             f"key '{self.path}' is compressed: its rows are written by adds, not assigned"
         )
 
+    def _moved(self) -> None:
+        """Records moved or were dropped: no decoded key frame is trusted any more."""
+        self.gen += 1
+        self._lane_tags[:] = -1
+
     def clear(self) -> None:
         """Every slot holds nothing (the arenas' bytes are free)."""
         self.index[...] = 0
-        self.gen += 1
+        self._moved()
 
     # -- whole columns ----------------------------------------------------------------------------
 
@@ -553,6 +559,7 @@ class CompressedColumn:
         :class:`CompressedRows` (its records copied, checked), an array or a column source
         (encoded, lane by lane, oldest first). The other slots hold nothing."""
         self.index[...] = 0
+        self._moved()
         stored = np.zeros(self.shape[0], dtype=bool)
         for lo, hi in ranges:
             stored[lo:hi] = True
@@ -598,7 +605,7 @@ class CompressedColumn:
                 )
             self.arenas[j] = arena
         self.addrs, self.sizes = _arena_table(self.arenas)
-        self.gen += 1
+        self._moved()
         self.index[...] = index
         check = self.damaged(np.flatnonzero(stored).astype(np.int64))
         if check is not None:
