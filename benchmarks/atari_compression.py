@@ -110,8 +110,8 @@ def cached_frames(cache: Path, game: str, n: int) -> tuple[np.ndarray, np.ndarra
         tmp = path.with_suffix(".tmp.npz")
         np.savez(tmp, frames=frames, ends=ends)
         os.replace(tmp, path)
-    with np.load(path) as data:
-        return np.array(data["frames"]), np.array(data["ends"])
+    with np.load(path) as data:  # read whole into memory (not mapped: RSS is measured)
+        return data["frames"], data["ends"]
 
 
 # -- one library in its own process ----------------------------------------------------------------
