@@ -415,9 +415,14 @@ class LaneWriter:
         if args is None:
             return None
         desc = layout.desc_locking
-        if desc is None or desc.epoch != self.backing.array_epoch or desc.lock_fd != lock.fd:
+        if (
+            desc is None
+            or desc.epoch != self.backing.array_epoch
+            or desc.lock_fd != lock.fd
+            or desc.lock_epoch != lock.epoch
+        ):
             desc = self._describe(layout, lock)
-            desc.lock_fd = lock.fd
+            desc.lock_fd, desc.lock_epoch = lock.fd, lock.epoch
         if one:
             out = _empty(_ONE, _INT64)
             try:
@@ -675,7 +680,9 @@ class LaneWriter:
     def keep(self, slots: np.ndarray, added: int) -> None:
         """Journal the rows at ``slots`` before they are written (file backings only)."""
         slots = np.ascontiguousarray(slots, dtype=np.int64)
-        while commit_kernels().journal_keep(self._base_desc().array, slots, added) == GROW:
+        lanes = np.searchsorted(self.lanes.edges, slots, side="right") - 1
+        kernels = commit_kernels()
+        while kernels.journal_keep(self._base_desc().array, lanes, slots, added) == GROW:
             self._grow(slots.shape[0])
 
     def commit(
@@ -803,8 +810,10 @@ def _rows_of(data: Mapping[str, Any], start: int, stop: int) -> dict[str, Any]:
         elif _dict_rows(value):
             out[key] = list(value)[start:stop]
         else:
-            out[key] = np.asarray(value)[start:stop] if not isinstance(value, np.ndarray) else (
-                value[start:stop]
+            out[key] = (
+                np.asarray(value)[start:stop]
+                if not isinstance(value, np.ndarray)
+                else (value[start:stop])
             )
     return out
 
@@ -941,6 +950,11 @@ class EpisodeCacheWriter(LaneWriter):
             ep_start[row] = moved[0] if moved.size else -1
         return idx, ep_rew, ep_len, ep_start
 
+    def add_locking(self, data: Mapping[str, Any], buffer_ids: Any, lock: LockFields) -> Any:
+        """None: a cached add maps cache ids to lanes and may move an episode, which the
+        locked path does (through :meth:`add`, whose own adds are compiled)."""
+        return None
+
     def extend(self, data: Mapping[str, Any], lane: Any) -> AddResult:
         """Steps of cache ``lane``: each episode that ends inside is committed to lane 0,
         and its rows report the committed slots, as ``add`` reports them."""
@@ -986,9 +1000,13 @@ class EpisodeCacheWriter(LaneWriter):
     def _commit_episode(self, lane: int) -> np.ndarray:
         """Copy cache ``lane``'s transitions to the end of lane 0; empty the cache."""
         lanes = self.lanes
-        order = lanes.lane_order(lane)[-int(lanes.capacity[0]) :]
-        rows = {key: self.storage.gather(key, order) for key in self.storage.keys()}
-        dest = self.append(0, rows, order.size)
+        keep = int(lanes.capacity[0])
+        if keep:
+            order = lanes.lane_order(lane)[-keep:]
+            rows = {key: self.storage.gather(key, order) for key in self.storage.keys()}
+            dest = self.append(0, rows, order.size)
+        else:  # a main lane that holds nothing: the episode is dropped
+            dest = np.zeros(0, dtype=np.int64)
         cache = lanes.lane_order(lane)
         if self.journal is not None:
             self.keep(cache, 0)

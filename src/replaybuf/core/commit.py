@@ -71,14 +71,17 @@ class TreeHook:
 class LockFields:
     """What a commit needs to take a file-backed buffer's cross-process lock itself.
 
-    ``fd`` is the lock file's descriptor (the caller holds the buffer's thread
-    lock, so no other thread of the process uses it meanwhile); ``sync`` the
-    directory's epoch array and ``epoch`` the epoch the caller's arrays are of.
+    ``fd`` is the lock file's descriptor (``kind`` 0: the commit ``flock``s it)
+    or the address of a robust mutex (``kind`` 1: a shared-memory buffer's);
+    the caller holds the buffer's thread lock, so no other thread of the
+    process uses it meanwhile. ``sync`` is the directory's epoch array and
+    ``epoch`` the epoch the caller's arrays are of.
     """
 
     fd: int
     sync: np.ndarray
     epoch: int
+    kind: int = 0
 
 
 def flock_address() -> int:
@@ -94,12 +97,19 @@ def flock_address() -> int:
 _flock: int | None = None
 
 
+def mutex_functions() -> tuple[int, int, int, int]:
+    """The addresses of ``pthread_mutex_lock``, ``_unlock``, ``_consistent``; EOWNERDEAD."""
+    from replaybuf.core import robustmutex
+
+    return robustmutex.functions()
+
+
 @dataclass(frozen=True)
 class JournalArrays:
     """The undo journal's arrays a commit writes (see :mod:`replaybuf.core.journal`).
 
-    ``kept`` pairs each per-slot array (a column, the tree's leaves) with the
-    journal's rows for it.
+    ``kept`` pairs each per-slot array (the columns, then the tree's leaves)
+    with the journal's rows for it; the first ``columns`` of them are columns.
     """
 
     head: np.ndarray
@@ -109,18 +119,22 @@ class JournalArrays:
     kept: list[tuple[np.ndarray, np.ndarray]]
     snapshot: np.ndarray
     dirty: np.ndarray | None
+    columns: int
 
 
 class Descriptor:
     """An int64 descriptor (:attr:`array`) and the arrays it points into (kept alive)."""
 
-    __slots__ = ("array", "arrays", "epoch", "lock_fd")
+    __slots__ = ("array", "arrays", "epoch", "lock_epoch", "lock_fd")
 
     def __init__(self, array: np.ndarray, arrays: list[np.ndarray], epoch: int) -> None:
         self.array = array
         self.arrays = arrays
         self.epoch = epoch
-        self.lock_fd = -1  # the lock file descriptor a locking descriptor names
+        # A locking descriptor's lock (descriptor or mutex address) and the directory epoch
+        # its commit expects to find (another, and the commit refuses: it is made again).
+        self.lock_fd = -1
+        self.lock_epoch = -1
 
 
 def _addr(arr: np.ndarray) -> int:
@@ -181,6 +195,7 @@ def describe(
         if journal.dirty is not None:
             d[k.D_DIRTY] = at(journal.dirty)
     d[k.D_NKEEP] = nkeep
+    d[k.D_KEEP_COLUMNS] = journal.columns if journal is not None else 0
     d[k.D_KEEP] = base = k.HEADER
     if journal is not None:
         for i, (source, rows) in enumerate(journal.kept):
@@ -190,9 +205,14 @@ def describe(
             d[at_ + 2] = at(rows)
     if _crash is not None:
         d[k.D_CRASH] = at(_crash)
-    if lock is not None:
+    if lock is not None and lock.kind == k.LOCK_MUTEX:
+        d[k.D_LOCK] = lock.fd
+        d[k.D_LOCK_KIND] = k.LOCK_MUTEX
+        d[k.D_FLOCK], d[k.D_UNLOCK], d[k.D_CONSISTENT], d[k.D_OWNERDEAD] = mutex_functions()
+    elif lock is not None:
         d[k.D_LOCK] = lock.fd + 1
         d[k.D_FLOCK] = flock_address()
+    if lock is not None:
         d[k.D_SYNC] = at(lock.sync)
         d[k.D_SYNC_EPOCH] = lock.epoch
     if tree is not None:
