@@ -32,7 +32,55 @@ class _Fd:
                 os.close(fd)
 
 
-class ProcessLock:
+class _TwoLevelLock:
+    """What both cross-process locks share: a ``threading.RLock`` for a process's threads,
+    the process-wide part (:meth:`_let_go`) taken by the outermost holder only."""
+
+    _rlock: threading.RLock
+    _depth: int
+    _pid: int
+
+    def _process_handle(self) -> int:
+        """What a compiled commit takes the process-wide part with (-1: closed)."""
+        raise NotImplementedError
+
+    def _let_go(self) -> None:
+        raise NotImplementedError
+
+    def hold_threads(self) -> int:
+        """Take the thread lock only, for a compiled commit that takes the process-wide
+        part itself (through the handle returned: a lock file descriptor or a mutex
+        address). -1, with the thread lock let go again, when it cannot: this thread
+        holds the lock already (the commit would wait for itself), the lock is closed,
+        or the process forked since."""
+        self._rlock.acquire()
+        handle = self._process_handle()
+        if self._depth or handle < 0 or self._pid != os.getpid():
+            self._rlock.release()
+            return -1
+        return handle
+
+    def release_threads(self) -> None:
+        """Let go of the thread lock :meth:`hold_threads` took."""
+        self._rlock.release()
+
+    def release(self) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            self._let_go()
+        self._rlock.release()
+
+    def acquire(self, blocking: bool = True, timeout: float = -1) -> bool:
+        raise NotImplementedError
+
+    def __enter__(self) -> bool:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+class ProcessLock(_TwoLevelLock):
     """A re-entrant lock across the threads of a process and across processes.
 
     Threads of one process take a ``threading.RLock``; the outermost holder in
@@ -85,32 +133,11 @@ class ProcessLock:
             self._depth += 1
         return True
 
-    def hold_threads(self) -> int:
-        """Take the thread lock only: for a compiled commit that takes the process lock
-        itself (``flock`` on the descriptor returned). -1, with the thread lock let go
-        again, when it cannot: this thread holds the lock already (the commit would
-        wait for itself), the lock is closed, or the process forked since."""
-        self._rlock.acquire()
-        if self._depth or self._fd < 0 or self._pid != os.getpid():
-            self._rlock.release()
-            return -1
+    def _process_handle(self) -> int:
         return self._fd
 
-    def release_threads(self) -> None:
-        """Let go of the thread lock :meth:`hold_threads` took."""
-        self._rlock.release()
-
-    def release(self) -> None:
-        self._depth -= 1
-        if self._depth == 0:
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-        self._rlock.release()
-
-    def __enter__(self) -> bool:
-        return self.acquire()
-
-    def __exit__(self, *exc: object) -> None:
-        self.release()
+    def _let_go(self) -> None:
+        fcntl.flock(self._fd, fcntl.LOCK_UN)
 
     def after_fork(self) -> None:
         """In a forked child: a fresh thread lock and a lock file descriptor of its own."""
@@ -130,7 +157,7 @@ class ProcessLock:
         self._fd = -1
 
 
-class MutexLock:
+class MutexLock(_TwoLevelLock):
     """The cross-process lock of a shared-memory buffer: a thread lock plus a robust mutex
     in the buffer's memory (:mod:`replaybuf.core.robustmutex`).
 
@@ -197,30 +224,11 @@ class MutexLock:
             self._depth += 1
         return True
 
-    def hold_threads(self) -> int:
-        """Take the thread lock only, for a compiled commit that takes the mutex itself
-        (at the address returned); -1, with the thread lock let go again, when it
-        cannot (this thread holds the lock already, the lock is closed)."""
-        self._rlock.acquire()
-        if self._depth or self._memory is None or self._pid != os.getpid():
-            self._rlock.release()
-            return -1
-        return self._address
+    def _process_handle(self) -> int:
+        return -1 if self._memory is None else self._address
 
-    def release_threads(self) -> None:
-        self._rlock.release()
-
-    def release(self) -> None:
-        self._depth -= 1
-        if self._depth == 0:
-            robustmutex.unlock(self._mutex())
-        self._rlock.release()
-
-    def __enter__(self) -> bool:
-        return self.acquire()
-
-    def __exit__(self, *exc: object) -> None:
-        self.release()
+    def _let_go(self) -> None:
+        robustmutex.unlock(self._mutex())
 
     def after_fork(self) -> None:
         """In a forked child: a fresh thread lock (the mutex is the same one, not held here:

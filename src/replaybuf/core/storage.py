@@ -365,7 +365,12 @@ class ColumnStorage:
         try:
             if codec:
                 return CompressedColumn(  # type: ignore[return-value]
-                    self.backing, node.path, self.capacity, node.row_shape, node.dtype, codec,
+                    self.backing,
+                    node.path,
+                    self.capacity,
+                    node.row_shape,
+                    node.dtype,
+                    codec,
                     self.lanes,
                 )
             return self.backing.allocate("columns/" + node.path, shape, node.dtype)

@@ -450,9 +450,7 @@ def _read(
     if "/compressed" in entries:
         from replaybuf.io import hdf5_compressed
 
-        packed, _ = hdf5_compressed.read(
-            f, entries, capacities, max(budget - reader.used, 0)
-        )
+        packed, _ = hdf5_compressed.read(f, entries, capacities, max(budget - reader.used, 0))
         for key, column in packed:
             _graft(state["data"], key, column, config)
     return file_cls, config, state
