@@ -39,6 +39,7 @@ class _TwoLevelLock:
     _rlock: threading.RLock
     _depth: int
     _pid: int
+    on_acquire: Callable[[], None] | None
 
     def _process_handle(self) -> int:
         """What a compiled commit takes the process-wide part with (-1: closed)."""
@@ -63,6 +64,19 @@ class _TwoLevelLock:
     def release_threads(self) -> None:
         """Let go of the thread lock :meth:`hold_threads` took."""
         self._rlock.release()
+
+    def _taken(self) -> None:
+        """The outermost acquisition holds both parts: record it, run ``on_acquire`` (a
+        raise there lets both go again)."""
+        self._depth = 1
+        if self.on_acquire is not None:
+            try:
+                self.on_acquire()
+            except BaseException:
+                self._depth = 0
+                self._let_go()
+                self._rlock.release()
+                raise
 
     def release(self) -> None:
         self._depth -= 1
@@ -120,15 +134,7 @@ class ProcessLock(_TwoLevelLock):
             except BaseException:
                 self._rlock.release()
                 raise
-            self._depth = 1
-            if self.on_acquire is not None:
-                try:
-                    self.on_acquire()
-                except BaseException:
-                    self._depth = 0
-                    fcntl.flock(self._fd, fcntl.LOCK_UN)
-                    self._rlock.release()
-                    raise
+            self._taken()
         else:
             self._depth += 1
         return True
@@ -211,15 +217,7 @@ class MutexLock(_TwoLevelLock):
                 robustmutex.let_go_if_held(memory)
                 self._rlock.release()
                 raise
-            self._depth = 1
-            if self.on_acquire is not None:
-                try:
-                    self.on_acquire()
-                except BaseException:
-                    self._depth = 0
-                    robustmutex.unlock(memory)
-                    self._rlock.release()
-                    raise
+            self._taken()
         else:
             self._depth += 1
         return True
