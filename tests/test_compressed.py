@@ -440,5 +440,39 @@ def test_compiled_path_takes_compressed_layouts(monkeypatch: pytest.MonkeyPatch)
         buf.add(row)
         twin.add(row)
     (layout,) = [v for v in buf._writer._one.values() if getattr(v, "ready", False)]
-    assert layout.compressed and layout.compressed[0][0] == "obs"
+    assert layout.compressed == (buf._writer.storage.tree["obs"],)
     check_reads(twin, buf)
+
+
+def test_compiled_path_encodes_nested_keys_and_vector_rows(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled commit encodes compressed values itself: a nested key, one row per lane
+    (lanes in any order), noise stored raw, arenas grown (the planning path grows them when
+    the commit finds no room) — the twins stay byte-identical, and the commit is taken."""
+    from replaybuf.buffer import layouts
+
+    monkeypatch.setattr(layouts, "COMPILE_AFTER", 1)
+    plain = VectorReplayBuffer(24, 3, ignore_obs_next=True, stack_num=2)
+    packed = VectorReplayBuffer(
+        24, 3, ignore_obs_next=True, stack_num=2, compress={"obs/image": "lz4"}
+    )
+    rng = np.random.default_rng(5)
+    orders = [np.array([0, 1, 2]), np.array([2, 0, 1]), np.array([1, 2])]
+    for t in range(60):
+        ids = orders[t % 3]
+        rows = len(ids)
+        image = np.stack([frame(t + 3 * k, (t + k) % 5 == 0, rng) for k in range(rows)])
+        data = {
+            "obs": {"image": image, "pos": np.arange(rows, dtype=np.float32) + t},
+            "act": np.full(rows, t),
+            "rew": np.full(rows, 0.25),
+            "terminated": np.array([(t + k) % 9 == 8 for k in range(rows)]),
+            "truncated": np.zeros(rows, dtype=bool),
+        }
+        plain.add(Batch(data), buffer_ids=ids)
+        packed.add(Batch(data), buffer_ids=ids)
+    ready = [v for v in packed._writer._rows.values() if getattr(v, "ready", False)]
+    column = packed._writer.storage.tree["obs"]["image"]
+    assert isinstance(column, CompressedColumn)
+    assert any(layout.compressed == (column,) for layout in ready)
+    assert column.gen > 60  # the commit bumped the readers' cache generation
+    check_reads(plain, packed, lanes=True)

@@ -112,8 +112,7 @@ class Layout:
     ready:
         Whether the commit has been compiled for this layout's inputs.
     compressed:
-        ``(key, column)`` of the compressed top-level columns the input fills:
-        their values are not the commit's; the writer encodes them around it.
+        The compressed columns among ``columns`` (the commit encodes their values).
     entry:
         The compiled entry its adds call (:func:`replaybuf.core.commit.entry`).
     """
@@ -134,9 +133,9 @@ class Layout:
     def __init__(
         self,
         extract: Any,
-        columns: list[np.ndarray],
+        columns: list[Any],
         kinds: tuple[str, ...],
-        compressed: tuple[tuple[str, CompressedColumn], ...] = (),
+        compressed: tuple[CompressedColumn, ...] = (),
     ) -> None:
         self.extract = extract
         self.compressed = compressed
@@ -245,13 +244,8 @@ def build(
     ):
         return None
     covered = 4
-    compressed: list[tuple[str, CompressedColumn]] = []
     for name in data:
         if name in _STEP_KEYS or name in skip:
-            continue
-        if type(tree.get(name)) is CompressedColumn:
-            compressed.append((name, tree[name]))
-            covered += 1
             continue
         got = gen.value(name, data[name], tree.get(name), "d")
         if got == _NO_COLUMN:
@@ -261,7 +255,8 @@ def build(
         covered += got
     if covered != leaf_count:
         return UNFIT  # this layout leaves columns out: the planning path zero-fills them
-    return Layout(gen.compile(), gen.columns, tuple(gen.kinds), tuple(compressed))
+    compressed = tuple(c for c in gen.columns if type(c) is CompressedColumn)
+    return Layout(gen.compile(), gen.columns, tuple(gen.kinds), compressed)
 
 
 class _Source:
@@ -285,7 +280,7 @@ class _Source:
         }
         self.args: list[str] = []
         self.kinds: list[str] = []
-        self.columns: list[np.ndarray] = []
+        self.columns: list[Any] = []
         self._n = 0
 
     def _const(self, value: Any) -> str:
@@ -340,13 +335,16 @@ class _Source:
         k = self._const(key)
         if isinstance(node, dict):
             return self._nested(k, value, node, src)
-        if type(node) is not np.ndarray or node.dtype.hasobject or node.ndim - 1 > 6:
+        packed = type(node) is CompressedColumn  # encoded inside the commit: arrays only
+        if not packed and (type(node) is not np.ndarray or node.dtype.hasobject):
+            return _NO_COLUMN
+        if node.ndim - 1 > 6:
             return _NO_COLUMN
         a = f"a{len(self.args)}"
         self.args.append(a)
         self.columns.append(node)
         self.lines.append(f"{a} = {src}[{k}]" if src == "d" else f"{a} = {src}.get({k}, MISSING)")
-        scalars = scalar_types(node) if self.one else frozenset()
+        scalars = scalar_types(node) if self.one and not packed else frozenset()
         return 1 if self._take(a, value, node.dtype, scalars) else -1
 
     def _nested(self, k: str, value: Any, node: dict[str, Any], src: str) -> int:

@@ -36,7 +36,7 @@ from replaybuf.buffer.config import BufferConfig
 from replaybuf.buffer.layouts import Layout, learn
 from replaybuf.core import commit
 from replaybuf.core.commit import Descriptor, LockFields, TreeHook, describe
-from replaybuf.core.compressed import CompressedColumn, Pending
+from replaybuf.core.compressed import CompressedColumn
 from replaybuf.core.journal import Journal
 from replaybuf.core.lanes import LaneState
 from replaybuf.core.lazy import kernels
@@ -254,11 +254,6 @@ class LaneWriter:
             if layout is not None and layout.ready:
                 # The compiled path, inline: it runs on every environment step.
                 args = layout.extract(data)
-                placed = None
-                if args is not None and layout.compressed:
-                    placed = _place_fast(layout.compressed, data, _LANE_0, True)
-                    if placed is None:
-                        args = None
                 if args is not None:
                     desc = layout.desc
                     if desc is None or desc.epoch != self.backing.array_epoch:
@@ -271,8 +266,6 @@ class LaneWriter:
                     if ret is not None:
                         if out.item(0) >= 0:
                             slots = out[0]
-                            if placed is not None:
-                                _write_placed(placed, slots)
                             if self.notify is not None:
                                 self.notify(slots)
                             if ret != 0.0 or out.item(1):
@@ -316,13 +309,6 @@ class LaneWriter:
         args = layout.extract(data)
         if args is None:
             return None
-        placed = None
-        if layout.compressed:
-            if lanes.ndim != 1 or not lanes.size or kernels().check_lane_ids(lanes, self.lanes.num):
-                return None  # the planning path explains
-            placed = _place_fast(layout.compressed, data, lanes, False)
-            if placed is None:
-                return None
         desc = layout.desc
         if desc is None or desc.epoch != self.backing.array_epoch:
             desc = self._describe(layout)
@@ -339,8 +325,6 @@ class LaneWriter:
             self._grow(rows)
             return self._add_rows_compiled(layout, data, buffer_ids)
         slots = out[0]
-        if placed is not None:
-            _write_placed(placed, slots)
         if self.notify is not None:
             self.notify(slots)
         return slots, ret, out[1], out[2]
@@ -359,7 +343,7 @@ class LaneWriter:
         :meth:`add` as the dict they stand for, which checks and explains.
         """
         layout = self._rows.get(keys) if self._version == self.storage.version else None
-        if layout is not None and layout.ready and not self.checks and not layout.compressed:
+        if layout is not None and layout.ready and not self.checks:
             desc = layout.desc
             if desc is None or desc.epoch != self.backing.array_epoch:
                 desc = self._describe(layout)
@@ -409,8 +393,8 @@ class LaneWriter:
         else:
             layout = self._rows.get(tuple(data))
             one = False
-        if layout is None or not layout.ready or layout.compressed:
-            return None  # compressed frames are placed under the buffer's own lock
+        if layout is None or not layout.ready:
+            return None
         args = layout.extract(data)
         if args is None:
             return None
@@ -832,33 +816,6 @@ def _runs(slots: np.ndarray) -> list[tuple[int, int, int]]:
     starts = [0, *breaks.tolist()]
     stops = [*breaks.tolist(), int(slots.size)]
     return [(int(slots[a]), int(slots[b - 1]) + 1, a) for a, b in zip(starts, stops, strict=True)]
-
-
-def _place_fast(
-    compressed: tuple[tuple[str, CompressedColumn], ...],
-    data: Mapping[str, Any],
-    lanes: np.ndarray,
-    one: bool,
-) -> list[tuple[CompressedColumn, Pending]] | None:
-    """The compiled path's compressed values, encoded for the next claims of ``lanes``;
-    None unless each is an array of its column's dtype and shape (the planning path
-    converts or explains)."""
-    placed = []
-    rows = lanes.shape[0]
-    for key, column in compressed:
-        value = data[key]
-        if type(value) is not np.ndarray or value.dtype is not column.dtype:
-            return None
-        if value.shape != (column.row_shape if one else (rows, *column.row_shape)):
-            return None
-        placed.append((column, column.place(value.reshape(rows, *column.row_shape), lanes)[0]))
-    return placed
-
-
-def _write_placed(placed: list[tuple[CompressedColumn, Pending]], slots: np.ndarray) -> None:
-    """After the commit claimed ``slots``: point their index rows at the placed frames."""
-    for column, pending in placed:
-        column.index[slots] = pending.rows
 
 
 def _nested_rows(data: Mapping[str, Any]) -> dict[str, Any]:

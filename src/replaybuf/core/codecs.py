@@ -34,6 +34,10 @@ CODECS = ("lz4",)
 # Positions in the function table handed to the kernels.
 F_DECODE, F_COMPRESS, F_STATE = range(3)
 _SYMBOLS = ("LZ4_decompress_safe", "LZ4_compress_fast_extState", "LZ4_sizeofState")
+# Compresses as LZ4_compress_fast_extState does without clearing its 16 KiB state first
+# (a third of the time of a mostly-zero delta frame); the state starts zeroed, which LZ4
+# counts as initialised. Taken when the library exports it.
+_FAST_RESET = "LZ4_compress_fast_extState_fastReset"
 _table: list[np.ndarray] = []
 
 
@@ -67,6 +71,9 @@ def functions(codec: str = "lz4") -> np.ndarray:
                 "compressed columns call: install python-lz4's wheel from PyPI (lz4>=4)"
             ) from None
         table[i] = int(ctypes.cast(fn, ctypes.c_void_p).value or 0)
+    fast = getattr(lib, _FAST_RESET, None)
+    if fast is not None:
+        table[F_COMPRESS] = int(ctypes.cast(fast, ctypes.c_void_p).value or 0)
     sizeof = ctypes.CFUNCTYPE(ctypes.c_int)(int(table[F_STATE]))
     table[F_STATE] = int(sizeof())
     table.flags.writeable = False

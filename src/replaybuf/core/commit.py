@@ -146,7 +146,7 @@ def _addr(arr: np.ndarray) -> int:
 def describe(
     lanes: Any,
     steps: list[np.ndarray] | None,
-    values: list[np.ndarray],
+    values: list[Any],
     journal: JournalArrays | None,
     tree: TreeHook | None,
     epoch: int,
@@ -157,7 +157,8 @@ def describe(
     ``lanes`` is a :class:`~replaybuf.core.lanes.LaneState`; ``steps`` the
     ``terminated``, ``truncated``, ``done`` and ``rew`` columns (None: the
     kernels do not write them); ``values`` the column of each input value,
-    in the order the values are passed; ``lock`` what the commit needs to
+    in the order the values are passed (an array, or a
+    :class:`~replaybuf.core.compressed.CompressedColumn`); ``lock`` what the commit needs to
     take the cross-process lock itself (None: its caller holds it).
     """
     k = kernels()
@@ -228,9 +229,15 @@ def describe(
         row = column.shape[1:]
         if len(row) > k.MAX_DIMS:
             raise ValueError("a column of more than MAX_DIMS dimensions per row")
-        d[at_ + k.V_ADDR] = at(column)
+        if type(column) is np.ndarray:
+            d[at_ + k.V_ADDR] = at(column)
+            d[at_ + k.V_CODE] = k.DTYPE_CODES.get(column.dtype.name, -1)
+        else:  # a compressed column: its own descriptor
+            fields, arrays = column.commit_fields()
+            keep.extend(arrays)
+            d[at_ + k.V_ADDR] = at(fields)
+            d[at_ + k.V_CODE] = k.C_COMPRESSED
         d[at_ + k.V_ROW] = math.prod(row) * column.dtype.itemsize
-        d[at_ + k.V_CODE] = k.DTYPE_CODES.get(column.dtype.name, -1)
         d[at_ + k.V_NDIM] = len(row)
         d[at_ + k.V_DIMS : at_ + k.V_DIMS + len(row)] = row
     return Descriptor(d, keep, epoch)

@@ -14,14 +14,17 @@ them moves (:mod:`replaybuf.core.commit`).
 A commit runs in this order, so that a refused add changes nothing and a
 process killed at any instruction leaves what the journal can roll back:
 
-1. every value is checked against its column (shape, range): a status
-   other than 0 returns before anything is written;
+1. every value is checked against its column (shape, range), and the
+   values of compressed columns are encoded into free arena bytes (which
+   no stored row points at): a status other than 0 returns before anything
+   is written;
 2. with a journal: the lane table and returns (first in an operation),
    then the old rows of every per-slot array at the slots about to be
    claimed, then the count, then "add in flight" (fenced, so the compiler
    cannot move the flag before the copies);
 3. the slots are claimed, the episodes booked, generations stamped, the
-   step columns and the values written, new leaves set in the tree.
+   step columns and the values written (a compressed value: its slot's
+   index row), new leaves set in the tree.
 
 The per-add entries (:func:`add_one`, :func:`add_rows`) take the input
 values as trailing arguments; numba compiles one specialisation per
@@ -93,9 +96,15 @@ DTYPE_CODES = {
     "float64": 10,
 }
 C_BOOL, C_I32, C_I64, C_U64, C_F32, C_F64 = 0, 3, 4, 8, 9, 10
+# A compressed column (replaybuf.core.compressed): V_ADDR is then the address of its own
+# int64 descriptor, which starts with the addresses of its C functions place (encode a
+# row per lane into free arena bytes, before anything is written) and put (point the
+# claimed slots' index rows at them); see replaybuf.core.compress_kernels.
+C_COMPRESSED = 16
+CD_FN_PLACE, CD_FN_PUT = 0, 1
 # The columns one scalar value (a Python or NumPy number) is written into by the
 # commit; scalars for other columns take the planning path.
-_SCALAR_COLUMN = np.zeros(11, dtype=np.bool_)
+_SCALAR_COLUMN = np.zeros(C_COMPRESSED + 1, dtype=np.bool_)
 _SCALAR_COLUMN[[C_BOOL, C_I32, C_I64, C_F32, C_F64]] = True
 # Journal head words and states (replaybuf.core.journal).
 J_STATE, J_COUNT, J_ADDED = 0, 1, 2
@@ -283,6 +292,32 @@ def put_value(desc, base, v, slots, rows):
     """Write ``v`` (checked) at ``slots`` (``rows`` of them; one for ``rows == -1``)."""
 
 
+def place_value(desc, base, v, lanes_at, rows):
+    """Encode ``v`` (checked) for the next claims of the lanes at ``lanes_at`` if its
+    column is compressed (into free arena bytes only); OK, or SLOW with nothing stored
+    (no room in an arena, or a value the encoder cannot read as it is)."""
+
+
+@overload(place_value, jit_options=_JIT)
+def _place_value(desc, base, v, lanes_at, rows):
+    if isinstance(v, types.Array) and v.layout == "C":
+
+        def place_array(desc, base, v, lanes_at, rows):
+            if desc[base + V_CODE] != C_COMPRESSED:
+                return OK
+            cd = desc[base + V_ADDR]
+            n = 1 if rows < 0 else rows
+            return _call(_i64(cd, 2)[CD_FN_PLACE], (cd, desc[D_TABLE], lanes_at, n, v.ctypes.data))
+
+        return place_array
+
+    def place_other(desc, base, v, lanes_at, rows):
+        # A strided array (or a scalar, which checks refuse for a compressed column).
+        return SLOW if desc[base + V_CODE] == C_COMPRESSED else OK
+
+    return place_other
+
+
 @overload(check_value, jit_options=_JIT)
 def _check_value(desc, base, v, rows):
     if isinstance(v, types.Array) and v.ndim == 0:
@@ -356,6 +391,10 @@ def _put_value(desc, base, v, slots, rows):
     if isinstance(v, types.Array) and v.layout == "C":
 
         def put_array(desc, base, v, slots, rows):
+            if desc[base + V_CODE] == C_COMPRESSED:  # placed already: its index rows
+                cd = desc[base + V_ADDR]
+                _call(_i64(cd, 2)[CD_FN_PUT], (cd, slots.ctypes.data, 1 if rows < 0 else rows))
+                return
             # Bytes from the array's own memory: no NumPy routine is compiled per dtype.
             width = desc[base + V_ROW]
             addr = desc[base + V_ADDR]
@@ -614,6 +653,18 @@ def check_values(desc, rows, *values):
 
 
 @njit(cache=True, nogil=True)
+def place_values(desc, lanes_at, rows, *values):
+    """Encode every compressed value (checked) for the lanes' next claims: OK or SLOW."""
+    base = desc[D_VAL]
+    status = OK
+    for v in literal_unroll(values):
+        if status == OK:
+            status = place_value(desc, base, v, lanes_at, rows)
+        base += VALUE_WIDTH
+    return status
+
+
+@njit(cache=True, nogil=True)
 def put_values(desc, slots, rows, *values):
     """Write every value (checked) at ``slots``."""
     base = desc[D_VAL]
@@ -761,6 +812,8 @@ def add_one(desc, out, term, trunc, rew, *values):
         status = SLOW
     lanes = np.zeros(1, dtype=np.int64)
     if status == OK:
+        status = place_values(desc, lanes.ctypes.data, -1, *values)
+    if status == OK:
         status = _call(desc[D_FN_PREPARE], (d, lanes.ctypes.data, 1, 1))
     if status != OK:
         out[0, 0] = -status
@@ -801,6 +854,8 @@ def add_rows(desc, out, ret, lanes, term, trunc, rew, *values):
         if desc[D_REW_KIND] == REW_F32 and abs(x) >= F32_OVERFLOW and abs(x) < np.inf:
             status = SLOW
     lanes_c = np.ascontiguousarray(lanes)
+    if status == OK:
+        status = place_values(desc, lanes_c.ctypes.data, rows, *values)
     if status == OK:
         status = _call(desc[D_FN_PREPARE], (d, lanes_c.ctypes.data, rows, rows))
     if status != OK:

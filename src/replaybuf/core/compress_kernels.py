@@ -39,11 +39,12 @@ from typing import Any
 
 import numpy as np
 from llvmlite import ir
-from numba import carray, njit, types
+from numba import carray, cfunc, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
 from replaybuf.core.codecs import F_COMPRESS, F_DECODE
+from replaybuf.core.commit_kernels import CD_FN_PLACE, CD_FN_PUT
 from replaybuf.core.kernels import CURSOR, LAST, LENGTH, _lane_of
 
 OFF, LEN, KOFF, KINFO = 0, 1, 2, 3
@@ -402,3 +403,80 @@ def relay(
             index[s, OFF] = pos
             pos += n
     return pos
+
+
+# -- inside the compiled commit ------------------------------------------------------------------
+# A compressed column's descriptor (int64; replaybuf.core.commit_kernels reads its first two
+# fields, the addresses of c_place and c_put): where its arrays live, and the scratch of
+# one write (pending index rows and slots, one per lane).
+CD_SIZE, CD_FNS, CD_STATE, CD_STATE_LEN = 2, 3, 4, 5
+CD_INDEX, CD_CAP, CD_ADDRS, CD_SIZES, CD_NLANES, CD_EDGES = 6, 7, 8, 9, 10, 11
+CD_WIDTH, CD_EVERY, CD_ACCEL = 12, 13, 14
+CD_PENDING, CD_SLOTS, CD_SCRATCH, CD_KEYS, CD_TAGS, CD_GEN = 15, 16, 17, 18, 19, 20
+CD_LEN = 21
+__all__ = ["CD_FN_PLACE", "CD_FN_PUT", "decode", "place", "relay"]
+# Statuses of c_place, as the commit's (replaybuf.core.commit_kernels OK and SLOW).
+_C_OK, _C_SLOW = 0, 1
+
+
+@njit(inline="always")
+def _i64(addr: int, n: int) -> np.ndarray:
+    return carray(_ptr(addr), (n,), np.int64)
+
+
+@cfunc(types.int64(types.int64, types.int64, types.int64, types.int64, types.int64), cache=True)
+def c_place(cd_at, table_at, lanes_at, rows, src_at):  # type: ignore[no-untyped-def]
+    """Encode ``rows`` rows at ``src_at`` (one per lane, distinct lanes) for the lanes' next
+    claims, into free arena bytes; their index rows wait in the descriptor's pending rows.
+    SLOW (nothing stored) when the lanes are not distinct, or an arena has no room (the
+    caller's planning path grows it)."""
+    cd = _i64(cd_at, CD_LEN)
+    nl = cd[CD_NLANES]
+    width = cd[CD_WIDTH]
+    lanes = _i64(lanes_at, rows)
+    if rows > nl:
+        return _C_SLOW
+    seen = _i64(cd[CD_SLOTS], nl)
+    seen[:] = 0
+    for r in range(rows):
+        j = lanes[r]
+        if j < 0 or j >= nl or seen[j] != 0:
+            return _C_SLOW
+        seen[j] = 1
+    _i64(cd[CD_GEN], 1)[0] += 1
+    status = place(
+        _i64(cd[CD_FNS], 3),
+        carray(_ptr(cd[CD_STATE]), (cd[CD_STATE_LEN],), np.uint8),
+        carray(_ptr(cd[CD_INDEX]), (cd[CD_CAP], INDEX_WIDTH), np.int64),
+        _i64(cd[CD_ADDRS], nl),
+        _i64(cd[CD_SIZES], nl),
+        _i64(cd[CD_EDGES], nl + 1),
+        carray(_ptr(table_at), (nl, 5), np.int64),
+        carray(_ptr(src_at), (rows, width), np.uint8),
+        lanes,
+        _i64(cd[CD_SLOTS], rows),
+        True,
+        -2,
+        -1,
+        0,
+        cd[CD_EVERY],
+        cd[CD_ACCEL],
+        carray(_ptr(cd[CD_PENDING]), (rows, INDEX_WIDTH), np.int64),
+        carray(_ptr(cd[CD_SCRATCH]), (2, width), np.uint8),
+        carray(_ptr(cd[CD_KEYS]), (nl, width), np.uint8),
+        _i64(cd[CD_TAGS], nl),
+    )
+    return _C_OK if status == OK else _C_SLOW
+
+
+@cfunc(types.int64(types.int64, types.int64, types.int64), cache=True)
+def c_put(cd_at, slots_at, rows):  # type: ignore[no-untyped-def]
+    """Point the index rows of the claimed ``slots`` at the records :func:`c_place` placed."""
+    cd = _i64(cd_at, CD_LEN)
+    index = carray(_ptr(cd[CD_INDEX]), (cd[CD_CAP], INDEX_WIDTH), np.int64)
+    pending = carray(_ptr(cd[CD_PENDING]), (rows, INDEX_WIDTH), np.int64)
+    slots = _i64(slots_at, rows)
+    for r in range(rows):
+        for c in range(INDEX_WIDTH):
+            index[slots[r], c] = pending[r, c]
+    return 0

@@ -349,9 +349,51 @@ class CompressedColumn:
         self._lane_keys = np.empty((lanes.num, self.row_bytes), dtype=np.uint8)
         self._lane_tags = np.full(lanes.num, -1, dtype=np.int64)
         # Bumped whenever arena bytes may change (a write, a grown arena, a fill): the
-        # threads' caches of decoded key frames (_key_cache) are then emptied.
-        self.gen = 0
+        # threads' caches of decoded key frames (_key_cache) are then emptied. A cell the
+        # compiled commit bumps too.
+        self._gen = np.zeros(1, dtype=np.int64)
+        # One write's index rows and slots, placed inside the compiled commit (a row a lane).
+        self._pending = np.zeros((lanes.num, 4), dtype=np.int64)
+        self._commit_slots = np.zeros(lanes.num, dtype=np.int64)
         self._local = threading.local()
+
+    @property
+    def gen(self) -> int:
+        """How many times arena bytes may have changed (see ``_key_cache``)."""
+        return int(self._gen[0])
+
+    def commit_fields(self) -> tuple[np.ndarray, list[np.ndarray]]:
+        """This column's descriptor for the compiled commit (see
+        :mod:`replaybuf.core.compress_kernels`), and the arrays it points into."""
+        k = kernels()
+        arrays = [
+            self.fns, self._state, self.index, self.addrs, self.sizes, self.edges,
+            self._pending, self._commit_slots, self._scratch, self._lane_keys, self._lane_tags,
+            self._gen,
+        ]  # fmt: skip
+        cd = np.zeros(k.CD_LEN, dtype=np.int64)
+        cd[k.CD_FN_PLACE] = k.c_place.address
+        cd[k.CD_FN_PUT] = k.c_put.address
+        cd[k.CD_SIZE] = k.CD_LEN
+        cd[k.CD_FNS] = self.fns.ctypes.data
+        cd[k.CD_STATE] = self._state.ctypes.data
+        cd[k.CD_STATE_LEN] = self._state.shape[0]
+        cd[k.CD_INDEX] = self.index.ctypes.data
+        cd[k.CD_CAP] = self.index.shape[0]
+        cd[k.CD_ADDRS] = self.addrs.ctypes.data
+        cd[k.CD_SIZES] = self.sizes.ctypes.data
+        cd[k.CD_NLANES] = self.lanes.num
+        cd[k.CD_EDGES] = self.edges.ctypes.data
+        cd[k.CD_WIDTH] = self.row_bytes
+        cd[k.CD_EVERY] = KEY_EVERY
+        cd[k.CD_ACCEL] = ACCELERATION
+        cd[k.CD_PENDING] = self._pending.ctypes.data
+        cd[k.CD_SLOTS] = self._commit_slots.ctypes.data
+        cd[k.CD_SCRATCH] = self._scratch.ctypes.data
+        cd[k.CD_KEYS] = self._lane_keys.ctypes.data
+        cd[k.CD_TAGS] = self._lane_tags.ctypes.data
+        cd[k.CD_GEN] = self._gen.ctypes.data
+        return cd, arrays
 
     def _arena_name(self, lane: int) -> str:
         return f"columns/{self.path}@arena{lane}"
@@ -443,7 +485,7 @@ class CompressedColumn:
             )
         predict = slots is None
         out = np.empty(rows, dtype=np.int64) if slots is None else slots
-        self.gen += 1
+        self._gen[0] += 1
         pending = np.zeros((rows, 4), dtype=np.int64)
         k = kernels()
         while True:
@@ -521,7 +563,7 @@ class CompressedColumn:
 
     def _moved(self) -> None:
         """Records moved or were dropped: no decoded key frame is trusted any more."""
-        self.gen += 1
+        self._gen[0] += 1
         self._lane_tags[:] = -1
 
     def clear(self) -> None:
