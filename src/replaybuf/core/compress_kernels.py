@@ -425,7 +425,7 @@ def _i64(addr: int, n: int) -> np.ndarray:
 
 
 @cfunc(types.int64(types.int64, types.int64, types.int64, types.int64, types.int64), cache=True)
-def c_place(cd_at, table_at, lanes_at, rows, src_at):  # type: ignore[no-untyped-def]
+def c_place(cd_at, table_at, lanes_at, rows, src_at):
     """Encode ``rows`` rows at ``src_at`` (one per lane, distinct lanes) for the lanes' next
     claims, into free arena bytes; their index rows wait in the descriptor's pending rows.
     SLOW (nothing stored) when the lanes are not distinct, or an arena has no room (the
@@ -470,7 +470,7 @@ def c_place(cd_at, table_at, lanes_at, rows, src_at):  # type: ignore[no-untyped
 
 
 @cfunc(types.int64(types.int64, types.int64, types.int64), cache=True)
-def c_put(cd_at, slots_at, rows):  # type: ignore[no-untyped-def]
+def c_put(cd_at, slots_at, rows):
     """Point the index rows of the claimed ``slots`` at the records :func:`c_place` placed."""
     cd = _i64(cd_at, CD_LEN)
     index = carray(_ptr(cd[CD_INDEX]), (cd[CD_CAP], INDEX_WIDTH), np.int64)
