@@ -382,8 +382,6 @@ def test_bad_settings_are_refused() -> None:
         ReplayBuffer(5, compress={"obs": "snappy"})
     with pytest.raises(TypeError, match="compress must be"):
         ReplayBuffer(5, compress=3)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="storage='memmap'"):
-        ReplayBuffer(5, compress="lz4", storage="memmap", path="/nonexistent/x")
     buf = ReplayBuffer(5, compress={"info.text": "lz4"})
     with pytest.raises(TypeError, match=r"key 'info/text'.*not numbers"):
         buf.add(

@@ -227,6 +227,41 @@ def _cached_script(folder: str) -> None:
     buf.close()
 
 
+class _SmallArenas:
+    """Compressed columns' arenas start tiny here, so the script's adds grow them."""
+
+    def __enter__(self) -> None:
+        from replaybuf.core import compressed
+
+        self.saved = compressed.MIN_ARENA, compressed.FIRST_RATIO
+        compressed.MIN_ARENA, compressed.FIRST_RATIO = 16, 10**6
+
+    def __exit__(self, *exc: object) -> None:
+        from replaybuf.core import compressed
+
+        compressed.MIN_ARENA, compressed.FIRST_RATIO = self.saved
+
+
+def _compressed_base(folder: str) -> None:
+    with _SmallArenas():
+        compress = {"obs": "lz4", "obs_next": "lz4"}
+        buf = ReplayBuffer(10, storage="memmap", path=folder, compress=compress)
+        for k in range(3):
+            buf.add(row(k, 0))
+        buf.close()
+
+
+def _compressed_script(folder: str) -> None:
+    # The lane fills and wraps round: the adds grow the arenas (new files, named in one
+    # manifest change each), through the compiled commit and the planning path.
+    with _SmallArenas():
+        buf = ComposedReplayBuffer.open(folder)
+        for k in range(3, 15):
+            buf.add(row(k, 0))
+        buf.add(_every_key(15))  # new columns: extra, info/more
+        buf.close()
+
+
 def _pending_base(folder: str) -> None:
     """A buffer whose last add died half-way: the script's open rolls it back."""
     _plain_base(folder)
@@ -264,6 +299,7 @@ SCENARIOS: dict[str, tuple[Callable[[str], None], Callable[[str], None], Callabl
     "vector-reward": (_vector_base, _vector_script, ReplayBuffer),
     "cached-grow": (_cached_base, _cached_script, CachedReplayBuffer),
     "rollback": (_pending_base, _pending_script, ReplayBuffer),
+    "compressed": (_compressed_base, _compressed_script, ReplayBuffer),
 }
 
 
@@ -295,7 +331,7 @@ def _after(folder: str, scenario: str) -> None:
         assert "holds no buffer" in str(exc) or "no replaybuf.json" in str(exc), exc
         _vector_script(folder)
         buf = ComposedReplayBuffer.open(folder)
-    if scenario in ("plain", "prioritized", "rollback"):
+    if scenario in ("plain", "prioritized", "rollback", "compressed"):
         check_whole(buf)
     _rows_whole(buf)
     if scenario == "cached-grow":

@@ -1199,6 +1199,7 @@ class ComposedReplayBuffer:
         if backing is not None and not backing.closed:
             with self._lock:
                 backing.close()
+            backing.read_lock = None  # views of a closed handle read what it held
             self._lock.close()
 
     def __enter__(self: _B) -> _B:

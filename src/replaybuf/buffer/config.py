@@ -164,11 +164,6 @@ class BufferConfig:
         if self.storage not in _STORAGES:
             raise ValueError(f"storage must be one of {list(_STORAGES)}, got {self.storage!r}")
         object.__setattr__(self, "compress", parse_compress(self.compress))
-        if self.compress and self.storage != "ram":
-            raise ValueError(
-                f"compress= is not available with storage={self.storage!r} yet: compressed "
-                "columns live in RAM buffers (storage='ram')"
-            )
 
     @property
     def maxsize(self) -> int:

@@ -25,7 +25,9 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from replaybuf.core import robustmutex
+from replaybuf.core.codecs import CODECS
 from replaybuf.core.commit import LockFields
+from replaybuf.core.compressed import CompressedColumn
 from replaybuf.core.dirfiles import pid_alive
 from replaybuf.core.filebacking import FileBacking, ProcessLock
 from replaybuf.core.journal import OTHER, OTHER_OPS, RESET, Journal, Recovery, SlotHooks
@@ -150,6 +152,7 @@ def finish(buf: ComposedReplayBuffer, backing: FileBacking, face: str) -> None:
     ctx.journal = journal
     state["_journal"] = journal
     state["_backing"] = backing
+    backing.read_lock = state["_lock"]
     writer = JournaledWriter(state["_writer"], journal, state["_lock"], backing)
     state["_writer"] = writer
     state["_fast_add"] = writer.try_add
@@ -177,6 +180,9 @@ def sync(buf: ComposedReplayBuffer) -> None:
         journal._rebind()
     if journal.pending:
         _recover(buf, journal)
+    for _, leaf in state["_storage"].leaves():
+        if type(leaf) is CompressedColumn and leaf._moving[0]:
+            leaf.finish_move()  # a writer died moving a lane's records (after any rollback)
 
 
 def _recover(buf: ComposedReplayBuffer, journal: Journal) -> None:
@@ -262,6 +268,10 @@ def open_buffer(cls: type[_B], path: str, compute_reward_fn: Any = None) -> _B:
             # Built holding the lock (taken by _build): other processes may be writing.
             buf._build(config, backing=backing)
             backing.finish_attach()
+            if backing.stale():  # another process changed the manifest before the lock held
+                backing.reload()
+                buf._lanes.rebind()
+                buf.__dict__["_journal"]._rebind()
             check_arrays(buf, backing)
             buf._storage.attach()
             sync(buf)  # rolls back what a dead process left half-way (and says so)
@@ -274,7 +284,8 @@ def open_buffer(cls: type[_B], path: str, compute_reward_fn: Any = None) -> _B:
     except BaseException:
         lock = buf.__dict__.get("_lock") if "buf" in locals() else None
         if lock is not None:
-            lock.close()  # closing its file lets go of the lock
+            lock.release_all()
+            lock.close()
         backing.abandon()  # a refused directory is left as it was
         raise
     buf._lock.release()
@@ -288,7 +299,10 @@ def _drop_leftovers(buf: ComposedReplayBuffer, backing: FileBacking) -> None:
     by the manifest, not yet in the column tree) never held a row; files the
     manifest does not name and dead processes' manifest temporaries are removed.
     """
-    leaves = {"columns/" + p for p, _ in buf._storage.leaves()}
+    leaves: set[str] = set()
+    for path, leaf in buf._storage.leaves():
+        names = leaf.names() if type(leaf) is CompressedColumn else ["columns/" + path]
+        leaves.update(names)
     unused = [n for n in backing.names() if n.startswith("columns/") and n not in leaves]
     for name in unused:  # read only after a refused or killed add of a new key
         if backing[name].any():
@@ -333,8 +347,31 @@ def _check_skeleton(root: str, node: Any, prefix: str) -> None:
     for key, sub in node.items():
         if not key or "/" in key:
             raise BufferFileError(f"{root}: the manifest's column tree names the key {key!r}")
-        if sub is not None:
+        if isinstance(sub, list):  # a compressed column: [codec, dtype, row shape]
+            if not (
+                len(sub) == 3
+                and sub[0] in CODECS
+                and isinstance(sub[1], str)
+                and isinstance(sub[2], list)
+            ):
+                raise BufferFileError(
+                    f"{root}: the manifest describes the compressed column '{prefix}{key}' "
+                    f"as {sub!r}, not [codec, dtype, row shape]"
+                )
+        elif sub is not None:
             _check_skeleton(root, sub, f"{prefix}{key}/")
+
+
+def _compressed_parts(node: Any, prefix: str = "") -> set[str]:
+    """The backing names of the compressed columns' arrays that are not per slot."""
+    out: set[str] = set()
+    for key, sub in (node or {}).items():
+        if isinstance(sub, list):
+            out.update({f"columns/{prefix}{key}@gen", f"columns/{prefix}{key}@moving"})
+            out.add(f"columns/{prefix}{key}@arena")
+        elif isinstance(sub, dict):
+            out |= _compressed_parts(sub, f"{prefix}{key}/")
+    return out
 
 
 def check_arrays(buf: ComposedReplayBuffer, backing: FileBacking) -> None:
@@ -342,8 +379,11 @@ def check_arrays(buf: ComposedReplayBuffer, backing: FileBacking) -> None:
     returns and the snapshot arrays have the shapes this buffer needs."""
     root = backing.root
     rows = buf._lanes.total
+    parts = _compressed_parts(backing.get_meta("columns"))
     for name in backing.names():
         shape = backing.shape_of(name) or ()
+        if name in parts or name.rstrip("0123456789") in parts:
+            continue  # checked by the compressed column as it attaches
         if name.startswith("columns/") and (not shape or shape[0] != rows):
             raise BufferFileError(
                 f"{root}: column {backing.describe(name)} has the shape {list(shape)}, but "

@@ -38,6 +38,9 @@ class Backing(ABC):
     kind: ClassVar[str]
     # Moves on when an array appears, goes or moves (see the module docstring).
     array_epoch: int = 0
+    # The buffer's lock, when other processes write its arrays: compressed columns are read
+    # holding it (acquiring it brings the buffer up to date with their changes).
+    read_lock: Any = None
 
     @abstractmethod
     def allocate(self, name: str, shape: tuple[int, ...], dtype: Any, fill: Any = 0) -> np.ndarray:

@@ -53,6 +53,8 @@ _LOW = np.int64(0xFFFFFFFF)
 # Statuses of place(): OK, or the id of the lane that needs a larger arena (>= 0).
 OK = -1
 BAD_ORDER = -2
+# The lane's index rows point outside its arena (another process's or a file's damage).
+DAMAGED = -3
 
 
 def _c_call(pattern: str) -> Any:
@@ -203,6 +205,8 @@ def place(
                 head = index[newest, OFF] + index[newest, LEN]
                 tail = index[oldest, KOFF]
                 wrapped = index[newest, OFF] < tail
+                if index[newest, OFF] < 0 or head > sizes[j] or tail < 0 or tail > sizes[j]:
+                    return DAMAGED
                 if index[newest, LEN] > 0:
                     koff = index[newest, KOFF]
                     klen = index[newest, KINFO] & _LOW
@@ -413,7 +417,10 @@ CD_SIZE, CD_FNS, CD_STATE, CD_STATE_LEN = 2, 3, 4, 5
 CD_INDEX, CD_CAP, CD_ADDRS, CD_SIZES, CD_NLANES, CD_EDGES = 6, 7, 8, 9, 10, 11
 CD_WIDTH, CD_EVERY, CD_ACCEL = 12, 13, 14
 CD_PENDING, CD_SLOTS, CD_SCRATCH, CD_KEYS, CD_TAGS, CD_GEN = 15, 16, 17, 18, 19, 20
-CD_LEN = 21
+# The generation this process's last write left (its lanes' key frames are trusted while
+# the shared one is still that), and the column's record of a move (see CompressedColumn).
+CD_MINE, CD_MOVING = 21, 22
+CD_LEN = 23
 __all__ = ["CD_FN_PLACE", "CD_FN_PUT", "decode", "place", "relay"]
 # Statuses of c_place, as the commit's (replaybuf.core.commit_kernels OK and SLOW).
 _C_OK, _C_SLOW = 0, 1
@@ -443,7 +450,15 @@ def c_place(cd_at, table_at, lanes_at, rows, src_at):
         if j < 0 or j >= nl or seen[j] != 0:
             return _C_SLOW
         seen[j] = 1
-    _i64(cd[CD_GEN], 1)[0] += 1
+    if _i64(cd[CD_MOVING], 4)[0] != 0:
+        return _C_SLOW  # a move to finish first (the planning path does)
+    gen = _i64(cd[CD_GEN], 1)
+    mine = _i64(cd[CD_MINE], 1)
+    tags = _i64(cd[CD_TAGS], nl)
+    if gen[0] != mine[0]:  # another process wrote since: its lanes' key frames may differ
+        tags[:] = -1
+    gen[0] += 1
+    mine[0] = gen[0]
     status = place(
         _i64(cd[CD_FNS], 3),
         carray(_ptr(cd[CD_STATE]), (cd[CD_STATE_LEN],), np.uint8),
@@ -464,7 +479,7 @@ def c_place(cd_at, table_at, lanes_at, rows, src_at):
         carray(_ptr(cd[CD_PENDING]), (rows, INDEX_WIDTH), np.int64),
         carray(_ptr(cd[CD_SCRATCH]), (2, width), np.uint8),
         carray(_ptr(cd[CD_KEYS]), (nl, width), np.uint8),
-        _i64(cd[CD_TAGS], nl),
+        tags,
     )
     return _C_OK if status == OK else _C_SLOW
 

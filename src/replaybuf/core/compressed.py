@@ -209,6 +209,26 @@ class CompressedRows:
         return out if dtype is None else out.astype(dtype)
 
 
+def _attached(
+    backing: Backing, name: str, shape: tuple[int, ...] | None, dtype: Any, path: str
+) -> np.ndarray:
+    """Array ``name`` of a compressed column the backing holds, as it should be (``shape``
+    None: any one-dimensional length); ValueError naming the column otherwise."""
+    try:
+        arr = backing[name]
+    except KeyError:
+        raise ValueError(f"compressed column '{path}' lacks its array '{name}'") from None
+    ok = arr.dtype == np.dtype(dtype) and arr.flags.c_contiguous
+    ok = ok and (arr.ndim == 1 if shape is None else arr.shape == shape)
+    if not ok:
+        want = "one dimension" if shape is None else f"shape {shape}"
+        raise ValueError(
+            f"compressed column '{path}': '{name}' is {arr.dtype} of shape {arr.shape}, it "
+            f"should be {np.dtype(dtype)} of {want}"
+        )
+    return arr
+
+
 def _arena_table(arenas: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The addresses and sizes of ``arenas`` (what the kernels read them through)."""
     addrs = np.array([a.ctypes.data for a in arenas], dtype=np.int64)
@@ -217,7 +237,22 @@ def _arena_table(arenas: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _decode_rows(col: Any, slots: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """Rows ``slots`` (int64, any shape) of a compressed column or its rows, decoded."""
+    """Rows ``slots`` (int64, any shape) of a compressed column or its rows, decoded.
+
+    A column of a buffer other processes write (memory-mapped, shared) is read
+    holding the buffer's lock, which first brings the column up to date: another
+    process may have grown an arena (a new file) or reused the bytes of records
+    it dropped."""
+    lock = getattr(col.backing, "read_lock", None) if type(col) is CompressedColumn else None
+    if lock is None:
+        return _decode_now(col, slots, out)
+    with lock:
+        return _decode_now(col, slots, out)
+
+
+def _decode_now(col: Any, slots: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    if type(col) is CompressedColumn and col._moving[0]:
+        col.finish_move()  # a move left half-way (an interrupted write): rows agree again
     flat = np.ascontiguousarray(slots, dtype=np.int64).reshape(-1)
     shape = (*slots.shape, *col.row_shape)
     if out is None:
@@ -329,38 +364,73 @@ class CompressedColumn:
             )
         self.lanes = lanes
         self.edges = lanes.edges
-        name = "columns/" + path + "@index"
+        cap = self.shape[0]
         if attach:
-            self.index = backing[name]
-            self.arenas = [backing[self._arena_name(j)] for j in range(lanes.num)]
+            self.index = _attached(backing, self._name("index"), (cap, 4), np.int64, path)
+            self.arenas = [
+                _attached(backing, self._arena_name(j), None, np.uint8, path)
+                for j in range(lanes.num)
+            ]
+            self._gen = _attached(backing, self._name("gen"), (1,), np.int64, path)
+            self._moving = _attached(backing, self._name("moving"), (4,), np.int64, path)
         else:
-            self.index = backing.allocate(name, (self.shape[0], 4), np.int64)
-            self.arenas = []
-            for j in range(lanes.num):
-                cap = int(lanes.edges[j + 1] - lanes.edges[j])
-                size = max(MIN_ARENA, cap * self.row_bytes // FIRST_RATIO)
-                self.arenas.append(backing.allocate(self._arena_name(j), (size,), np.uint8))
+            with backing.changes():  # a file-backed column is named whole or not at all
+                self.index = backing.allocate(self._name("index"), (cap, 4), np.int64)
+                self.arenas = []
+                for j in range(lanes.num):
+                    lane_cap = int(lanes.edges[j + 1] - lanes.edges[j])
+                    size = max(MIN_ARENA, lane_cap * self.row_bytes // FIRST_RATIO)
+                    self.arenas.append(backing.allocate(self._arena_name(j), (size,), np.uint8))
+                # Bumped whenever arena bytes may change (any process's write, a grown
+                # arena, a fill): readers' caches of decoded key frames are then emptied.
+                self._gen = backing.allocate(self._name("gen"), (1,), np.int64)
+                # A lane's records being moved (see _grow): [lane + 1, by, tail, head].
+                self._moving = backing.allocate(self._name("moving"), (4,), np.int64)
         self.addrs, self.sizes = _arena_table(self.arenas)
         # LZ4's compression state (8-byte aligned) and row scratch, reused by every write.
         words = -(-int(self.fns[F_STATE]) // 8)
         self._state = np.zeros(words, dtype=np.int64).view(np.uint8)
         self._scratch = np.empty((2, self.row_bytes), dtype=np.uint8)
-        # Each lane's last key frame, decoded, and whose record it is (-1: none).
+        # Each lane's last key frame, decoded, and whose record it is (-1: none); trusted
+        # while the generation is the one this process's last write left (_mine).
         self._lane_keys = np.empty((lanes.num, self.row_bytes), dtype=np.uint8)
         self._lane_tags = np.full(lanes.num, -1, dtype=np.int64)
-        # Bumped whenever arena bytes may change (a write, a grown arena, a fill): the
-        # threads' caches of decoded key frames (_key_cache) are then emptied. A cell the
-        # compiled commit bumps too.
-        self._gen = np.zeros(1, dtype=np.int64)
+        self._mine = np.full(1, -1, dtype=np.int64)
         # One write's index rows and slots, placed inside the compiled commit (a row a lane).
         self._pending = np.zeros((lanes.num, 4), dtype=np.int64)
         self._commit_slots = np.zeros(lanes.num, dtype=np.int64)
         self._local = threading.local()
+        if attach:
+            self._check_attached()
+
+    def _name(self, part: str) -> str:
+        return f"columns/{self.path}@{part}"
+
+    def reattach(self) -> None:
+        """Take the arrays from the backing again (another process grew an arena): this
+        object stays the column that the buffer's views and layouts hold."""
+        fresh = CompressedColumn(
+            self.backing, self.path, self.shape[0], self.row_shape, self.dtype, self.codec,
+            self.lanes, attach=True,
+        )  # fmt: skip
+        self.index, self.arenas = fresh.index, fresh.arenas
+        self._gen, self._moving = fresh._gen, fresh._moving
+        self.addrs, self.sizes = fresh.addrs, fresh.sizes
+        self._lane_tags[:] = -1
 
     @property
     def gen(self) -> int:
         """How many times arena bytes may have changed (see ``_key_cache``)."""
         return int(self._gen[0])
+
+    def _bump(self) -> None:
+        """Arena bytes are about to change: readers' key caches go; this process's own
+        cache of lanes' key frames goes too if another process wrote since its last write."""
+        gen = self._gen
+        if gen[0] != self._mine[0]:
+            self._lane_tags[:] = -1
+        gen[0] += 1
+        self._mine[0] = gen[0]
 
     def commit_fields(self) -> tuple[np.ndarray, list[np.ndarray]]:
         """This column's descriptor for the compiled commit (see
@@ -369,7 +439,7 @@ class CompressedColumn:
         arrays = [
             self.fns, self._state, self.index, self.addrs, self.sizes, self.edges,
             self._pending, self._commit_slots, self._scratch, self._lane_keys, self._lane_tags,
-            self._gen,
+            self._gen, self._mine, self._moving,
         ]  # fmt: skip
         cd = np.zeros(k.CD_LEN, dtype=np.int64)
         cd[k.CD_FN_PLACE] = k.c_place.address
@@ -393,6 +463,8 @@ class CompressedColumn:
         cd[k.CD_KEYS] = self._lane_keys.ctypes.data
         cd[k.CD_TAGS] = self._lane_tags.ctypes.data
         cd[k.CD_GEN] = self._gen.ctypes.data
+        cd[k.CD_MINE] = self._mine.ctypes.data
+        cd[k.CD_MOVING] = self._moving.ctypes.data
         return cd, arrays
 
     def _arena_name(self, lane: int) -> str:
@@ -400,9 +472,39 @@ class CompressedColumn:
 
     def names(self) -> list[str]:
         """The backing names of its arrays."""
-        return ["columns/" + self.path + "@index"] + [
-            self._arena_name(j) for j in range(len(self.arenas))
+        return [
+            self._name("index"),
+            *(self._arena_name(j) for j in range(len(self.arenas))),
+            self._name("gen"),
+            self._name("moving"),
         ]
+
+    def _check_attached(self) -> None:
+        """ValueError naming the column unless every stored slot's records lie in its lane's
+        arena (what another process or a file left is read, never trusted, before a write
+        places records from it)."""
+        index, width = self.index, self.row_bytes
+        for j in range(self.lanes.num):
+            lo, hi = int(self.edges[j]), int(self.edges[j + 1])
+            rows = index[lo:hi]
+            used = rows[:, 1] != 0
+            off, n, koff = rows[used, 0], rows[used, 1], rows[used, 2]
+            klen = rows[used, 3] & 0xFFFFFFFF
+            size = self.arenas[j].shape[0]
+            bad = (off < 0) | (n < 0) | (n > width) | (off + n > size)
+            keyed = (koff != off) & (n < width)
+            bad |= keyed & ((koff < 0) | (klen <= 0) | (klen > width) | (koff + klen > size))
+            if bad.any() or (rows[~used] != 0).any():
+                slot = lo + int(np.flatnonzero(used)[np.flatnonzero(bad)[0]]) if bad.any() else lo
+                raise ValueError(
+                    f"key '{self.path}': the compressed record of slot {slot} lies outside "
+                    f"lane {j}'s arena of {size} bytes (or its index row is malformed)"
+                )
+        moving = self._moving
+        if moving[0] and not (
+            1 <= moving[0] <= self.lanes.num and 0 <= moving[2] <= moving[1] and moving[3] >= 0
+        ):
+            raise ValueError(f"key '{self.path}': its record of a move is malformed")
 
     # -- reading like an array ------------------------------------------------------------------
 
@@ -485,7 +587,9 @@ class CompressedColumn:
             )
         predict = slots is None
         out = np.empty(rows, dtype=np.int64) if slots is None else slots
-        self._gen[0] += 1
+        if self._moving[0]:
+            self.finish_move()
+        self._bump()
         pending = np.zeros((rows, 4), dtype=np.int64)
         k = kernels()
         while True:
@@ -515,11 +619,27 @@ class CompressedColumn:
                 return Pending(pending), out
             if status == k.BAD_ORDER:
                 raise ValueError("rows of one lane must be consecutive in a compressed write")
+            if status == k.DAMAGED:
+                raise ValueError(
+                    f"key '{self.path}': its index rows point outside their arena (damaged)"
+                )
             self._grow(int(status), rows - first, after)
 
     def _grow(self, lane: int, rows: int, after: tuple[int, int] | None) -> None:
-        """Give lane ``lane`` a larger arena, its records copied in (never encoded again)."""
+        """Give lane ``lane`` a larger arena: its bytes copied as they are (every index row
+        stays right), named in one manifest change on file backings, then room for
+        ``rows`` more records after the newest one.
+
+        A lane whose records wrapped round (the newest before the oldest) has its
+        room after the newest one bounded by the oldest; its newer run (from 0 to
+        the newest) is then copied past the older run's end and its index rows are
+        pointed at the copies (:meth:`finish_move`), so the records lie in one run
+        again, followed by the new room. The copies are made before the index is
+        touched, under a record of the move (``@moving``): a process killed
+        half-way leaves index rows that point at intact bytes either way, and the
+        next writer (any process) finishes the move first."""
         old = self.arenas[lane]
+        index = self.index
         order = self.lanes.lane_order(lane).astype(np.int64)
         if after is not None:  # filling anew: the records so far are those up to `newest`
             order = (
@@ -527,28 +647,64 @@ class CompressedColumn:
                 if after[0] >= 0
                 else order[:0]
             )
-        need = old.shape[0] + rows * self.row_bytes
-        size = max(old.shape[0] + old.shape[0] // 4, need)
-        index = self.index
-        saved = index[order].copy()
-        while True:
-            try:
-                arena = np.zeros(size, dtype=np.uint8)
-            except MemoryError:
-                raise MemoryError(
-                    f"key '{self.path}': cannot grow lane {lane}'s arena to {size} bytes"
-                ) from None
-            used = kernels().relay(index, order, old, arena, self.row_bytes)
-            if used >= 0:
-                break
-            index[order] = saved
-            size *= 2
-        new = self.backing.allocate(self._arena_name(lane), (size,), np.uint8)
-        new[:used] = arena[:used]
+        order = order[index[order, 1] > 0]
+        head = tail = end = 0
+        wrapped = False
+        if order.size:
+            newest, oldest = order[-1], order[0]
+            head = int(index[newest, 0] + index[newest, 1])
+            tail = int(index[oldest, 2])
+            wrapped = int(index[newest, 0]) < tail
+            if wrapped:  # the older run [tail, end): records and keys at or after the tail
+                kept = index[order]
+                ends = np.concatenate(
+                    [
+                        (kept[:, 0] + kept[:, 1])[kept[:, 0] >= tail],
+                        (kept[:, 2] + (kept[:, 3] & 0xFFFFFFFF))[kept[:, 2] >= tail],
+                    ]
+                )
+                end = int(ends.max())
+        need = (end + head if wrapped else head) + rows * self.row_bytes
+        size = max(old.shape[0] + old.shape[0] // 4, need, MIN_ARENA)
+        try:
+            with self.backing.changes():
+                new = self.backing.allocate(self._arena_name(lane), (size,), np.uint8)
+                new[: old.shape[0]] = old
+        except MemoryError:
+            raise MemoryError(
+                f"key '{self.path}': cannot grow lane {lane}'s arena to {size} bytes"
+            ) from None
         self.arenas[lane] = new
         self.addrs, self.sizes = _arena_table(self.arenas)
         self._moved()
         self.backing.array_epoch += 1
+        if wrapped:
+            new[end : end + head] = new[:head]
+            self._moving[1:] = (end, tail, head)
+            self._moving[0] = lane + 1
+            self.finish_move()
+
+    def finish_move(self) -> None:
+        """Finish the move :meth:`_grow` recorded (idempotent: a process may have died in it).
+
+        The newer run's records were copied ``by`` bytes on; every index row of the
+        lane that still points before the older run's start (``tail``) is moved on
+        by as much, record and key alike. Until it has finished, a key frame's row
+        may have one of the two moved (it would read as a delta): every read and
+        write of the column, in any process, finishes a recorded move first."""
+        lane = int(self._moving[0]) - 1
+        if lane < 0:
+            return
+        by, tail = int(self._moving[1]), int(self._moving[2])
+        lo, hi = int(self.edges[lane]), int(self.edges[lane + 1])
+        rows = self.index[lo:hi]
+        used = rows[:, 1] > 0
+        keys = used & (rows[:, 2] < tail)
+        rows[keys, 2] += by
+        offs = used & (rows[:, 0] < tail)
+        rows[offs, 0] += by
+        self._moving[0] = 0
+        self._moved()
 
     def __setitem__(self, key: Any, value: Any) -> None:
         if type(value) is Pending:
@@ -563,7 +719,7 @@ class CompressedColumn:
 
     def _moved(self) -> None:
         """Records moved or were dropped: no decoded key frame is trusted any more."""
-        self._gen[0] += 1
+        self._bump()
         self._lane_tags[:] = -1
 
     def clear(self) -> None:

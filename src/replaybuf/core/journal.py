@@ -41,6 +41,7 @@ import numpy as np
 
 from replaybuf.core.backing import Backing
 from replaybuf.core.commit import JournalArrays
+from replaybuf.core.compressed import CompressedColumn
 from replaybuf.core.lanes import STATE_COLUMNS, LaneState
 from replaybuf.core.storage import ColumnStorage
 
@@ -153,14 +154,12 @@ class Journal:
             return self._columns
         cap = self.capacity
         with self.backing.changes():  # new columns' kept rows in one manifest change
-            self._columns = [
-                (
-                    path,
-                    column,
-                    self._array(f"journal/columns/{path}", (cap, *column.shape[1:]), column.dtype),
-                )
-                for path, column in storage.leaves()
-            ]
+            self._columns = []
+            for path, leaf in storage.leaves():
+                column = _kept(leaf)
+                name = f"journal/columns/{path}" + ("" if column is leaf else "@index")
+                rows = self._array(name, (cap, *column.shape[1:]), column.dtype)
+                self._columns.append((path, column, rows))
         self._version = storage.version
         return self._columns
 
@@ -330,13 +329,16 @@ class Journal:
         uniq, first = np.unique(slots, return_index=True)
         empty = uniq[marked[first] < 0]
         kept = {id(column): rows for _, column, rows in self._column_pairs()}
-        for _, column in self.storage.leaves():
+        for _, leaf in self.storage.leaves():
+            column = _kept(leaf)  # a compressed column: its index rows
             rows = kept.get(id(column))
             if rows is not None and rows.shape[1:] == column.shape[1:]:
                 column[uniq] = rows[first]
                 column[empty] = 0
             else:  # a column the operation itself added: those rows held nothing
                 column[uniq] = 0
+            if column is not leaf:
+                leaf._moved()  # type: ignore[attr-defined]
         self.lanes.table[...] = self.table
         if self.returns.shape == self.lanes.returns.shape:
             self.lanes.returns[...] = self.returns
@@ -348,6 +350,12 @@ class Journal:
         dropped = int(head[_ADDED])
         head[_STATE] = IDLE
         return Recovery("add", dropped, int(uniq.size))
+
+
+def _kept(leaf: Any) -> np.ndarray:
+    """The per-slot array the journal keeps for a leaf: the column, or a compressed
+    column's index rows (its arenas are only ever written where no kept row points)."""
+    return leaf.index if type(leaf) is CompressedColumn else leaf
 
 
 def _alive(pid: int) -> bool:

@@ -84,6 +84,13 @@ class _TwoLevelLock:
             self._let_go()
         self._rlock.release()
 
+    def release_all(self) -> None:
+        """Let go of every acquisition the holding thread (the caller) has: for an error
+        path, before :meth:`close` (a mutex left held by a process that then unmaps it
+        is never taken over)."""
+        while self._depth > 0:
+            self.release()
+
     def acquire(self, blocking: bool = True, timeout: float = -1) -> bool:
         raise NotImplementedError
 

@@ -191,11 +191,24 @@ class WritePlan:
 
 
 def _skeleton(node: dict[str, Node]) -> dict[str, Any]:
-    """The tree's shape as plain data: a leaf is None, an inner node a dict."""
-    return {k: _skeleton(v) if isinstance(v, dict) else None for k, v in node.items()}
+    """The tree's shape as plain data: a leaf is None, an inner node a dict, a compressed
+    column ``[codec, dtype, row shape]`` (its arrays alone do not say how rows look)."""
+    return {
+        k: _skeleton(v)
+        if isinstance(v, dict)
+        else ([v.codec, v.dtype.str, list(v.row_shape)] if type(v) is CompressedColumn else None)
+        for k, v in node.items()
+    }
 
 
-def _from_skeleton(skeleton: Any, backing: Backing, prefix: str) -> dict[str, Node]:
+def _from_skeleton(
+    skeleton: Any,
+    backing: Backing,
+    prefix: str,
+    capacity: int,
+    lanes: Any,
+    known: Mapping[str, CompressedColumn],
+) -> dict[str, Node]:
     if not isinstance(skeleton, dict):
         raise ValueError("the column tree kept beside the arrays is not a tree")
     out: dict[str, Node] = {}
@@ -206,9 +219,42 @@ def _from_skeleton(skeleton: Any, backing: Backing, prefix: str) -> dict[str, No
                 out[key] = backing["columns/" + path]
             except KeyError:
                 raise ValueError(f"column '{path}' has no array") from None
+        elif isinstance(sub, list):
+            column = _attach_compressed(sub, backing, path, capacity, lanes, known.get(path))
+            out[key] = column  # type: ignore[assignment]  # it reads like an array
         else:
-            out[key] = _from_skeleton(sub, backing, path + "/")
+            out[key] = _from_skeleton(sub, backing, path + "/", capacity, lanes, known)
     return out
+
+
+def _attach_compressed(
+    sub: list[Any],
+    backing: Backing,
+    path: str,
+    capacity: int,
+    lanes: Any,
+    known: CompressedColumn | None,
+) -> CompressedColumn:
+    """The compressed column ``path`` a directory holds, its description checked first."""
+    ok = len(sub) == 3 and isinstance(sub[0], str) and isinstance(sub[1], str)
+    shape = sub[2] if ok else None
+    ok = ok and isinstance(shape, list) and len(shape) <= 8
+    ok = ok and all(type(n) is int and 0 < n < 2**31 for n in shape)  # type: ignore[union-attr]
+    try:
+        dtype = np.dtype(sub[1]) if ok else None
+    except TypeError:
+        dtype = None
+    if not ok or dtype is None or dtype.kind not in "biuf" or lanes is None:
+        raise ValueError(f"column '{path}': its description as a compressed column is malformed")
+    row_shape = tuple(shape)  # type: ignore[arg-type]
+    if known is not None and (known.codec, known.dtype, known.row_shape) == (
+        sub[0],
+        dtype,
+        row_shape,
+    ):
+        known.reattach()
+        return known
+    return CompressedColumn(backing, path, capacity, row_shape, dtype, sub[0], lanes, attach=True)
 
 
 class ColumnStorage:
@@ -469,7 +515,12 @@ class ColumnStorage:
         """Rebuild the column tree from the backing (a reopened buffer, or columns that
         another process of a shared buffer added): its ``columns`` meta and arrays."""
         skeleton = self.backing.get_meta("columns") or {}
-        self.tree = _from_skeleton(skeleton, self.backing, "")
+        # Compressed columns already made are brought up to date in place (views of them
+        # stay valid); the other leaves are the backing's arrays.
+        known: dict[str, Any] = {
+            p: c for p, c in _walk(self.tree, "") if type(c) is CompressedColumn
+        }
+        self.tree = _from_skeleton(skeleton, self.backing, "", self.capacity, self.lanes, known)
         self._leaf_count = sum(1 for _ in _walk(self.tree, ""))
         self.version += 1
         self.backing.array_epoch += 1
