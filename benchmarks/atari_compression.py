@@ -26,8 +26,10 @@ before the buffer is made to after it is full, over ``--steps``; *reported* is
 what the buffer says it holds (replaybuf's ``nbytes``, the arrays of SB3,
 the compressed bytes of TorchRL's items). *add* is the mean time of the
 library's add call alone (its input, the stacked observation or the row, is
-built before the call); *sample(32)* the median of ``--samples`` calls, each
-returning 32 stacks of 4 frames and their next stacks.
+built before the call), while the buffer fills (each add touches fresh memory) and
+for ``FULL_ADDS`` more adds into the full buffer (each overwrites a slot);
+*sample(32)* the median of ``--samples`` calls, each returning 32 stacks of 4
+frames and their next stacks.
 
 Run it with the benchmark venv plus ale-py (and zstandard for TorchRL's
 default codec, lz4 for replaybuf's)::
@@ -55,6 +57,7 @@ GAMES = ("pong", "breakout", "space_invaders", "ms_pacman", "seaquest")
 LIBS = ("replaybuf", "replaybuf-lz4", "sb3", "cpprb", "torchrl")
 STACK = 4
 SIDE = 84
+FULL_ADDS = 20_000
 
 
 # -- frames -------------------------------------------------------------------------------------
@@ -301,6 +304,17 @@ def worker(lib: str, game: str, cache: Path, frames_n: int, steps: int, samples:
         term, trunc = s.flags(t)
         first = term or trunc
     grown = rss() - base
+    # Adds into the full buffer (every one overwrites a slot whose pages are touched
+    # already): what a training run does after its first fill.
+    refill = min(steps, FULL_ADDS)
+    spent_full = 0.0
+    for t in range(refill):
+        args = make(s, t, first)
+        start = time.perf_counter()
+        add(args)
+        spent_full += time.perf_counter() - start
+        term, trunc = s.flags(t)
+        first = term or trunc
     obs, nxt = sample()
     shape = tuple(np.shape(obs))
     assert shape[:1] == (32,) and tuple(np.shape(nxt)) == shape
@@ -318,6 +332,7 @@ def worker(lib: str, game: str, cache: Path, frames_n: int, steps: int, samples:
         "rss_per_transition": grown / steps,
         "reported_per_transition": nbytes() / steps,
         "add_us": spent / steps * 1e6,
+        "add_full_us": spent_full / refill * 1e6,
         "sample32_us": statistics.median(times) * 1e6,
         "obs_shape": list(np.shape(obs)),
     }
@@ -333,7 +348,8 @@ def table(results: list[dict], games: list[str], libs: list[str]) -> str:
         ("bytes/transition (RSS growth)", "rss_per_transition", "{:,.0f}"),
         ("bytes/transition (reported by the buffer)", "reported_per_transition", "{:,.0f}"),
         ("sample(32), 4-stacks and next stacks, µs (median)", "sample32_us", "{:,.0f}"),
-        ("add, µs per transition (the call alone)", "add_us", "{:,.1f}"),
+        ("add, µs per transition (the call alone), filling", "add_us", "{:,.1f}"),
+        ("add, µs per transition, into the full buffer", "add_full_us", "{:,.1f}"),
     ):
         lines += [f"**{title}**", "", "| game | " + " | ".join(libs) + " |"]
         lines.append("|---" * (len(libs) + 1) + "|")
@@ -368,12 +384,14 @@ def targets(results: list[dict], games: list[str]) -> str:
         packed = mean("replaybuf-lz4", "reported_per_transition")
         ratio_s = mean("replaybuf-lz4", "sample32_us") / mean("replaybuf", "sample32_us")
         ratio_a = mean("replaybuf-lz4", "add_us") / mean("replaybuf", "add_us")
+        ratio_f = mean("replaybuf-lz4", "add_full_us") / mean("replaybuf", "add_full_us")
     except KeyError as exc:
         return f"targets: not measured ({exc})"
     lines = [
         f"- bytes/transition, compressed (five-game mean): {packed:,.0f} (target <= 600)",
         f"- sample(32) compressed / uncompressed: {ratio_s:.2f}x (target <= 2x)",
-        f"- add compressed / uncompressed: {ratio_a:.2f}x (target <= 1.5x)",
+        f"- add compressed / uncompressed, filling: {ratio_a:.2f}x (target <= 1.5x)",
+        f"- add compressed / uncompressed, full buffer: {ratio_f:.2f}x (target <= 1.5x)",
     ]
     if all((g, "torchrl") in by for g in games):
         vs = mean("replaybuf-lz4", "sample32_us") / mean("torchrl", "sample32_us")
@@ -384,6 +402,7 @@ def targets(results: list[dict], games: list[str]) -> str:
             lines.append(
                 f"- {g}: {a['reported_per_transition']:,.0f} B, sample "
                 f"{a['sample32_us'] / b['sample32_us']:.2f}x, add {a['add_us'] / b['add_us']:.2f}x"
+                f" (full buffer {a['add_full_us'] / b['add_full_us']:.2f}x)"
             )
     return "\n".join(lines)
 

@@ -474,3 +474,25 @@ def test_compiled_path_encodes_nested_keys_and_vector_rows(monkeypatch: pytest.M
     assert any(layout.compressed == (column,) for layout in ready)
     assert column.gen > 60  # the commit bumped the readers' cache generation
     check_reads(plain, packed, lanes=True)
+
+
+def test_a_write_whose_lanes_are_not_consecutive_is_refused_unchanged() -> None:
+    buf = VectorReplayBuffer(12, 2, ignore_obs_next=True, compress="lz4")
+    column = buf._storage.tree.get("obs")
+    assert column is None  # made by the first add
+    rng = np.random.default_rng(2)
+    steps = {
+        "obs": np.stack([frame(0, False, rng), frame(1, False, rng)]),
+        "act": np.zeros(2),
+        "rew": np.zeros(2),
+        "terminated": np.zeros(2, bool),
+        "truncated": np.zeros(2, bool),
+    }
+    buf.add(Batch(steps), buffer_ids=[0, 1])
+    column = buf._storage.tree["obs"]
+    index = column.index.copy()
+    values = np.stack([frame(t, False, rng) for t in range(3)])
+    with pytest.raises(ValueError, match="consecutive"):
+        column.place(values, np.array([0, 1, 0]))
+    np.testing.assert_array_equal(column.index, index)
+    np.testing.assert_array_equal(buf.obs[[0, 6]], steps["obs"])

@@ -176,17 +176,12 @@ def place(
     keyraw = lane_keys[0]
     out = scratch[0]
     delta = scratch[1]
-    seen = np.zeros(0, dtype=np.int64)
     for r in range(rows):
         j = lanes[r]
         if j != lane:
-            for q in range(seen.shape[0]):
-                if seen[q] == j:
+            for q in range(r):  # a lane met before, then left: its rows are not consecutive
+                if lanes[q] == j:
                     return BAD_ORDER
-            grown = np.empty(seen.shape[0] + 1, dtype=np.int64)
-            grown[:-1] = seen
-            grown[-1] = j
-            seen = grown
             lane = j
             count = 0
             cap = edges[j + 1] - edges[j]
