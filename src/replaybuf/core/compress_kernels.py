@@ -300,8 +300,9 @@ def decode(
 
     ``keys`` (``(C, bytes)``) caches decoded key frames, ``tags`` (``(C, 2)``) says
     whose (lane, key offset; lane -1: none): the frames of a stack, and a next
-    observation, share their key. The caller empties ``tags`` whenever arena bytes
-    may have changed."""
+    observation, share their key (a key frame read for itself is kept too: the frames
+    after it are its deltas). The caller empties ``tags`` whenever arena bytes may
+    have changed."""
     width = out.shape[1]
     slots_c = keys.shape[0]
     for r in range(slots.shape[0]):
@@ -321,10 +322,14 @@ def decode(
             _copy(dst, arena[off:], width)
             continue
         koff = index[s, KOFF]
+        h = ((koff >> 3) ^ (koff >> 13) ^ (j * 7919)) % slots_c
         if koff == off:
             got = _decode(fns[F_DECODE], arena[off:].ctypes.data, dst.ctypes.data, n, width)
+            if got == width:  # the frames after it in a stack are its deltas: keep it
+                _copy(keys[h], dst, width)
+                tags[h, 0] = j
+                tags[h, 1] = koff
         else:
-            h = ((koff >> 3) ^ (koff >> 13) ^ (j * 7919)) % slots_c
             key = keys[h]
             if tags[h, 0] != j or tags[h, 1] != koff:
                 tags[h, 0] = -1

@@ -280,8 +280,12 @@ def _decode_now(col: Any, slots: np.ndarray, out: np.ndarray | None) -> np.ndarr
     return out
 
 
-# Decoded key frames a thread keeps per compressed column (direct-mapped by offset).
-KEY_CACHE = 64
+# Decoded key frames a thread keeps per compressed column (direct-mapped by offset): up
+# to KEY_CACHE of them, in at most KEY_CACHE_BYTES (at least 16 frames). A sample of 32
+# 4-frame stacks and their next frames needs ~45: room for them all keeps the next
+# frames' keys from being evicted by the stacks'.
+KEY_CACHE = 256
+KEY_CACHE_BYTES = 4 << 20
 
 
 def _key_cache(col: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -292,9 +296,10 @@ def _key_cache(col: Any) -> tuple[np.ndarray, np.ndarray]:
     local = col._local
     cache = getattr(local, "keys", None)
     if cache is None:
+        entries = max(16, min(KEY_CACHE, KEY_CACHE_BYTES // max(col.row_bytes, 1)))
         cache = local.keys = (
-            np.empty((KEY_CACHE, col.row_bytes), np.uint8),
-            np.full((KEY_CACHE, 2), -1, np.int64),
+            np.empty((entries, col.row_bytes), np.uint8),
+            np.full((entries, 2), -1, np.int64),
         )
         local.gen = col.gen
     elif local.gen != col.gen:
