@@ -379,6 +379,8 @@ def test_a_writer_killed_at_any_step_never_wedges_the_directory(
     # Layouts compile at their first add, so the scripts' later adds take the compiled
     # commit, whose every store is a step too.
     monkeypatch.setattr(layouts, "COMPILE_AFTER", 1)
+    if scenario == "compressed":
+        pytest.importorskip("lz4")
     make_base, script, _ = SCENARIOS[scenario]
     tmp_path = scratch
     base = os.path.join(str(tmp_path), "base")
