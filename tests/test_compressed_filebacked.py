@@ -296,3 +296,43 @@ def test_a_process_refusing_a_damaged_shared_buffer_lets_its_lock_go() -> None:
         assert buf.stored_indices().size == 20
     finally:
         buf.close()
+
+
+@pytest.mark.parametrize("storage", ["memmap", "shared"])
+def test_file_backed_compressed_faces_sample_as_their_ram_twins(
+    storage: str, tmp_path: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Vector and prioritized faces over files, compressed, against uncompressed RAM twins
+    with the same seed: the same indices and byte-identical batches (stacks, obs_next
+    rebuilt from the next frame, n-step windows)."""
+    from replaybuf import Batch, PrioritizedVectorReplayBuffer
+
+    monkeypatch.setattr(layouts, "COMPILE_AFTER", 3)
+    where = {"path": str(tmp_path / "b")} if storage == "memmap" else {}
+    kw = {"stack_num": 3, "ignore_obs_next": True, "alpha": 0.6, "beta": 0.4, "random_seed": 11}
+    packed = PrioritizedVectorReplayBuffer(
+        3 * 25, 3, compress="lz4", storage=storage, **where, **kw
+    )
+    plain = PrioritizedVectorReplayBuffer(3 * 25, 3, **kw)
+    try:
+        for k in range(90):
+            ids = [k % 3] if k % 4 else [0, 1, 2]
+            steps = [step(k + 100 * lane, lane) for lane in ids]
+            data = {key: np.stack([np.asarray(s[key]) for s in steps]) for key in steps[0]}
+            packed.add(Batch(data), buffer_ids=ids)
+            plain.add(Batch(data), buffer_ids=ids)
+        for _ in range(3):
+            a, i = packed.sample(24)
+            b, j = plain.sample(24)
+            np.testing.assert_array_equal(i, j)
+            for key in ("obs", "obs_next", "act", "rew", "weight"):
+                np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+            packed.update_weight(i, np.arange(1, 25, dtype=np.float64))
+            plain.update_weight(j, np.arange(1, 25, dtype=np.float64))
+        a, i = packed.sample_nstep(8, n_step=3, gamma=0.9)
+        b, j = plain.sample_nstep(8, n_step=3, gamma=0.9)
+        np.testing.assert_array_equal(i, j)
+        np.testing.assert_array_equal(a.obs_next, b.obs_next)
+        np.testing.assert_array_equal(a.returns, b.returns)
+    finally:
+        packed.close()
