@@ -36,6 +36,7 @@ default codec, lz4 for replaybuf's)::
 
     benchmarks/.venv/bin/python benchmarks/atari_compression.py      # 5 games, 10^5 each
     benchmarks/.venv/bin/python benchmarks/atari_compression.py --steps 20000 --frames 20000
+    benchmarks/.venv/bin/python benchmarks/atari_compression.py --frames 20000 --side-by-side 20000
 """
 
 from __future__ import annotations
@@ -338,6 +339,51 @@ def worker(lib: str, game: str, cache: Path, frames_n: int, steps: int, samples:
     }
 
 
+def side_by_side(game: str, cache: Path, frames_n: int, slots: int, rounds: int) -> str:
+    """replaybuf plain and ``compress="lz4"`` in one process: both filled with ``slots``
+    transitions, then rounds of ``slots // 2`` adds into the full buffer and 200
+    ``sample(32)`` calls, alternating; CPU time, best round. A table row."""
+    from replaybuf import ReplayBuffer
+
+    frames, ends = cached_frames(cache, game, frames_n)
+    n = frames.shape[0]
+    rows = [
+        {
+            "obs": frames[t % n],
+            "act": t % 6,
+            "rew": 0.0,
+            "terminated": bool(ends[t % n]),
+            "truncated": t % n == n - 1,
+        }
+        for t in range(2 * slots)
+    ]
+    bufs = {c: ReplayBuffer(slots, stack_num=STACK, ignore_obs_next=True, compress=c)
+            for c in (None, "lz4")}  # fmt: skip
+    for buf in bufs.values():
+        for r in rows[:slots]:
+            buf.add(r)
+    best: dict[tuple[str, Any], float] = {}
+    half = slots // 2
+    for k in range(rounds):
+        part = rows[slots + (k % 2) * half : slots + (k % 2) * half + half]
+        for c, buf in bufs.items():
+            start = time.process_time()
+            for r in part:
+                buf.add(r)
+            add = (time.process_time() - start) / len(part) * 1e6
+            start = time.process_time()
+            for _ in range(200):
+                buf.sample(32)
+            smp = (time.process_time() - start) / 200 * 1e6
+            best[("add", c)] = min(best.get(("add", c), add), add)
+            best[("sample", c)] = min(best.get(("sample", c), smp), smp)
+    a0, a1 = best[("add", None)], best[("add", "lz4")]
+    s0, s1 = best[("sample", None)], best[("sample", "lz4")]
+    return (
+        f"| {game} | {a0:.1f} / {a1:.1f} | {a1 / a0:.2f}x | {s0:.0f} / {s1:.0f} | {s1 / s0:.2f}x |"
+    )
+
+
 # -- the run ---------------------------------------------------------------------------------------
 
 
@@ -417,8 +463,22 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("/tmp/replaybuf-atari-frames"))
     parser.add_argument("--out", type=Path, default=HERE / "results-atari")
     parser.add_argument("--worker", nargs=2, metavar=("LIB", "GAME"), help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--side-by-side",
+        type=int,
+        default=0,
+        metavar="SLOTS",
+        help="only replaybuf plain and lz4 in one process (SLOTS-slot buffers, full): "
+        "add and sample(32) in alternating rounds, CPU time, best of 6",
+    )
     args = parser.parse_args()
     frames_n = args.frames or args.steps
+    if args.side_by_side:
+        print("| game | add plain / lz4, µs (full buffer) | add ratio | sample(32) plain / lz4, "
+              "µs | sample ratio |\n|---|---|---|---|---|")  # fmt: skip
+        for game in args.games.split(","):
+            print(side_by_side(game, args.cache, frames_n, args.side_by_side, 6), flush=True)
+        return
     if args.worker:
         result = worker(*args.worker, args.cache, frames_n, args.steps, args.samples)
         print("RESULT " + json.dumps(result), flush=True)
