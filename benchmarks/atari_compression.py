@@ -339,10 +339,16 @@ def worker(lib: str, game: str, cache: Path, frames_n: int, steps: int, samples:
     }
 
 
-def side_by_side(game: str, cache: Path, frames_n: int, slots: int, rounds: int) -> str:
+def side_by_side(
+    game: str, cache: Path, frames_n: int, slots: int, rounds: int, storage: str = "ram"
+) -> str:
     """replaybuf plain and ``compress="lz4"`` in one process: both filled with ``slots``
     transitions, then rounds of ``slots // 2`` adds into the full buffer and 200
-    ``sample(32)`` calls, alternating; CPU time, best round. A table row."""
+    ``sample(32)`` calls, alternating; CPU time, best round. A table row. ``storage``:
+    ``ram``, ``shared`` or ``memmap`` (in a scratch folder, removed after)."""
+    import shutil
+    import tempfile
+
     from replaybuf import ReplayBuffer
 
     frames, ends = cached_frames(cache, game, frames_n)
@@ -357,8 +363,13 @@ def side_by_side(game: str, cache: Path, frames_n: int, slots: int, rounds: int)
         }
         for t in range(2 * slots)
     ]
-    bufs = {c: ReplayBuffer(slots, stack_num=STACK, ignore_obs_next=True, compress=c)
-            for c in (None, "lz4")}  # fmt: skip
+    scratch = tempfile.mkdtemp(prefix="replaybuf-atari-") if storage == "memmap" else None
+    bufs = {}
+    for c in (None, "lz4"):
+        where = {"path": os.path.join(scratch, str(c))} if scratch else {}
+        bufs[c] = ReplayBuffer(
+            slots, stack_num=STACK, ignore_obs_next=True, compress=c, storage=storage, **where
+        )
     for buf in bufs.values():
         for r in rows[:slots]:
             buf.add(r)
@@ -377,11 +388,15 @@ def side_by_side(game: str, cache: Path, frames_n: int, slots: int, rounds: int)
             smp = (time.process_time() - start) / 200 * 1e6
             best[("add", c)] = min(best.get(("add", c), add), add)
             best[("sample", c)] = min(best.get(("sample", c), smp), smp)
+    for buf in bufs.values():
+        buf.close()
+    if scratch:
+        shutil.rmtree(scratch, ignore_errors=True)
     a0, a1 = best[("add", None)], best[("add", "lz4")]
     s0, s1 = best[("sample", None)], best[("sample", "lz4")]
-    return (
-        f"| {game} | {a0:.1f} / {a1:.1f} | {a1 / a0:.2f}x | {s0:.0f} / {s1:.0f} | {s1 / s0:.2f}x |"
-    )
+    adds = f"{a0:.1f} / {a1:.1f} | {a1 / a0:.2f}x"
+    samples = f"{s0:.0f} / {s1:.0f} | {s1 / s0:.2f}x"
+    return f"| {game} ({storage}) | {adds} | {samples} |"
 
 
 # -- the run ---------------------------------------------------------------------------------------
@@ -471,13 +486,16 @@ def main() -> None:
         help="only replaybuf plain and lz4 in one process (SLOTS-slot buffers, full): "
         "add and sample(32) in alternating rounds, CPU time, best of 6",
     )
+    parser.add_argument("--storage", default="ram", choices=("ram", "shared", "memmap"),
+                        help="the buffers' storage in --side-by-side")  # fmt: skip
     args = parser.parse_args()
     frames_n = args.frames or args.steps
     if args.side_by_side:
         print("| game | add plain / lz4, µs (full buffer) | add ratio | sample(32) plain / lz4, "
               "µs | sample ratio |\n|---|---|---|---|---|")  # fmt: skip
         for game in args.games.split(","):
-            print(side_by_side(game, args.cache, frames_n, args.side_by_side, 6), flush=True)
+            row = side_by_side(game, args.cache, frames_n, args.side_by_side, 6, args.storage)
+            print(row, flush=True)
         return
     if args.worker:
         result = worker(*args.worker, args.cache, frames_n, args.steps, args.samples)
