@@ -273,6 +273,20 @@ def _torchrl(n: int) -> Any:
     return make, rb.add, sample, nbytes
 
 
+def _timed_adds(make: Any, add: Any, s: Steps, count: int, first: bool) -> tuple[float, bool]:
+    """Add steps ``0..count-1`` of ``s``; the seconds spent in the add calls alone, and
+    whether the next step starts an episode."""
+    spent = 0.0
+    for t in range(count):
+        args = make(s, t, first)
+        start = time.perf_counter()
+        add(args)
+        spent += time.perf_counter() - start
+        term, trunc = s.flags(t)
+        first = term or trunc
+    return spent, first
+
+
 def worker(lib: str, game: str, cache: Path, frames_n: int, steps: int, samples: int) -> dict:
     frames, ends = cached_frames(cache, game, frames_n)
     build = {
@@ -295,27 +309,12 @@ def worker(lib: str, game: str, cache: Path, frames_n: int, steps: int, samples:
     s = Steps(frames, ends, steps)
     base = rss()
     make, add, sample, nbytes = build(steps)
-    spent = 0.0
-    first = True
-    for t in range(steps):
-        args = make(s, t, first)
-        start = time.perf_counter()
-        add(args)
-        spent += time.perf_counter() - start
-        term, trunc = s.flags(t)
-        first = term or trunc
+    spent, first = _timed_adds(make, add, s, steps, True)
     grown = rss() - base
     # Adds into the full buffer (every one overwrites a slot whose pages are touched
     # already): what a training run does after its first fill.
     refill = min(steps, FULL_ADDS)
-    spent_full = 0.0
-    for t in range(refill):
-        args = make(s, t, first)
-        start = time.perf_counter()
-        add(args)
-        spent_full += time.perf_counter() - start
-        term, trunc = s.flags(t)
-        first = term or trunc
+    spent_full, _ = _timed_adds(make, add, s, refill, first)
     obs, nxt = sample()
     shape = tuple(np.shape(obs))
     assert shape[:1] == (32,) and tuple(np.shape(nxt)) == shape

@@ -40,11 +40,10 @@ from typing import Any
 import numpy as np
 from llvmlite import ir
 from numba import carray, cfunc, njit, types
-from numba.core import cgutils
 from numba.extending import intrinsic
 
 from replaybuf.core.codecs import F_COMPRESS, F_DECODE
-from replaybuf.core.commit_kernels import CD_FN_PLACE, CD_FN_PUT
+from replaybuf.core.commit_kernels import CD_FN_PLACE, CD_FN_PUT, _i64, _ptr
 from replaybuf.core.kernels import CURSOR, LAST, LENGTH, _lane_of
 
 OFF, LEN, KOFF, KINFO = 0, 1, 2, 3
@@ -89,18 +88,6 @@ def _c_call(pattern: str) -> Any:
 _decode: Any = _c_call("ppii")
 # int LZ4_compress_fast_extState(void* state, src, dst, srcSize, dstCapacity, acceleration)
 _compress: Any = _c_call("pppiii")
-
-
-def _ptr_typing(typingctx, addr):
-    sig = types.voidptr(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], cgutils.voidptr_t)
-
-    return sig, codegen
-
-
-_ptr: Any = intrinsic(_ptr_typing)
 
 
 @njit(inline="always")
@@ -424,11 +411,6 @@ CD_LEN = 23
 __all__ = ["CD_FN_PLACE", "CD_FN_PUT", "decode", "place", "relay"]
 # Statuses of c_place, as the commit's (replaybuf.core.commit_kernels OK and SLOW).
 _C_OK, _C_SLOW = 0, 1
-
-
-@njit(inline="always")
-def _i64(addr: int, n: int) -> np.ndarray:
-    return carray(_ptr(addr), (n,), np.int64)
 
 
 @cfunc(types.int64(types.int64, types.int64, types.int64, types.int64, types.int64), cache=True)
