@@ -722,6 +722,16 @@ class CompressedColumn:
             f"key '{self.path}' is compressed: its rows are written by adds, not assigned"
         )
 
+    @property
+    def journaled(self) -> np.ndarray:
+        """The per-slot array an undo journal keeps for this column: its index rows (the
+        arenas are only ever written where no stored row points)."""
+        return self.index
+
+    def restored(self) -> None:
+        """A journal wrote index rows back: decoded key frames are not trusted any more."""
+        self._moved()
+
     def _moved(self) -> None:
         """Records moved or were dropped: no decoded key frame is trusted any more."""
         self._bump()

@@ -41,7 +41,6 @@ import numpy as np
 
 from replaybuf.core.backing import Backing
 from replaybuf.core.commit import JournalArrays
-from replaybuf.core.compressed import CompressedColumn
 from replaybuf.core.lanes import STATE_COLUMNS, LaneState
 from replaybuf.core.storage import ColumnStorage
 
@@ -338,7 +337,7 @@ class Journal:
             else:  # a column the operation itself added: those rows held nothing
                 column[uniq] = 0
             if column is not leaf:
-                leaf._moved()  # type: ignore[attr-defined]
+                leaf.restored()  # type: ignore[attr-defined]
         self.lanes.table[...] = self.table
         if self.returns.shape == self.lanes.returns.shape:
             self.lanes.returns[...] = self.returns
@@ -353,9 +352,11 @@ class Journal:
 
 
 def _kept(leaf: Any) -> np.ndarray:
-    """The per-slot array the journal keeps for a leaf: the column, or a compressed
-    column's index rows (its arenas are only ever written where no kept row points)."""
-    return leaf.index if type(leaf) is CompressedColumn else leaf
+    """The per-slot array the journal keeps for a leaf: the column itself, or the one a
+    column kind names (``journaled``: a compressed column's index rows, whose arenas are
+    only ever written where no kept row points), told when its rows were written back
+    (``restored()``)."""
+    return getattr(leaf, "journaled", leaf)
 
 
 def _alive(pid: int) -> bool:
