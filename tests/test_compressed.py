@@ -327,29 +327,24 @@ def test_memory_is_saved_and_noise_is_stored_raw() -> None:
     rng = np.random.default_rng(0)
     packed = ReplayBuffer(200, ignore_obs_next=True, compress="lz4")
     plain = ReplayBuffer(200, ignore_obs_next=True)
-    for t in range(200):
-        row = {
-            "obs": frame(t, False, rng, (40, 36)),
-            "act": 0,
-            "rew": 0.0,
-            "terminated": False,
-            "truncated": False,
-        }
-        packed.add(row)
-        plain.add(row)
+
+    def add_both(noise: bool) -> None:
+        for t in range(200):
+            row = {
+                "obs": frame(t, noise, rng, (40, 36)),
+                "act": 0,
+                "rew": 0.0,
+                "terminated": False,
+                "truncated": False,
+            }
+            packed.add(row)
+            plain.add(row)
+
+    add_both(False)
     column = packed._storage.tree["obs"]
     assert column.nbytes < plain._storage.tree["obs"].nbytes / 4
     assert packed.nbytes < plain.nbytes
-    for t in range(200):  # noise: every frame raw, and still read back exactly
-        row = {
-            "obs": frame(t, True, rng, (40, 36)),
-            "act": 0,
-            "rew": 0.0,
-            "terminated": False,
-            "truncated": False,
-        }
-        packed.add(row)
-        plain.add(row)
+    add_both(True)  # noise: every frame raw, and still read back exactly
     assert (column.index[:, 1] == column.row_bytes).all()
     check_reads(plain, packed)
 

@@ -111,15 +111,12 @@ class Layout:
         Per argument: ``"array"`` or the scalar type class it takes (:data:`SCALAR_CLASS`).
     ready:
         Whether the commit has been compiled for this layout's inputs.
-    compressed:
-        The compressed columns among ``columns`` (the commit encodes their values).
     entry:
         The compiled entry its adds call (:func:`replaybuf.core.commit.entry`).
     """
 
     __slots__ = (
         "columns",
-        "compressed",
         "desc",
         "desc_locking",
         "entry",
@@ -135,10 +132,8 @@ class Layout:
         extract: Any,
         columns: list[Any],
         kinds: tuple[str, ...],
-        compressed: tuple[CompressedColumn, ...] = (),
     ) -> None:
         self.extract = extract
-        self.compressed = compressed
         self.columns = columns
         self.kinds = kinds
         self.ready = False
@@ -148,6 +143,11 @@ class Layout:
         # The descriptor of commits that take the cross-process lock themselves.
         self.desc_locking: commit.Descriptor | None = None
         self.entry: Any = None
+
+    @property
+    def compressed(self) -> tuple[CompressedColumn, ...]:
+        """The compressed columns among ``columns`` (the commit encodes their values)."""
+        return tuple(c for c in self.columns if type(c) is CompressedColumn)
 
 
 class _Unfit:
@@ -255,8 +255,7 @@ def build(
         covered += got
     if covered != leaf_count:
         return UNFIT  # this layout leaves columns out: the planning path zero-fills them
-    compressed = tuple(c for c in gen.columns if type(c) is CompressedColumn)
-    return Layout(gen.compile(), gen.columns, tuple(gen.kinds), compressed)
+    return Layout(gen.compile(), gen.columns, tuple(gen.kinds))
 
 
 class _Source:
